@@ -1,0 +1,108 @@
+"""The ``camappo`` command line.
+
+    camappo run                  the main job (for now: random-policy simulation statistics)
+    camappo simulate [...]       random-policy rollouts: outcomes and throughput
+    camappo bench [...]          policy steps per second at several batch sizes
+
+Scenario fields can be changed on any command with ``--set FIELD=VALUE`` (repeatable), e.g.
+``--set av_count="(5, 5)" --set attack_target=first-straight --set attack_k=1.0``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from camappo.scenario import ScenarioError
+
+
+def _add_scenario(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+        help="override a Scenario field (repeatable); values are Python literals",
+    )
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is invalid: must be >= 1")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="camappo", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p_run = sub.add_parser("run", help="the main job with its embedded defaults")
+    _add_scenario(p_run)
+
+    p_sim = sub.add_parser("simulate", help="random-policy rollouts: outcomes and throughput")
+    p_sim.add_argument("--batch", type=_positive_int, default=256, help="parallel environments")
+    p_sim.add_argument("--steps", type=_positive_int, default=400, help="decisions per env")
+    p_sim.add_argument("--seed", type=int, default=0)
+    p_sim.add_argument("--json", metavar="PATH", help="also write the statistics as JSON")
+    _add_scenario(p_sim)
+
+    p_bench = sub.add_parser("bench", help="policy steps per second of the fast backend")
+    p_bench.add_argument("--batch", type=_positive_int, nargs="+", default=[1, 64, 1024])
+    p_bench.add_argument("--steps", type=_positive_int, default=100, help="decisions per run")
+    p_bench.add_argument("--repeats", type=_positive_int, default=3, help="timed runs (best kept)")
+    p_bench.add_argument("--mode", choices=["step", "autoreset"], nargs="+",
+                         default=["step", "autoreset"])
+    p_bench.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    _add_scenario(p_bench)
+    return parser
+
+
+def _simulate(args, batch: int, steps: int, seed: int, json_path: str | None) -> int:
+    import json
+
+    from camappo.experiments.simulate import SimulateConfig, format_report, simulate
+    from camappo.util import atomic_write_text, scenario_from_overrides
+
+    params = scenario_from_overrides(args.overrides)
+    stats = simulate(params, SimulateConfig(batch=batch, steps=steps, seed=seed))
+    print(format_report(stats))
+    if json_path:
+        atomic_write_text(json_path, json.dumps(stats, indent=2) + "\n")
+        print(f"wrote {json_path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            print("camappo main job: random-policy simulation of the merge scenario "
+                  "(training arrives with the learning issue)")
+            return _simulate(args, batch=256, steps=400, seed=0, json_path="runs/simulate.json")
+        if args.command == "simulate":
+            return _simulate(args, args.batch, args.steps, args.seed, args.json)
+        if args.command == "bench":
+            from camappo.experiments import bench
+            from camappo.util import scenario_from_overrides
+
+            params = scenario_from_overrides(args.overrides)
+            cfg = bench.BenchConfig(batches=tuple(args.batch), steps=args.steps,
+                                    repeats=args.repeats, modes=tuple(args.mode))
+            info = bench.machine_info()
+            print(f"machine: {info['cpu']}, {info['cores']} cores, jax {info['jax']} "
+                  f"({info['backend']})")
+            print(bench.HEADER)
+            result = bench.run_bench(params, cfg)
+            if args.json:
+                bench.write_json(result, args.json)
+                print(f"wrote {args.json}")
+            return 0
+    except ScenarioError as err:
+        print(f"camappo {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

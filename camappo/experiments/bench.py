@@ -1,0 +1,176 @@
+"""``camappo bench``: policy steps per second of the fast backend.
+
+One policy step = one decision of every AV in one environment (3 simulation frames of the whole
+traffic, observation, reward). The policy picks uniformly random *available* actions. Two loops
+are measured at each batch size, both one jitted ``lax.scan`` over vmapped environments:
+
+- ``step``: the bare ``merge.step`` (environments keep running past their end);
+- ``autoreset``: the auto-resetting wrapper that training uses (a fresh episode is drawn every
+  step and selected where one ended, so it also pays for ``reset``).
+
+Compilation is timed separately and excluded from throughput; each measurement is the best of
+``repeats`` runs (these machines are noisy: compare ratios from one run).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+from typing import Any
+
+import jax
+
+from camappo.envs import merge, wrappers
+from camappo.scenario import Scenario, ScenarioError
+from camappo.util import atomic_write_text
+
+MODES = ("step", "autoreset")
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    batches: tuple[int, ...] = (1, 64, 1024)
+    """Batch sizes (environments per vmapped call)."""
+    steps: int = 100
+    """Decisions per timed run (one episode's worth by default)."""
+    repeats: int = 3
+    """Timed runs per measurement; the best is reported, with the median beside it."""
+    modes: tuple[str, ...] = MODES
+    """Which loops to measure: step, autoreset."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.batches or any(not isinstance(b, int) or b < 1 for b in self.batches):
+            raise ScenarioError(f"batches={self.batches!r} is invalid: integers >= 1")
+        for name in ("steps", "repeats"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ScenarioError(f"{name}={value!r} is invalid: must be an integer >= 1")
+        unknown = [m for m in self.modes if m not in MODES]
+        if unknown or not self.modes:
+            raise ScenarioError(f"modes={self.modes!r} is invalid: allowed {', '.join(MODES)}")
+
+
+def _loop(params: Scenario, batch: int, steps: int, mode: str):
+    env_reset, env_step, env_mask = (
+        (merge.reset, merge.step, merge.action_mask)
+        if mode == "step"
+        else (wrappers.reset, wrappers.step, wrappers.action_mask)
+    )
+    v_reset = jax.vmap(env_reset, in_axes=(0, None))
+    v_step = jax.vmap(env_step, in_axes=(0, 0, 0, None))
+    v_mask = jax.vmap(env_mask, in_axes=(0, None))
+
+    def init(key):
+        _, state = v_reset(jax.random.split(key, batch), params)
+        return state, v_mask(state, params)
+
+    def run(key, state, mask):
+        def body(carry, k):
+            state, mask, total = carry
+            k_act, k_env = jax.random.split(k)
+            actions = merge.random_actions(k_act, mask)
+            obs, state, reward, done, info = v_step(
+                jax.random.split(k_env, batch), state, actions, params
+            )
+            # Consume the outputs so that none of the step's work is dead code.
+            total = total + obs.sum() + reward.sum() + done.sum()
+            return (state, info["action_mask"], total), None
+
+        (state, mask, total), _ = jax.lax.scan(
+            body, (state, mask, 0.0), jax.random.split(key, steps)
+        )
+        return state, mask, total
+
+    return jax.jit(init), jax.jit(run)
+
+
+def machine_info() -> dict[str, Any]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+    }
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_bench(params: Scenario, cfg: BenchConfig, progress=print) -> dict[str, Any]:
+    rows = []
+    key = jax.random.key(cfg.seed)
+    for mode in cfg.modes:
+        for batch in cfg.batches:
+            init, run = _loop(params, batch, cfg.steps, mode)
+            state, mask = jax.block_until_ready(init(key))
+            t0 = time.perf_counter()
+            compiled = run.lower(key, state, mask).compile()
+            compile_s = time.perf_counter() - t0
+            mem = compiled.memory_analysis()
+            temp_mb = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
+            jax.block_until_ready(compiled(key, state, mask))  # warm-up
+            times = []
+            for r in range(cfg.repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(compiled(jax.random.fold_in(key, r), state, mask))
+                times.append(time.perf_counter() - t0)
+            best, median = min(times), statistics.median(times)
+            row = {
+                "mode": mode,
+                "batch": batch,
+                "steps": cfg.steps,
+                "steps_per_s": batch * cfg.steps / best,
+                "steps_per_s_median": batch * cfg.steps / median,
+                "compile_s": compile_s,
+                "xla_temp_mb": temp_mb,
+                "peak_rss_mb": _peak_rss_mb(),
+            }
+            rows.append(row)
+            progress(format_row(row))
+    return {
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine_info(),
+        "config": dataclasses.asdict(cfg),
+        "scenario": {"max_avs": params.max_avs, "max_hdvs": params.max_hdvs,
+                     "obs_vehicles": params.obs_vehicles},
+        "results": rows,
+    }
+
+
+def format_row(row: dict[str, Any]) -> str:
+    temp = "-" if row["xla_temp_mb"] is None else f"{row['xla_temp_mb']:.1f}"
+    return (
+        f"| {row['mode']:<9} | {row['batch']:>5} | {row['steps_per_s']:>12,.0f} | "
+        f"{row['steps_per_s_median']:>12,.0f} | {row['compile_s']:>7.2f} | {temp:>8} | "
+        f"{row['peak_rss_mb']:>8.0f} |"
+    )
+
+
+HEADER = (
+    "| loop      | batch | steps/s best | steps/s med. | compile s | XLA temp MB | peak RSS MB |\n"
+    "|-----------|-------|--------------|--------------|-----------|-------------|-------------|"
+)
+
+
+def write_json(result: dict[str, Any], path: str) -> None:
+    atomic_write_text(path, json.dumps(result, indent=2) + "\n")

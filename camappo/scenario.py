@@ -1,0 +1,326 @@
+"""The multi-lane on-ramp merge scenario, as data.
+
+Every constant of the simulation is a field of :class:`Scenario`. Defaults follow
+``shared/reference/scenario.md``: the paper's Table 1 where it speaks, otherwise highway-env 1.12
+and MARL_CAVs (the public code the paper builds on). Fields marked *decision* are choices of this
+project where neither source fixes a value.
+
+``Scenario`` is a JAX pytree (a ``flax.struct`` dataclass). Almost every field is *static*: it is
+baked into the compiled program and changing it recompiles. Two fields are *dynamic* leaves, so
+they can change inside or between jitted calls without recompiling: ``attack_k`` (the noise
+intensity K, which the CA-MAPPO curriculum raises during training) and ``attack_target`` (which
+AV is attacked, so one compiled evaluator serves all test scenarios).
+
+Construction validates every field and raises :class:`ScenarioError` naming the field, the value
+and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from flax import struct
+
+# Attack targets (Section 4.2 / 5.2.1). Stored as ints so that the target can be a traced value.
+ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", "random", "all")
+ATTACK_NONE, ATTACK_FIRST, ATTACK_SECOND, ATTACK_RANDOM, ATTACK_ALL = range(len(ATTACK_TARGETS))
+
+# Meta-actions (highway-env DiscreteMetaAction order).
+ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(len(ACTIONS))
+N_ACTIONS = len(ACTIONS)
+
+# Logical lanes of the fast simulator: the two main lanes and the whole ramp (straight, sine
+# section and merge lane, one lane whose centre line is a function of x).
+LANE_MAIN_0, LANE_MAIN_1, LANE_RAMP = 0, 1, 2
+N_LANES = 3
+LANE_NAMES: tuple[str, ...] = ("first-straight", "second-straight", "ramp")
+
+# Observation features (Section 3.2).
+FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy")
+
+
+class ScenarioError(ValueError):
+    """A scenario field has a value outside what is allowed."""
+
+
+def static(default: Any) -> Any:
+    """A field that is part of the compiled program (changing it recompiles)."""
+    return struct.field(pytree_node=False, default=default)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+@struct.dataclass
+class Scenario:
+    """Every parameter of the merge scenario. Units in the comments; see the module docstring."""
+
+    # --- Road geometry (highway-env merge-v0 layout, MARL_CAVs / paper lengths) -------------
+    lane_width: float = static(4.0)  # m, all lanes (highway-env DEFAULT_WIDTH)
+    main_lane_y: tuple[float, float] = static((0.0, 4.0))  # m, centre lines of lanes 0 and 1
+    road_length: float = static(520.0)  # m, Table 1; main lanes continue past it (decision)
+    ramp_y: float = static(14.5)  # m, centre of the straight part of the ramp
+    ramp_straight_length: float = static(220.0)  # m, ramp straight x in [0, 220]
+    sine_length: float = static(100.0)  # m, sine section x in [220, 320]
+    sine_amplitude: float = static(3.25)  # m, brings the ramp down by 2 * amplitude
+    merge_lane_length: float = static(100.0)  # m, Table 1: merge lane x in [320, 420]
+    obstacle_length: float = static(2.0)  # m, highway-env RoadObject at the merge-lane end
+    obstacle_width: float = static(2.0)  # m
+
+    # --- Vehicles and spawning (Table 1, Fig. 4, Section 5.2.1, MARL_CAVs) -----------------
+    vehicle_length: float = static(5.0)  # m
+    vehicle_width: float = static(2.0)  # m
+    av_count: tuple[int, int] = static((4, 6))  # AVs per episode, uniform in [lo, hi]
+    hdv_count: tuple[int, int] = static((4, 6))  # HDVs per episode, uniform in [lo, hi]
+    main_spawn_slots: tuple[float, ...] = static((10.0, 50.0, 90.0, 130.0, 170.0, 210.0))  # m
+    ramp_spawn_slots: tuple[float, ...] = static((5.0, 45.0, 85.0, 125.0, 165.0, 205.0))  # m
+    spawn_position_noise: float = static(1.5)  # m, x noise U[-a, a]
+    spawn_speed: tuple[float, float] = static((25.0, 27.0))  # m/s, U[lo, hi]
+
+    # --- Time ------------------------------------------------------------------------------
+    simulation_frequency: int = static(15)  # Hz
+    policy_frequency: int = static(5)  # Hz; simulation frames per decision = 15 / 5 = 3
+    horizon: int = static(100)  # decisions per episode (20 s); reaching it is truncation
+
+    # --- AV control (highway-env MDPVehicle / ControlledVehicle 1.12) ----------------------
+    target_speeds: tuple[float, ...] = static((10.0, 15.0, 20.0, 25.0, 30.0))  # m/s
+    initial_target_speed_index: int = static(3)  # index into target_speeds: 25 m/s
+    tau_acc: float = static(0.6)  # s, speed controller a = (v* - v) / tau_acc
+    tau_heading: float = static(0.2)  # s, heading controller gain 1 / tau_heading
+    tau_lateral: float = static(0.6)  # s, lateral controller gain 1 / tau_lateral
+    tau_pursuit: float = static(0.1)  # s, look-ahead of the lane heading (0.5 * tau_heading)
+    max_steering: float = static(math.pi / 3)  # rad
+    max_speed: float = static(40.0)  # m/s, |v| clip of the kinematic model
+
+    # --- HDVs: IDM and MOBIL (highway-env IDMVehicle; MARL_CAVs MOBIL thresholds) ----------
+    idm_acc_max: float = static(6.0)  # m/s^2, clip of the IDM command
+    idm_comfort_acc: float = static(3.0)  # m/s^2, a in IDM
+    idm_comfort_dec: float = static(5.0)  # m/s^2, b in IDM (highway-env COMFORT_ACC_MIN = -5)
+    idm_distance_wanted: float = static(10.0)  # m, jam distance 5 m + vehicle length 5 m
+    idm_time_wanted: float = static(1.5)  # s, desired time gap
+    idm_delta: float = static(4.0)  # acceleration exponent
+    hdv_speed_limit: float = static(20.0)  # m/s, lane speed limit clipping IDM's v0 (highway-env)
+    mobil_politeness: float = static(0.0)
+    mobil_min_acc_gain: float = static(0.1)  # m/s^2 (decision: MARL_CAVs; highway-env 1.12: 0.2)
+    mobil_max_braking: float = static(9.0)  # m/s^2 (decision: MARL_CAVs; highway-env 1.12: 2.0)
+    mobil_delay: float = static(1.0)  # s between lane-change decisions (LANE_CHANGE_DELAY)
+
+    # --- Observation (Section 3.2, highway-env KinematicObservation) -----------------------
+    obs_vehicles: int = static(8)  # N rows: ego + N-1 nearest vehicles (Fig. 3 sweeps it)
+    perception_distance: float = static(150.0)  # m
+    obs_range: tuple[float, float, float, float] = static((200.0, 12.0, 80.0, 80.0))
+    # ^ x m, y m, vx m/s, vy m/s: feature / range maps highway-env's ranges onto [-1, 1]
+    obs_clip: float = static(5.0)  # clip of normalised features (the ego's absolute x reaches ~4)
+
+    # --- Reward (Eqs. 1-6, MARL_CAVs weights) ---------------------------------------------
+    w_collision: float = static(200.0)
+    w_speed: float = static(1.0)
+    w_headway: float = static(4.0)
+    w_merge: float = static(4.0)
+    w_lane_change: float = static(1.0)  # decision: the paper gives no value; = w_speed
+    reward_speed_range: tuple[float, float] = static((10.0, 30.0))  # m/s, v_min, v_max of Eq. 3
+    headway_time: float = static(1.2)  # s, t_h of Eq. 4
+    headway_cap: float = static(60.0)  # m, headway distance when nobody is ahead (MARL_CAVs)
+
+    # --- Observation attack (Eq. 13) -------------------------------------------------------
+    attack_sigma: tuple[float, float, float, float] = static((10.0, 1.0, 2.0, 0.2))
+    # ^ x m, y m, vx m/s, vy m/s
+    attack_absent_rows: bool = static(False)  # decision: padding rows (presence 0) stay zero
+    attack_k: float = 0.0  # dynamic: noise intensity K >= 0
+    attack_target: int | str = ATTACK_NONE  # dynamic: index into ATTACK_TARGETS (or its name)
+
+    # ------------------------------------------------------------------------------------
+    def __post_init__(self) -> None:
+        target = self.attack_target
+        if isinstance(target, str):
+            if target not in ATTACK_TARGETS:
+                raise ScenarioError(
+                    f"attack_target={target!r} is not a known attack target; "
+                    f"allowed: {', '.join(ATTACK_TARGETS)}"
+                )
+            object.__setattr__(self, "attack_target", ATTACK_TARGETS.index(target))
+        _validate(self)
+
+    # Derived quantities (static: plain Python numbers) ------------------------------------
+    @property
+    def max_avs(self) -> int:
+        return int(self.av_count[1])
+
+    @property
+    def max_hdvs(self) -> int:
+        return int(self.hdv_count[1])
+
+    @property
+    def max_vehicles(self) -> int:
+        return self.max_avs + self.max_hdvs
+
+    @property
+    def frames_per_decision(self) -> int:
+        return self.simulation_frequency // self.policy_frequency
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.simulation_frequency
+
+    @property
+    def sine_start(self) -> float:
+        return self.ramp_straight_length
+
+    @property
+    def merge_start(self) -> float:
+        return self.ramp_straight_length + self.sine_length
+
+    @property
+    def merge_end(self) -> float:
+        """x of the static obstacle closing the merge lane (420 m by default)."""
+        return self.merge_start + self.merge_lane_length
+
+    @property
+    def merge_lane_y(self) -> float:
+        return self.ramp_y - 2.0 * self.sine_amplitude
+
+    @property
+    def obs_shape(self) -> tuple[int, int]:
+        return (self.obs_vehicles, len(FEATURES))
+
+    def with_overrides(self, **overrides: Any) -> "Scenario":
+        """A copy with some fields changed; unknown field names raise ScenarioError."""
+        names = {f.name for f in dataclasses.fields(self)}
+        for key in overrides:
+            if key not in names:
+                raise ScenarioError(
+                    f"unknown scenario field {key!r}; known fields: {', '.join(sorted(names))}"
+                )
+        return self.replace(**overrides)
+
+
+def _fail(field: str, value: Any, allowed: str) -> None:
+    raise ScenarioError(f"{field}={value!r} is invalid: {allowed}")
+
+
+def _validate(sc: Scenario) -> None:
+    """Check every concrete field. Traced values (inside jit) are skipped."""
+
+    def finite(name: str, positive: bool = False, nonneg: bool = False) -> None:
+        value = getattr(sc, name)
+        if not _is_number(value) or not math.isfinite(value):
+            _fail(name, value, "must be a finite number")
+        if positive and value <= 0:
+            _fail(name, value, "must be > 0")
+        if nonneg and value < 0:
+            _fail(name, value, "must be >= 0")
+
+    for name in (
+        "lane_width", "road_length", "ramp_straight_length", "sine_length", "merge_lane_length",
+        "obstacle_length", "obstacle_width", "vehicle_length", "vehicle_width", "tau_acc",
+        "tau_heading", "tau_lateral", "max_steering", "max_speed", "idm_acc_max",
+        "idm_comfort_acc", "idm_comfort_dec", "idm_time_wanted", "idm_delta", "hdv_speed_limit",
+        "mobil_delay", "perception_distance", "obs_clip", "headway_time", "headway_cap",
+    ):
+        finite(name, positive=True)
+    for name in (
+        "ramp_y", "sine_amplitude", "spawn_position_noise", "tau_pursuit", "idm_distance_wanted",
+        "mobil_politeness", "mobil_min_acc_gain", "mobil_max_braking",
+        "w_collision", "w_speed", "w_headway", "w_merge", "w_lane_change",
+    ):
+        finite(name, nonneg=True)
+
+    for name in ("simulation_frequency", "policy_frequency", "horizon", "obs_vehicles"):
+        value = getattr(sc, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            _fail(name, value, "must be an integer >= 1")
+    if sc.simulation_frequency % sc.policy_frequency != 0:
+        _fail(
+            "policy_frequency", sc.policy_frequency,
+            f"must divide simulation_frequency={sc.simulation_frequency}",
+        )
+
+    def pair(name: str, ints: bool) -> tuple[float, float]:
+        value = getattr(sc, name)
+        ok = isinstance(value, tuple) and len(value) == 2
+        ok = ok and all((isinstance(v, int) if ints else _is_number(v)) for v in value)
+        if not ok or value[0] > value[1]:
+            _fail(name, value, f"must be a pair ({'integers' if ints else 'numbers'}) lo <= hi")
+        return value
+
+    av_lo, av_hi = pair("av_count", ints=True)
+    hdv_lo, hdv_hi = pair("hdv_count", ints=True)
+    if av_lo < 1:
+        _fail("av_count", sc.av_count, "needs at least 1 AV per episode")
+    if hdv_lo < 0:
+        _fail("hdv_count", sc.hdv_count, "must be >= 0")
+    v_lo, v_hi = pair("spawn_speed", ints=False)
+    if v_lo < 0:
+        _fail("spawn_speed", sc.spawn_speed, "speeds must be >= 0")
+    r_lo, r_hi = pair("reward_speed_range", ints=False)
+    if r_lo >= r_hi:
+        _fail("reward_speed_range", sc.reward_speed_range, "needs v_min < v_max")
+
+    for name in ("main_spawn_slots", "ramp_spawn_slots"):
+        slots = getattr(sc, name)
+        if not isinstance(slots, tuple) or not slots or not all(_is_number(s) for s in slots):
+            _fail(name, slots, "must be a non-empty tuple of x positions in m")
+        gaps = [b - a for a, b in zip(slots, slots[1:])]
+        min_gap = sc.vehicle_length + 2 * sc.spawn_position_noise
+        if any(g < min_gap for g in gaps):
+            _fail(name, slots, f"must be increasing and at least {min_gap} m apart")
+    if sc.ramp_spawn_slots[-1] + sc.spawn_position_noise > sc.merge_end - sc.vehicle_length:
+        _fail("ramp_spawn_slots", sc.ramp_spawn_slots, "must lie before the merge-lane end")
+
+    # Spawn rule: AV 0 on lane 0, AV 1 on lane 1, other AVs on the ramp; HDVs are spread over the
+    # three lanes in turn, so each lane receives at most ceil(hdv_hi / 3) of them.
+    per_lane_hdv = -(-hdv_hi // N_LANES)
+    n_main, n_ramp = len(sc.main_spawn_slots), len(sc.ramp_spawn_slots)
+    if max(av_hi - 2, 0) + per_lane_hdv > n_ramp:
+        raise ScenarioError(
+            f"av_count={sc.av_count} with hdv_count={sc.hdv_count} is invalid: "
+            f"{max(av_hi - 2, 0)} ramp AVs plus up to {per_lane_hdv} ramp HDVs exceed the "
+            f"{n_ramp} ramp spawn slots"
+        )
+    if 1 + per_lane_hdv > n_main:
+        _fail(
+            "hdv_count", sc.hdv_count,
+            f"up to {per_lane_hdv} HDVs per main lane plus one AV exceed the {n_main} slots",
+        )
+
+    if not isinstance(sc.main_lane_y, tuple) or len(sc.main_lane_y) != 2:
+        _fail("main_lane_y", sc.main_lane_y, "must be a pair (y of lane 0, y of lane 1)")
+    if not sc.main_lane_y[0] < sc.main_lane_y[1] < sc.merge_lane_y:
+        _fail("main_lane_y", sc.main_lane_y, f"needs y0 < y1 < merge lane y={sc.merge_lane_y}")
+
+    speeds = sc.target_speeds
+    if (
+        not isinstance(speeds, tuple) or len(speeds) < 2
+        or not all(_is_number(s) for s in speeds)
+        or any(b <= a for a, b in zip(speeds, speeds[1:]))
+    ):
+        _fail("target_speeds", speeds, "must be at least two increasing speeds in m/s")
+    if not isinstance(sc.initial_target_speed_index, int) or not (
+        0 <= sc.initial_target_speed_index < len(speeds)
+    ):
+        _fail("initial_target_speed_index", sc.initial_target_speed_index,
+              f"must be an integer in [0, {len(speeds) - 1}]")
+
+    for name in ("obs_range", "attack_sigma"):
+        value = getattr(sc, name)
+        if (
+            not isinstance(value, tuple) or len(value) != 4
+            or not all(_is_number(v) and math.isfinite(v) and v >= 0 for v in value)
+        ):
+            _fail(name, value, "must be 4 finite numbers >= 0 for (x, y, vx, vy)")
+    if any(v == 0 for v in sc.obs_range):
+        _fail("obs_range", sc.obs_range, "ranges must be > 0")
+
+    if _is_number(sc.attack_k) and not (math.isfinite(sc.attack_k) and sc.attack_k >= 0):
+        _fail("attack_k", sc.attack_k, "noise intensity K must be a finite number >= 0")
+    if isinstance(sc.attack_target, int) and not isinstance(sc.attack_target, bool):
+        if not 0 <= sc.attack_target < len(ATTACK_TARGETS):
+            _fail("attack_target", sc.attack_target,
+                  f"allowed: {', '.join(ATTACK_TARGETS)} (or 0..{len(ATTACK_TARGETS) - 1})")
+
+
+DEFAULT = Scenario()

@@ -1,0 +1,100 @@
+"""Human driver behaviour: IDM for longitudinal control, MOBIL for lane changes.
+
+Both follow highway-env 1.12's ``IDMVehicle`` (acceleration, desired_gap, change_lane_policy,
+mobil) formula for formula; the constants are Scenario fields. Everything is vectorised over the
+vehicles of one environment: neighbour searches are small all-pairs tensors (a dozen vehicles),
+which XLA fuses into a few loops.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from camappo.scenario import N_LANES, Scenario
+
+EPS_NOT_ZERO = 1e-2  # highway-env utils.not_zero
+
+
+def not_zero(x):
+    """highway-env's not_zero: push |x| up to 0.01 keeping the sign (0 counts as positive)."""
+    return jnp.where(jnp.abs(x) > EPS_NOT_ZERO, x, jnp.where(x >= 0, EPS_NOT_ZERO, -EPS_NOT_ZERO))
+
+
+def _power(x, exponent: float):
+    # Integer exponents (the default delta = 4) compile to multiplications, not exp/log.
+    if float(exponent).is_integer():
+        return x ** int(exponent)
+    return x**exponent
+
+
+def desired_gap(sc: Scenario, speed, dv):
+    """IDM desired gap d* = d0 + v T + v dv / (2 sqrt(a b)) (m); dv = v - v_leader, projected."""
+    ab = sc.idm_comfort_acc * sc.idm_comfort_dec
+    return sc.idm_distance_wanted + speed * sc.idm_time_wanted + speed * dv / (2.0 * math.sqrt(ab))
+
+
+def idm_acceleration(sc: Scenario, speed, target_speed, has_front, gap, dv):
+    """IDM acceleration (m/s^2), before the +-idm_acc_max clip.
+
+    ``target_speed`` is the ego's own target speed, clipped to the lane speed limit (20 m/s by
+    default) as highway-env does. Without a leader only the free-road term remains.
+    """
+    v0 = jnp.clip(target_speed, 0.0, sc.hdv_speed_limit)
+    free = sc.idm_comfort_acc * (
+        1.0 - _power(jnp.maximum(speed, 0.0) / jnp.abs(not_zero(v0)), sc.idm_delta)
+    )
+    interaction = sc.idm_comfort_acc * (desired_gap(sc, speed, dv) / not_zero(gap)) ** 2
+    return free - jnp.where(has_front, interaction, 0.0)
+
+
+class Neighbours(NamedTuple):
+    """Nearest entity ahead of / behind each vehicle on each logical lane.
+
+    Indices refer to the entity list (vehicles, then the obstacle); -1 means none.
+    Shapes are [V, N_LANES].
+    """
+
+    front: jnp.ndarray
+    front_gap: jnp.ndarray  # m, x_front - x_ego (>= 0)
+    rear: jnp.ndarray
+    rear_gap: jnp.ndarray  # m, x_ego - x_rear (> 0)
+
+
+def find_neighbours(x, ex, eon_lane, epresent) -> Neighbours:
+    """Leaders and followers of V vehicles at ``x`` among E entities (the first V are themselves).
+
+    highway-env's Road.neighbour_vehicles: an entity is on lane L when ``eon_lane[j, L]``; the front
+    one is the nearest with x_j >= x_i, the rear one the nearest with x_j < x_i.
+    """
+    n_v, n_e = x.shape[0], ex.shape[0]
+    dx = ex[None, :] - x[:, None]  # [V, E]
+    not_self = jnp.arange(n_e)[None, :] != jnp.arange(n_v)[:, None]
+    cand = (epresent[None, :] & not_self)[:, :, None] & eon_lane[None, :, :]  # [V, E, L]
+    dxl = dx[:, :, None]
+    ahead = cand & (dxl >= 0)
+    behind = cand & (dxl < 0)
+    front_d = jnp.where(ahead, dxl, jnp.inf)
+    rear_d = jnp.where(behind, -dxl, jnp.inf)
+    front_gap = jnp.min(front_d, axis=1)
+    rear_gap = jnp.min(rear_d, axis=1)
+    front = jnp.where(jnp.isfinite(front_gap), jnp.argmin(front_d, axis=1), -1)
+    rear = jnp.where(jnp.isfinite(rear_gap), jnp.argmin(rear_d, axis=1), -1)
+    return Neighbours(front.astype(jnp.int32), front_gap, rear.astype(jnp.int32), rear_gap)
+
+
+def gather(values, index):
+    """values[index] along the entity axis for index arrays of any shape (-1 gives 0)."""
+    picked = jnp.take(values, jnp.clip(index, 0, values.shape[-1] - 1), axis=-1)
+    return jnp.where(index >= 0, picked, jnp.zeros_like(picked))
+
+
+def select_lane(per_lane, lane):
+    """per_lane[i, lane[i]] for a [V, N_LANES] array; lane = -1 gives 0."""
+    return gather(per_lane, lane)
+
+
+def lane_one_hot(lane):
+    return lane[:, None] == jnp.arange(N_LANES)[None, :]

@@ -1,0 +1,79 @@
+"""The AV observation (Section 3.2; highway-env ``KinematicObservation``), written once.
+
+Per AV: N rows x (presence, x, y, vx, vy). Row 0 is the ego in absolute coordinates; rows 1..N-1
+are the nearest other vehicles within ``perception_distance`` (Euclidean, nearest first), relative
+to the ego; rows beyond what is seen are zero with presence 0. The merge-end obstacle is not a
+vehicle and is not observed. Features are built in physical units (so that the attack of Eq. 13
+adds noise in metres and m/s) and then normalised by ``normalise``.
+
+These functions take plain arrays (NumPy or JAX) so that every backend calls the same code.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from camappo.scenario import Scenario
+
+
+class Seen(NamedTuple):
+    index: jnp.ndarray  # [A, N-1] int32 vehicle index of each observed row, -1 if none
+    valid: jnp.ndarray  # [A, N-1] bool
+
+
+def nearest_vehicles(sc: Scenario, x, y, present, n_observers: int) -> Seen:
+    """The N-1 nearest present vehicles within range of each of the first ``n_observers``."""
+    n_v = x.shape[0]
+    k = sc.obs_vehicles - 1
+    ox, oy = x[:n_observers], y[:n_observers]
+    dist2 = (x[None, :] - ox[:, None]) ** 2 + (y[None, :] - oy[:, None]) ** 2  # [A, V]
+    visible = (
+        present[None, :]
+        & (jnp.arange(n_v)[None, :] != jnp.arange(n_observers)[:, None])
+        & (dist2 < sc.perception_distance**2)
+    )
+    score = jnp.where(visible, -dist2, -jnp.inf)
+    k_eff = min(k, n_v - 1)
+    if k_eff > 0:
+        top, index = jax.lax.top_k(score, k_eff)
+        valid = jnp.isfinite(top) & present[:n_observers, None]
+    else:
+        index = jnp.zeros((n_observers, 0), jnp.int32)
+        valid = jnp.zeros((n_observers, 0), bool)
+    pad = k - k_eff
+    if pad:
+        index = jnp.pad(index, ((0, 0), (0, pad)))
+        valid = jnp.pad(valid, ((0, 0), (0, pad)))
+    index = jnp.where(valid, index, -1).astype(jnp.int32)
+    return Seen(index, valid)
+
+
+def kinematic_rows(x, y, vx, vy, present, seen: Seen):
+    """[A, N, 5] observation in physical units (m, m/s), before noise and normalisation."""
+    n_obs = seen.index.shape[0]
+    feats = jnp.stack([x, y, vx, vy], axis=-1)  # [V, 4]
+    ego = feats[:n_obs]  # [A, 4]
+    others = feats[jnp.clip(seen.index, 0)] - ego[:, None, :]  # [A, N-1, 4]
+    others = jnp.where(seen.valid[..., None], others, 0.0)
+    ego_present = present[:n_obs]
+    ego = jnp.where(ego_present[:, None], ego, 0.0)
+    rows = jnp.concatenate([ego[:, None, :], others], axis=1)  # [A, N, 4]
+    presence = jnp.concatenate([ego_present[:, None], seen.valid], axis=1).astype(rows.dtype)
+    return jnp.concatenate([presence[..., None], rows], axis=-1)
+
+
+def normalise(sc: Scenario, obs):
+    """Map x, y, vx, vy by highway-env's feature ranges onto [-1, 1] (clip at +-obs_clip)."""
+    scale = jnp.asarray((1.0,) + tuple(sc.obs_range), obs.dtype)
+    out = obs / scale
+    return jnp.concatenate([obs[..., :1], jnp.clip(out[..., 1:], -sc.obs_clip, sc.obs_clip)], -1)
+
+
+def seen_avs(seen: Seen, av_present):
+    """[A, A] bool: AV i observes AV j (i sees itself), for the regional reward of Eq. 7."""
+    n_av = av_present.shape[0]
+    hits = (seen.index[:, :, None] == jnp.arange(n_av)[None, None, :]) & seen.valid[:, :, None]
+    return (jnp.any(hits, axis=1) | jnp.eye(n_av, dtype=bool)) & av_present[None, :]

@@ -1,0 +1,56 @@
+import json
+
+import pytest
+
+from camappo import cli
+from camappo.util import parse_overrides
+
+
+def test_bench_writes_json(tmp_path, capsys):
+    path = tmp_path / "bench.json"
+    rc = cli.main(["bench", "--batch", "2", "--steps", "3", "--repeats", "1", "--mode", "step",
+                   "--json", str(path)])
+    assert rc == 0
+    data = json.loads(path.read_text())
+    (row,) = data["results"]
+    assert row["batch"] == 2 and row["mode"] == "step" and row["steps_per_s"] > 0
+    assert row["compile_s"] > 0 and data["machine"]["cores"] >= 1
+    assert "steps/s" in capsys.readouterr().out
+
+
+def test_simulate_reports_outcomes(tmp_path, capsys):
+    path = tmp_path / "sim.json"
+    rc = cli.main(["simulate", "--batch", "4", "--steps", "60", "--json", str(path),
+                   "--set", "av_count=(4, 4)"])
+    assert rc == 0
+    stats = json.loads(path.read_text())
+    assert stats["episodes"] >= 4  # random policies crash often: several episodes per env
+    assert 0.0 <= stats["success"] <= 1.0 and stats["success"] + stats["crashed"] == pytest.approx(1.0)
+    assert "success rate" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["simulate", "--set", "attack_k=-1"], "attack_k=-1"),
+        (["simulate", "--set", "obs_vehicles=0"], "obs_vehicles=0"),
+        (["simulate", "--set", "attack_target=sideways"], "attack_target='sideways'"),
+        (["simulate", "--set", "nonsense"], "FIELD=VALUE"),
+        (["bench", "--set", "av_count=(2, 12)"], "av_count"),
+    ],
+)
+def test_bad_input_fails_fast_with_the_field(args, message, capsys):
+    assert cli.main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bad_batch_is_rejected_by_argparse(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["bench", "--batch", "0"])
+    assert "must be >= 1" in capsys.readouterr().err
+
+
+def test_parse_overrides():
+    assert parse_overrides(["av_count=[5, 5]", "attack_target=first-straight", "attack_k=1.5"]) == {
+        "av_count": (5, 5), "attack_target": "first-straight", "attack_k": 1.5,
+    }
