@@ -64,23 +64,36 @@ def speed_control(sc: Scenario, target_speed, speed):
 
 
 def steering_control(sc: Scenario, x, y, heading, speed, target_lane):
-    """Steering angle (rad) that tracks the centre line of ``target_lane``."""
+    """tan of the steering angle (rad) that tracks the centre line of ``target_lane``.
+
+    highway-env: lateral speed command -> heading reference -> heading-rate command -> slip
+    angle beta = asin(L/2 / v * rate) -> steering delta = atan(2 tan beta), clipped to
+    +-max_steering. The tangent is returned because that is all the bicycle model needs:
+    tan(delta) = 2 tan(beta) = 2 z / sqrt(1 - z^2) with z = sin(beta), and clipping delta is
+    clipping its tangent (tan is monotonic on (-pi/2, pi/2)); this saves four transcendentals per
+    vehicle and frame on the hot path.
+    """
     lateral = y - road.lane_center_y(sc, target_lane, x)
     future_heading = road.lane_heading(sc, target_lane, x + speed * sc.tau_pursuit)
     lateral_speed_cmd = -lateral / sc.tau_lateral
     heading_cmd = jnp.arcsin(jnp.clip(lateral_speed_cmd / not_zero(speed), -1.0, 1.0))
     heading_ref = future_heading + jnp.clip(heading_cmd, -math.pi / 4, math.pi / 4)
     heading_rate_cmd = road.wrap_to_pi(heading_ref - heading) / sc.tau_heading
-    slip = jnp.arcsin(
-        jnp.clip(sc.vehicle_length / 2.0 / not_zero(speed) * heading_rate_cmd, -1.0, 1.0)
-    )
-    steering = jnp.arctan(2.0 * jnp.tan(slip))
-    return jnp.clip(steering, -sc.max_steering, sc.max_steering)
+    z = jnp.clip(sc.vehicle_length / 2.0 / not_zero(speed) * heading_rate_cmd, -1.0, 1.0)
+    tan_max = math.tan(sc.max_steering)
+    return jnp.clip(2.0 * z / jnp.sqrt(jnp.maximum(1.0 - z * z, 1e-12)), -tan_max, tan_max)
 
 
-def kinematic_step(sc: Scenario, x, y, heading, speed, steering, acceleration, crashed):
-    """One Euler step of the kinematic bicycle. A crashed vehicle steers 0 and brakes a = -v."""
-    steering = jnp.where(crashed, 0.0, steering)
+def kinematic_step(sc: Scenario, x, y, cos_h, sin_h, heading, speed, tan_steering, acceleration,
+                   crashed):
+    """One Euler step of the kinematic bicycle (highway-env ``Vehicle.step``).
+
+    beta = atan(tan(delta) / 2); x += v cos(psi + beta) dt; y += v sin(psi + beta) dt;
+    psi += v sin(beta) / (L / 2) dt; v += a dt. ``cos_h`` / ``sin_h`` are cos / sin of the heading
+    (already computed by the caller); cos and sin of beta come from its tangent. A crashed vehicle
+    steers 0 and brakes with a = -v; |v| is kept within max_speed.
+    """
+    tan_steering = jnp.where(crashed, 0.0, tan_steering)
     acceleration = jnp.where(crashed, -speed, acceleration)
     acceleration = jnp.where(
         speed > sc.max_speed,
@@ -88,9 +101,11 @@ def kinematic_step(sc: Scenario, x, y, heading, speed, steering, acceleration, c
         jnp.where(speed < -sc.max_speed, jnp.maximum(acceleration, -sc.max_speed - speed), acceleration),
     )
     dt = sc.dt
-    beta = jnp.arctan(0.5 * jnp.tan(steering))
-    x = x + speed * jnp.cos(heading + beta) * dt
-    y = y + speed * jnp.sin(heading + beta) * dt
-    heading = heading + speed * jnp.sin(beta) / (sc.vehicle_length / 2.0) * dt
+    tan_beta = 0.5 * tan_steering
+    cos_b = 1.0 / jnp.sqrt(1.0 + tan_beta * tan_beta)
+    sin_b = tan_beta * cos_b
+    x = x + speed * (cos_h * cos_b - sin_h * sin_b) * dt
+    y = y + speed * (sin_h * cos_b + cos_h * sin_b) * dt
+    heading = heading + speed * sin_b / (sc.vehicle_length / 2.0) * dt
     speed = speed + acceleration * dt
     return x, y, heading, speed

@@ -32,6 +32,15 @@ class Spawn(NamedTuple):
     n_hdvs: jnp.ndarray  # int
 
 
+def _ranks(scores):
+    """Rank of each entry within its row (0 = smallest; ties by position): a random
+    permutation without a sort, which XLA CPU runs slowly on tiny arrays."""
+    a, b = scores[:, :, None], scores[:, None, :]
+    pos = jnp.arange(scores.shape[1])
+    before = (b < a) | ((b == a) & (pos[None, None, :] < pos[None, :, None]))
+    return jnp.sum(before, axis=2)
+
+
 def spawn(key, sc: Scenario) -> Spawn:
     k_nav, k_nhdv, k_perm, k_order, k_noise, k_speed = jax.random.split(key, 6)
     n_avs = jax.random.randint(k_nav, (), sc.av_count[0], sc.av_count[1] + 1)
@@ -39,11 +48,11 @@ def spawn(key, sc: Scenario) -> Spawn:
     n_main, n_ramp = len(sc.main_spawn_slots), len(sc.ramp_spawn_slots)
     width = max(n_main, n_ramp)
 
-    # One random order of slots per lane: perm[lane, k] is the k-th slot index drawn on it.
+    # One random order of slots per lane: rank[lane, k] is when slot k is drawn on that lane.
     scores = jax.random.uniform(k_perm, (N_LANES, width))
     n_slots = jnp.asarray([n_main, n_main, n_ramp])
     scores = jnp.where(jnp.arange(width)[None, :] < n_slots[:, None], scores, 2.0)
-    perm = jnp.argsort(scores, axis=1)
+    rank = _ranks(scores)
 
     # AVs: lane and rank (how many earlier vehicles took a slot on that lane).
     av = jnp.arange(sc.max_avs)
@@ -53,16 +62,18 @@ def spawn(key, sc: Scenario) -> Spawn:
     used = jnp.stack([jnp.minimum(n_avs, 1), jnp.clip(n_avs - 1, 0, 1), jnp.maximum(n_avs - 2, 0)])
 
     # HDVs: dealt to lanes in a random order, round robin.
-    lane_order = jax.random.permutation(k_order, N_LANES)
+    lane_rank = _ranks(jax.random.uniform(k_order, (1, N_LANES)))[0]
+    lane_order = jnp.argmax(lane_rank[None, :] == jnp.arange(N_LANES)[:, None], axis=1)
     hdv = jnp.arange(sc.max_hdvs)
     hdv_lane = lane_order[hdv % N_LANES]
     hdv_rank = used[hdv_lane] + hdv // N_LANES
 
     lane = jnp.concatenate([av_lane, hdv_lane]).astype(jnp.int32)
-    rank = jnp.concatenate([av_rank, hdv_rank])
+    rank_in_lane = jnp.concatenate([av_rank, hdv_rank])
     present = jnp.concatenate([av < n_avs, hdv < n_hdvs])
 
-    slot_index = perm[lane, jnp.clip(rank, 0, width - 1)]
+    # The slot drawn at position `rank` of the vehicle's lane.
+    slot_index = jnp.argmax(rank[lane] == rank_in_lane[:, None], axis=1)
     main = jnp.asarray(sc.main_spawn_slots, jnp.float32)
     ramp = jnp.asarray(sc.ramp_spawn_slots, jnp.float32)
     slot_x = jnp.where(

@@ -136,7 +136,7 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
 
     # Move, reassign lanes, collide.
     x, y, heading, speed = control.kinematic_step(
-        sc, tr.x, tr.y, tr.heading, tr.speed, steer, acc, tr.crashed
+        sc, tr.x, tr.y, cos_h, sin_h, tr.heading, tr.speed, steer, acc, tr.crashed
     )
     keep = tr.present
     x, y = jnp.where(keep, x, tr.x), jnp.where(keep, y, tr.y)
