@@ -59,7 +59,8 @@ def ramp_out_of_range(sc: Scenario, x):
 
 
 def wrap_to_pi(angle):
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+    """Angle in [-pi, pi]. Rounding, not a floating remainder (slow in XLA on CPU)."""
+    return angle - 2.0 * math.pi * jnp.round(angle / (2.0 * math.pi))
 
 
 def closest_lane(sc: Scenario, x, y, heading):
