@@ -43,17 +43,6 @@ def is_av_mask(sc: Scenario) -> np.ndarray:
     return np.arange(sc.max_vehicles) < sc.max_avs
 
 
-def _observe(sc: Scenario, key, state: EnvState, k):
-    """(policy observation [A, N, 5], Seen) with the attack applied to the attacked AVs."""
-    tr = state.traffic
-    n_av = sc.max_avs
-    seen = observation.nearest_vehicles(sc, tr.x, tr.y, tr.present, n_av)
-    vx, vy = tr.speed * jnp.cos(tr.heading), tr.speed * jnp.sin(tr.heading)
-    rows = observation.kinematic_rows(tr.x, tr.y, vx, vy, tr.present, seen)
-    rows = attack.perturb(sc, key, rows, state.attacked, k, sc.attack_target)
-    return observation.normalise(sc, rows), seen
-
-
 def action_mask(state: EnvState, params: Scenario):
     """[A, 5] bool: meta-actions available to each AV now (absent AVs: IDLE only)."""
     tr, n_av = state.traffic, params.max_avs
@@ -126,16 +115,42 @@ def state_from_vehicles(params: Scenario, avs, hdvs=(), key=None, speed_index=No
 
 def observe(key, state: EnvState, params: Scenario):
     """The policy observation [A, N, 5] of ``state`` (attack applied as configured)."""
-    return _observe(params, key, state, params.attack_k)[0]
+    tr = state.traffic
+    seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
+    return observation_of(key, state, seen, params)
+
+
+def reset_state(key, params: Scenario) -> EnvState:
+    """Draw an episode's initial state (no observation). ``reset`` = this + ``observe``."""
+    k_spawn, k_attack = jax.random.split(key)
+    return make_state(params, k_attack, initial_traffic(params, spawn(k_spawn, params)))
 
 
 def reset(key, params: Scenario):
     """Draw an episode's initial state. Returns (obs [A, N, 5], state)."""
-    k_spawn, k_attack, k_obs = jax.random.split(key, 3)
-    sp = spawn(k_spawn, params)
-    state = make_state(params, k_attack, initial_traffic(params, sp))
-    obs, _ = _observe(params, k_obs, state, params.attack_k)
-    return obs, state
+    k_state, k_obs = jax.random.split(key)
+    state = reset_state(k_state, params)
+    return observe(k_obs, state, params), state
+
+
+def transition(key, state: EnvState, actions, params: Scenario):
+    """``step`` without building the observation: (state, reward, done, info, seen).
+
+    ``seen`` (who each AV observes) is what the regional reward needed; ``observation_of`` turns
+    it into the observation. Wrappers that pick between this state and a fresh one observe only
+    the state they keep.
+    """
+    del key  # the transition is deterministic; the key only drives the attack noise
+    return _transition(state, actions, params)
+
+
+def observation_of(key, state: EnvState, seen, params: Scenario):
+    """The policy observation [A, N, 5] of ``state`` given who each AV sees."""
+    tr = state.traffic
+    vx, vy = tr.speed * jnp.cos(tr.heading), tr.speed * jnp.sin(tr.heading)
+    rows = observation.kinematic_rows(tr.x, tr.y, vx, vy, tr.present, seen)
+    rows = attack.perturb(params, key, rows, state.attacked, params.attack_k, params.attack_target)
+    return observation.normalise(params, rows)
 
 
 def step(key, state: EnvState, actions, params: Scenario):
@@ -149,6 +164,11 @@ def step(key, state: EnvState, actions, params: Scenario):
     the quantity whose episode sum the paper reports as avg. reward), ``mean_speed``,
     ``terminated``, ``truncated``, ``success`` (the horizon reached without an AV collision).
     """
+    state, reward_, done, info, seen = _transition(state, actions, params)
+    return observation_of(key, state, seen, params), state, reward_, done, info
+
+
+def _transition(state: EnvState, actions, params: Scenario):
     sc = params
     n_av = sc.max_avs
     tr = state.traffic
@@ -175,7 +195,7 @@ def step(key, state: EnvState, actions, params: Scenario):
     terminated = jnp.any(crashed)
     truncated = (state.t >= sc.horizon) & ~terminated
 
-    obs, seen = _observe(sc, key, state, sc.attack_k)
+    seen = observation.nearest_vehicles(sc, tr.x, tr.y, tr.present, n_av)
     headway = reward.headway_distance(sc, tr.x, tr.lane, tr.present, n_av)
     terms = reward.reward_terms(
         sc, tr.speed[av], crashed, headway, road.on_merge_lane(sc, tr.lane[av], tr.x[av]),
@@ -202,7 +222,7 @@ def step(key, state: EnvState, actions, params: Scenario):
         "truncated": truncated,
         "success": truncated,
     }
-    return obs, state, regional, terminated | truncated, info
+    return state, regional, terminated | truncated, info, seen
 
 
 def check_actions(actions, params: Scenario) -> None:

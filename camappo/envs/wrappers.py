@@ -51,15 +51,18 @@ def reset(key, params: Scenario):
 
 
 def step(key, state: AutoResetState, actions, params: Scenario):
-    k_step, k_reset = jax.random.split(key)
-    obs_step, env_step, reward, done, info = merge.step(k_step, state.env, actions, params)
-    obs_reset, env_reset = merge.reset(k_reset, params)
+    k_step, k_reset, k_obs = jax.random.split(key, 3)
+    env_step, reward, done, info, seen = merge.transition(k_step, state.env, actions, params)
+    obs_step = merge.observation_of(k_step, env_step, seen, params)
+    env_reset = merge.reset_state(k_reset, params)
 
     def pick(fresh, cont):
         return jnp.where(done, fresh, cont)
 
+    # Select the state first and observe only what is kept (selecting observations would make
+    # XLA fuse, and repeat, the whole reset into every observation entry).
     env_state = jax.tree_util.tree_map(pick, env_reset, env_step)
-    obs = pick(obs_reset, obs_step)
+    obs = pick(merge.observe(k_obs, env_state, params), obs_step)
 
     s = state.stats
     ret = s.running_return + info["mean_reward"]
@@ -77,7 +80,7 @@ def step(key, state: AutoResetState, actions, params: Scenario):
     )
     info = dict(info)
     info["final_obs"] = obs_step
-    info["action_mask"] = pick(merge.action_mask(env_reset, params), info["action_mask"])
+    info["action_mask"] = merge.action_mask(env_state, params)
     info["episode"] = {
         "done": done,
         "return": stats.last_return,
