@@ -11,6 +11,7 @@ Scenario fields can be changed on any command with ``--set FIELD=VALUE`` (repeat
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from camappo.scenario import ScenarioError
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_bench.add_argument("--repeats", type=_positive_int, default=3, help="timed runs (best kept)")
     p_bench.add_argument("--mode", choices=["step", "autoreset"], nargs="+",
                          default=["step", "autoreset"])
+    p_bench.add_argument("--devices", type=_positive_int, nargs="+", default=None,
+                         help="device counts to shard the batch over, each measured "
+                              "(default: 1 and the number of CPU cores)")
     p_bench.add_argument("--json", metavar="PATH", help="write the results as JSON")
     _add_scenario(p_bench)
     return parser
@@ -73,6 +77,14 @@ def _simulate(args, batch: int, steps: int, seed: int, json_path: str | None) ->
     return 0
 
 
+def use_host_devices(n: int) -> None:
+    """Ask XLA for ``n`` CPU devices. Must run before JAX creates its CPU backend."""
+    flag = f"--xla_force_host_platform_device_count={n}"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -83,12 +95,16 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "simulate":
             return _simulate(args, args.batch, args.steps, args.seed, args.json)
         if args.command == "bench":
+            devices = args.devices or sorted({1, os.cpu_count() or 1})
+            if max(devices) > 1:
+                use_host_devices(max(devices))
             from camappo.experiments import bench
             from camappo.util import scenario_from_overrides
 
             params = scenario_from_overrides(args.overrides)
             cfg = bench.BenchConfig(batches=tuple(args.batch), steps=args.steps,
-                                    repeats=args.repeats, modes=tuple(args.mode))
+                                    repeats=args.repeats, modes=tuple(args.mode),
+                                    devices=tuple(devices))
             info = bench.machine_info()
             print(f"machine: {info['cpu']}, {info['cores']} cores, jax {info['jax']} "
                   f"({info['backend']})")

@@ -9,11 +9,12 @@ from camappo.util import parse_overrides
 def test_bench_writes_json(tmp_path, capsys):
     path = tmp_path / "bench.json"
     rc = cli.main(["bench", "--batch", "2", "--steps", "3", "--repeats", "1", "--mode", "step",
-                   "--json", str(path)])
+                   "--devices", "1", "--json", str(path)])
     assert rc == 0
     data = json.loads(path.read_text())
     (row,) = data["results"]
-    assert row["batch"] == 2 and row["mode"] == "step" and row["steps_per_s"] > 0
+    assert row["batch"] == 2 and row["mode"] == "step" and row["devices"] == 1
+    assert row["steps_per_s"] >= row["steps_per_s_median"] > 0
     assert row["compile_s"] > 0 and data["machine"]["cores"] >= 1
     assert "steps/s" in capsys.readouterr().out
 
@@ -54,3 +55,17 @@ def test_parse_overrides():
     assert parse_overrides(["av_count=[5, 5]", "attack_target=first-straight", "attack_k=1.5"]) == {
         "av_count": (5, 5), "attack_target": "first-straight", "attack_k": 1.5,
     }
+
+
+def test_bench_needs_the_devices_it_shards_over():
+    import jax
+
+    from camappo.experiments import bench
+    from camappo.scenario import Scenario, ScenarioError
+
+    n = len(jax.devices()) + 1
+    cfg = bench.BenchConfig(batches=(2 * n,), steps=1, repeats=1, modes=("step",), devices=(n,))
+    with pytest.raises(ScenarioError, match="xla_force_host_platform_device_count"):
+        bench.run_bench(Scenario(), cfg, progress=lambda _: None)
+    with pytest.raises(ScenarioError, match="divide evenly"):
+        bench.BenchConfig(batches=(3,), devices=(2,))

@@ -25,6 +25,7 @@ import time
 from typing import Any
 
 import jax
+import numpy as np
 
 from camappo.envs import merge, wrappers
 from camappo.scenario import Scenario, ScenarioError
@@ -44,6 +45,10 @@ class BenchConfig:
     modes: tuple[str, ...] = MODES
     """Which loops to measure: step, autoreset."""
     seed: int = 0
+    """PRNG seed of the scenario draws and the random policy."""
+    devices: tuple[int, ...] = (1,)
+    """Device counts to shard the batch over, each measured (``camappo bench`` asks XLA for as
+    many CPU devices as the largest before JAX starts; each device runs on its own core)."""
 
     def __post_init__(self) -> None:
         if not self.batches or any(not isinstance(b, int) or b < 1 for b in self.batches):
@@ -52,6 +57,13 @@ class BenchConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ScenarioError(f"{name}={value!r} is invalid: must be an integer >= 1")
+        if not self.devices or any(not isinstance(d, int) or d < 1 for d in self.devices):
+            raise ScenarioError(f"devices={self.devices!r} is invalid: integers >= 1")
+        if any(b % d for b in self.batches if b > 1 for d in self.devices):
+            raise ScenarioError(
+                f"batches={self.batches!r} is invalid with devices={self.devices}: every batch "
+                "larger than 1 must divide evenly over the devices"
+            )
         unknown = [m for m in self.modes if m not in MODES]
         if unknown or not self.modes:
             raise ScenarioError(f"modes={self.modes!r} is invalid: allowed {', '.join(MODES)}")
@@ -116,37 +128,57 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _shard(tree, batch: int, n_devices: int):
+    """Spread the leading (batch) axis over the first ``n_devices`` devices."""
+    devices = jax.devices()[:n_devices]
+    if n_devices == 1 or batch == 1:
+        return tree
+    if len(devices) < n_devices:
+        raise ScenarioError(
+            f"devices={n_devices} is invalid: JAX sees {len(jax.devices())} device(s); on CPU "
+            "start the process with XLA_FLAGS=--xla_force_host_platform_device_count=N "
+            "(camappo bench --devices does this)"
+        )
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.device_put(tree, sharding)
+
+
 def run_bench(params: Scenario, cfg: BenchConfig, progress=print) -> dict[str, Any]:
     rows = []
     key = jax.random.key(cfg.seed)
-    for mode in cfg.modes:
-        for batch in cfg.batches:
-            init, run = _loop(params, batch, cfg.steps, mode)
-            state, mask = jax.block_until_ready(init(key))
+    cases = [
+        (mode, batch, 1 if batch == 1 else n_dev)
+        for mode in cfg.modes for batch in cfg.batches for n_dev in cfg.devices
+    ]
+    for mode, batch, n_dev in dict.fromkeys(cases):  # batch 1 runs once, unsharded
+        init, run = _loop(params, batch, cfg.steps, mode)
+        state, mask = _shard(jax.block_until_ready(init(key)), batch, n_dev)
+        t0 = time.perf_counter()
+        compiled = run.lower(key, state, mask).compile()
+        compile_s = time.perf_counter() - t0
+        mem = compiled.memory_analysis()
+        temp_mb = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
+        jax.block_until_ready(compiled(key, state, mask))  # warm-up
+        times = []
+        for r in range(cfg.repeats):
             t0 = time.perf_counter()
-            compiled = run.lower(key, state, mask).compile()
-            compile_s = time.perf_counter() - t0
-            mem = compiled.memory_analysis()
-            temp_mb = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
-            jax.block_until_ready(compiled(key, state, mask))  # warm-up
-            times = []
-            for r in range(cfg.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(compiled(jax.random.fold_in(key, r), state, mask))
-                times.append(time.perf_counter() - t0)
-            best, median = min(times), statistics.median(times)
-            row = {
-                "mode": mode,
-                "batch": batch,
-                "steps": cfg.steps,
-                "steps_per_s": batch * cfg.steps / best,
-                "steps_per_s_median": batch * cfg.steps / median,
-                "compile_s": compile_s,
-                "xla_temp_mb": temp_mb,
-                "peak_rss_mb": _peak_rss_mb(),
-            }
-            rows.append(row)
-            progress(format_row(row))
+            jax.block_until_ready(compiled(jax.random.fold_in(key, r), state, mask))
+            times.append(time.perf_counter() - t0)
+        best, median = min(times), statistics.median(times)
+        row = {
+            "mode": mode,
+            "batch": batch,
+            "devices": n_dev,
+            "steps": cfg.steps,
+            "steps_per_s": batch * cfg.steps / best,
+            "steps_per_s_median": batch * cfg.steps / median,
+            "compile_s": compile_s,
+            "xla_temp_mb": temp_mb,
+            "peak_rss_mb": _peak_rss_mb(),
+        }
+        rows.append(row)
+        progress(format_row(row))
     return {
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "machine": machine_info(),
@@ -160,15 +192,18 @@ def run_bench(params: Scenario, cfg: BenchConfig, progress=print) -> dict[str, A
 def format_row(row: dict[str, Any]) -> str:
     temp = "-" if row["xla_temp_mb"] is None else f"{row['xla_temp_mb']:.1f}"
     return (
-        f"| {row['mode']:<9} | {row['batch']:>5} | {row['steps_per_s']:>12,.0f} | "
+        f"| {row['mode']:<9} | {row['batch']:>5} | {row['devices']:>7} | "
+        f"{row['steps_per_s']:>12,.0f} | "
         f"{row['steps_per_s_median']:>12,.0f} | {row['compile_s']:>7.2f} | {temp:>8} | "
         f"{row['peak_rss_mb']:>8.0f} |"
     )
 
 
 HEADER = (
-    "| loop      | batch | steps/s best | steps/s med. | compile s | XLA temp MB | peak RSS MB |\n"
-    "|-----------|-------|--------------|--------------|-----------|-------------|-------------|"
+    "| loop      | batch | devices | steps/s best | steps/s med. | compile s | XLA temp MB "
+    "| peak RSS MB |\n"
+    "|-----------|-------|---------|--------------|--------------|-----------|-------------"
+    "|-------------|"
 )
 
 

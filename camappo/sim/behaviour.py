@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from camappo.scenario import N_LANES, Scenario
+from camappo.scenario import Scenario
 
 EPS_NOT_ZERO = 1e-2  # highway-env utils.not_zero
 
@@ -51,38 +51,41 @@ def idm_acceleration(sc: Scenario, speed, target_speed, has_front, gap, dv):
 
 
 class Neighbours(NamedTuple):
-    """Nearest entity ahead of / behind each vehicle on each logical lane.
+    """Nearest entity ahead of / behind each vehicle on some query lanes.
 
-    Indices refer to the entity list (vehicles, then the obstacle); -1 means none.
-    Shapes are [V, N_LANES].
+    Indices refer to the entity list (vehicles, then the obstacle); -1 means none. ``front`` has
+    one column per front query lane, ``rear`` one per rear query lane.
     """
 
-    front: jnp.ndarray
-    front_gap: jnp.ndarray  # m, x_front - x_ego (>= 0)
-    rear: jnp.ndarray
-    rear_gap: jnp.ndarray  # m, x_ego - x_rear (> 0)
+    front: jnp.ndarray  # [V, Qf]
+    rear: jnp.ndarray  # [V, Qr]
 
 
-def find_neighbours(x, ex, eon_lane, epresent) -> Neighbours:
+def _on_query_lane(eon_lane, lanes):
+    """[V, E, Q]: is entity j on lane ``lanes[i, q]`` (-1: no lane)?"""
+    q = lanes[:, None, :]
+    on = eon_lane[None, :, :]
+    return ((q == 0) & on[..., 0:1]) | ((q == 1) & on[..., 1:2]) | ((q == 2) & on[..., 2:3])
+
+
+def find_neighbours(x, ex, eon_lane, epresent, front_lanes, rear_lanes) -> Neighbours:
     """Leaders and followers of V vehicles at ``x`` among E entities (the first V are themselves).
 
     highway-env's Road.neighbour_vehicles: an entity is on lane L when ``eon_lane[j, L]``; the front
-    one is the nearest with x_j >= x_i, the rear one the nearest with x_j < x_i.
+    one is the nearest with x_j >= x_i, the rear one the nearest with x_j < x_i. Only the lanes a
+    vehicle asks about are searched (``front_lanes`` [V, Qf], ``rear_lanes`` [V, Qr]): the
+    reductions over entities are the dearest part of a frame on CPU.
     """
     n_v, n_e = x.shape[0], ex.shape[0]
     dx = ex[None, :] - x[:, None]  # [V, E]
     not_self = jnp.arange(n_e)[None, :] != jnp.arange(n_v)[:, None]
-    cand = (epresent[None, :] & not_self)[:, :, None] & eon_lane[None, :, :]  # [V, E, L]
+    base = (epresent[None, :] & not_self)[:, :, None]
     dxl = dx[:, :, None]
-    ahead = cand & (dxl >= 0)
-    behind = cand & (dxl < 0)
-    front_d = jnp.where(ahead, dxl, jnp.inf)
-    rear_d = jnp.where(behind, -dxl, jnp.inf)
-    front_gap = jnp.min(front_d, axis=1)
-    rear_gap = jnp.min(rear_d, axis=1)
-    front = jnp.where(jnp.isfinite(front_gap), jnp.argmin(front_d, axis=1), -1)
-    rear = jnp.where(jnp.isfinite(rear_gap), jnp.argmin(rear_d, axis=1), -1)
-    return Neighbours(front.astype(jnp.int32), front_gap, rear.astype(jnp.int32), rear_gap)
+    front_d = jnp.where(base & _on_query_lane(eon_lane, front_lanes) & (dxl >= 0), dxl, jnp.inf)
+    rear_d = jnp.where(base & _on_query_lane(eon_lane, rear_lanes) & (dxl < 0), -dxl, jnp.inf)
+    front = jnp.where(jnp.isfinite(jnp.min(front_d, axis=1)), jnp.argmin(front_d, axis=1), -1)
+    rear = jnp.where(jnp.isfinite(jnp.min(rear_d, axis=1)), jnp.argmin(rear_d, axis=1), -1)
+    return Neighbours(front.astype(jnp.int32), rear.astype(jnp.int32))
 
 
 def gather(values, index):
@@ -91,10 +94,3 @@ def gather(values, index):
     return jnp.where(index >= 0, picked, jnp.zeros_like(picked))
 
 
-def select_lane(per_lane, lane):
-    """per_lane[i, lane[i]] for a [V, N_LANES] array; lane = -1 gives 0."""
-    return gather(per_lane, lane)
-
-
-def lane_one_hot(lane):
-    return lane[:, None] == jnp.arange(N_LANES)[None, :]

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from camappo.scenario import N_LANES, Scenario
+from camappo.scenario import Scenario
 from camappo.sim import behaviour, control, road
 from camappo.sim.collision import collisions
 
@@ -40,12 +40,6 @@ def _side_lane(sc: Scenario, lane, x, y):
     return jnp.where(left >= 0, left, road.right_lane(sc, lane, x, y))
 
 
-def _pick(per_lane, lane):
-    """per_lane[i, lane[i]] for int arrays [V, L]; -1 where lane < 0."""
-    onehot = lane[:, None] == jnp.arange(N_LANES)[None, :]
-    return jnp.where(lane >= 0, jnp.sum(jnp.where(onehot, per_lane, 0), axis=1), -1)
-
-
 def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     """Advance the traffic by one simulation frame. ``is_av`` is a static [V] bool mask."""
     n_v = tr.x.shape[0]
@@ -66,7 +60,6 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     evehicle = jnp.arange(n_v + 1) < n_v
     espeed, etarget = ext(tr.speed, 0.0), ext(tr.target_speed, 0.0)
     ecos, esin = ext(cos_h, 1.0), ext(sin_h, 0.0)
-    nb = behaviour.find_neighbours(tr.x, ex, eon_lane, epresent)
 
     def gather(values, index):
         return behaviour.gather(values, index)
@@ -101,17 +94,25 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     abort = active_hdv & changing & jnp.any(rival, axis=1)
     target = jnp.where(abort, lane, target)
 
+    # Leaders on the current, the (old) target and the side lane; followers on the side lane
+    # (and on the current lane when MOBIL is polite).
+    side = _side_lane(sc, lane, tr.x, tr.y)
+    polite = sc.mobil_politeness != 0.0
+    rear_lanes = jnp.stack([side, lane] if polite else [side], axis=1)
+    nb = behaviour.find_neighbours(
+        tr.x, ex, eon_lane, epresent, jnp.stack([lane, target, side], axis=1), rear_lanes
+    )
+    front_here, front_old_target, new_front = nb.front[:, 0], nb.front[:, 1], nb.front[:, 2]
+    new_rear = nb.rear[:, 0]
+
     # HDV: every mobil_delay seconds, MOBIL on the side lane.
     due = active_hdv & ~changing & (tr.timer > sc.mobil_delay)
-    side = _side_lane(sc, lane, tr.x, tr.y)
-    front_here = _pick(nb.front, lane)
     self_a = idm_between(me, front_here)
-    new_front, new_rear = _pick(nb.front, side), _pick(nb.rear, side)
     self_pred_a = idm_between(me, new_front)
     new_rear_pred_a = idm_between(new_rear, me)
     gain = self_pred_a - self_a
-    if sc.mobil_politeness != 0.0:
-        rear_here = _pick(nb.rear, lane)
+    if polite:
+        rear_here = nb.rear[:, 1]
         gain = gain + sc.mobil_politeness * (
             new_rear_pred_a - idm_between(new_rear, new_front)
             + idm_between(rear_here, front_here) - idm_between(rear_here, me)
@@ -128,7 +129,10 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
 
     # Longitudinal control. HDVs: IDM on the current lane, and on the target lane while changing.
     acc_hdv = self_a
-    acc_target = idm_between(me, _pick(nb.front, target))
+    front_target = jnp.where(
+        target == lane, front_here, jnp.where(target == side, new_front, front_old_target)
+    )
+    acc_target = idm_between(me, front_target)
     acc_hdv = jnp.where(lane != target, jnp.minimum(acc_hdv, acc_target), acc_hdv)
     acc_hdv = jnp.clip(acc_hdv, -sc.idm_acc_max, sc.idm_acc_max)
     acc = jnp.where(is_av, control.speed_control(sc, tr.target_speed, tr.speed), acc_hdv)
