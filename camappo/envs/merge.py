@@ -190,6 +190,20 @@ def _transition(state: EnvState, actions, params: Scenario):
         tr = frame(sc, tr, is_av)
 
     state = state.replace(traffic=tr, speed_index=speed_index, t=state.t + 1)
+    return (*score(state, lane_change, sc),)
+
+
+def score(state: EnvState, lane_change, params: Scenario):
+    """Reward, done, info and who-sees-whom of a state reached by a decision.
+
+    Shared by both backends (the highway-env one builds an EnvState from its vehicles):
+    ``lane_change`` flags the AVs whose decision started a lane change. Returns
+    (state, reward, done, info, seen) like :func:`transition`.
+    """
+    sc = params
+    n_av = sc.max_avs
+    tr = state.traffic
+    av = slice(0, n_av)
     av_present = tr.present[av]
     crashed = tr.crashed[av] & av_present
     terminated = jnp.any(crashed)
