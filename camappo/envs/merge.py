@@ -113,6 +113,33 @@ def state_from_vehicles(params: Scenario, avs, hdvs=(), key=None, speed_index=No
     return make_state(params, key, initial_traffic(params, sp), speed_index=speed_index)
 
 
+def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
+    """A spawn drawn by the shared rule, as NumPy arrays over the vehicle slots (AVs first):
+    ``x, y, heading, speed, lane, present``. Both backends start from such a dict."""
+    sp = jax.device_get(spawn(key, params))
+    return {name: np.asarray(getattr(sp, name)) for name in
+            ("x", "y", "heading", "speed", "lane", "present")}
+
+
+def state_from_initial(params: Scenario, initial: dict[str, Any], key) -> EnvState:
+    """The fast backend's EnvState for an initial-condition dict (see initial_conditions)."""
+    from camappo.sim.spawn import Spawn
+
+    arrays = {k: jnp.asarray(initial[k]) for k in ("x", "y", "heading", "speed", "lane", "present")}
+    n_v = params.max_vehicles
+    for name, value in arrays.items():
+        if value.shape != (n_v,):
+            raise ScenarioError(
+                f"initial[{name!r}] has shape {value.shape}; expected ({n_v},), one per vehicle slot"
+            )
+    present = arrays["present"].astype(bool)
+    sp = Spawn(arrays["x"].astype(jnp.float32), arrays["y"].astype(jnp.float32),
+               arrays["heading"].astype(jnp.float32), arrays["speed"].astype(jnp.float32),
+               arrays["lane"].astype(jnp.int32), present,
+               jnp.sum(present[: params.max_avs]), jnp.sum(present[params.max_avs:]))
+    return make_state(params, key, initial_traffic(params, sp))
+
+
 def observe(key, state: EnvState, params: Scenario):
     """The policy observation [A, N, 5] of ``state`` (attack applied as configured)."""
     tr = state.traffic
@@ -222,7 +249,7 @@ def score(state: EnvState, lane_change, params: Scenario):
     info: dict[str, Any] = {
         "speed": jnp.where(av_present, tr.speed[av], 0.0),
         "crashed": crashed,
-        "lane": tr.lane[av],
+        "lane": jnp.where(av_present, tr.lane[av], -1),
         "lane_change": lane_change,
         "spawn_lane": state.spawn_lane,
         "attacked": state.attacked,

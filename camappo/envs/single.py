@@ -1,0 +1,163 @@
+"""One environment at a time, NumPy in and out, on either backend.
+
+``make_core(backend, params)`` gives an object with the same small interface for the fast JAX
+backend and the highway-env reference backend:
+
+    obs, info = core.reset(seed, initial=None)     # obs [A, N, 5]
+    obs, reward, terminated, truncated, info = core.step(actions)   # reward [A]
+    core.arrays()                                   # per-slot state, for rendering / state()
+
+Rewards, info, observations and masks come from the same function (:func:`merge.score`,
+:func:`merge.observation_of`) on both backends; only the dynamics differ. The Gymnasium and
+PettingZoo environments, the fidelity check and cross-backend evaluation are built on it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from camappo.envs import merge
+from camappo.envs.reference import ReferenceSim, check_backend
+from camappo.scenario import Scenario, ScenarioError
+from camappo.sim.traffic import Traffic
+
+
+def _np(tree):
+    return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+
+
+@jax.jit
+def _score_and_observe(key, state, lane_change, params):
+    state, reward, done, info, seen = merge.score(state, lane_change, params)
+    return merge.observation_of(key, state, seen, params), reward, info
+
+
+@jax.jit
+def _observe(key, state, params):
+    return merge.observe(key, state, params), merge.action_mask(state, params)
+
+
+class _Core:
+    backend: str
+
+    def __init__(self, params: Scenario) -> None:
+        self.params = params
+        self._key = jax.random.key(0)
+        self.t = 0
+
+    def _next_key(self):
+        self._key, key = jax.random.split(self._key)
+        return key
+
+    def _start(self, seed: int | None, initial: dict[str, Any] | None):
+        if seed is not None:
+            if not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ScenarioError(f"seed={seed!r} is invalid: must be an integer >= 0")
+            self._key = jax.random.key(int(seed))
+        if initial is None:
+            initial = merge.initial_conditions(self._next_key(), self.params)
+        self.t = 0
+        return initial
+
+    def _reset_info(self, state) -> dict[str, Any]:
+        obs, mask = _observe(self._next_key(), state, self.params)
+        n_av = self.params.max_avs
+        info = {
+            "action_mask": np.asarray(mask),
+            "av_mask": np.asarray(state.traffic.present[:n_av]),
+            "spawn_lane": np.asarray(state.spawn_lane),
+            "attacked": np.asarray(state.attacked),
+        }
+        return np.asarray(obs), info
+
+    def _check(self, actions) -> np.ndarray:
+        merge.check_actions(actions, self.params)
+        return np.asarray(actions, np.int32)
+
+
+class FastCore(_Core):
+    """The fast backend, one environment, jitted."""
+
+    backend = "jax"
+
+    def __init__(self, params: Scenario) -> None:
+        super().__init__(params)
+        self._step = jax.jit(merge.step)
+        self.state: merge.EnvState | None = None
+
+    def reset(self, seed=None, initial=None):
+        initial = self._start(seed, initial)
+        self.state = merge.state_from_initial(self.params, initial, self._next_key())
+        return self._reset_info(self.state)
+
+    def step(self, actions):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        actions = self._check(actions)
+        obs, self.state, reward, done, info = self._step(
+            self._next_key(), self.state, jnp.asarray(actions), self.params
+        )
+        self.t += 1
+        info = _np(info)
+        return np.asarray(obs), np.asarray(reward), bool(info["terminated"]), bool(
+            info["truncated"]), info
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        tr = _np(self.state.traffic)
+        return {k: getattr(tr, k) for k in Traffic._fields} | {"attacked": np.asarray(self.state.attacked)}
+
+
+class ReferenceCore(_Core):
+    """The highway-env backend, one environment."""
+
+    backend = "highway-env"
+
+    def __init__(self, params: Scenario) -> None:
+        super().__init__(params)
+        self.sim = ReferenceSim(params)
+        self._attacked = None
+        self._spawn_lane = None
+
+    def _state(self) -> merge.EnvState:
+        a = self.sim.arrays()
+        n_v, sc = self.params.max_vehicles, self.params
+        tr = Traffic(
+            x=a["x"], y=a["y"], heading=a["heading"], speed=a["speed"], lane=a["lane"],
+            target_lane=a["target_lane"], target_speed=np.zeros(n_v, np.float32),
+            crashed=a["crashed"], present=a["present"], timer=np.zeros(n_v, np.float32),
+        )
+        return merge.EnvState(tr, self.sim.speed_index(), self._attacked, self._spawn_lane,
+                              np.int32(self.sim.t))
+
+    def reset(self, seed=None, initial=None):
+        initial = self._start(seed, initial)
+        state = merge.state_from_initial(self.params, initial, self._next_key())
+        self._attacked = np.asarray(state.attacked)
+        self._spawn_lane = np.asarray(state.spawn_lane)
+        self.sim.reset(initial)
+        return self._reset_info(self._state())
+
+    def step(self, actions):
+        if self.sim.road is None:
+            raise RuntimeError("call reset() before step()")
+        actions = self._check(actions)
+        lane_change = self.sim.step(actions) & self.sim.arrays()["present"][: self.params.max_avs]
+        self.t += 1
+        obs, reward, info = _score_and_observe(
+            self._next_key(), self._state(), jnp.asarray(lane_change), self.params
+        )
+        info = _np(info)
+        return np.asarray(obs), np.asarray(reward), bool(info["terminated"]), bool(
+            info["truncated"]), info
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return self.sim.arrays() | {"attacked": self._attacked}
+
+
+def make_core(backend: str, params: Scenario) -> _Core:
+    check_backend(backend)
+    return FastCore(params) if backend == "jax" else ReferenceCore(params)
