@@ -117,7 +117,7 @@ def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
     """A spawn drawn by the shared rule, as NumPy arrays over the vehicle slots (AVs first):
     ``x, y, heading, speed, lane, present``. Both backends start from such a dict."""
     sp = jax.device_get(spawn(key, params))
-    return {name: np.asarray(getattr(sp, name)) for name in
+    return {name: np.array(getattr(sp, name)) for name in
             ("x", "y", "heading", "speed", "lane", "present")}
 
 

@@ -1,0 +1,265 @@
+"""Does the fast backend behave like highway-env? (``camappo fidelity``)
+
+Two checks, both from :mod:`camappo.envs.single` cores so that the two backends share the
+spawn, observation, reward and masks and differ only in their dynamics:
+
+- deterministic: from the same initial state and scripted AV actions, both backends are stepped
+  for up to 100 decisions; per case we report the largest position and speed differences, the
+  share of vehicle-steps on different lanes, and the decision at which the first AV collision
+  happens on each (compared until the earlier end);
+- statistical: the same policy on many episodes of each backend (independent draws of the same
+  spawn distribution): crash rate, success rate, mean AV speed, episode length and return, each
+  with a 95% confidence interval, and whether the two means agree (their difference lies within
+  1.96 standard errors of the difference).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from camappo.envs import merge
+from camappo.envs.single import make_core
+from camappo.scenario import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, Scenario
+
+Policy = Callable[[int, np.ndarray, dict[str, Any], np.random.Generator], np.ndarray]
+
+# Tolerances of the deterministic check (see the README's fidelity section for why).
+TOL_POSITION = 1.0  # m, largest |dx|, |dy| of any vehicle while neither run has crashed
+TOL_SPEED = 0.5  # m/s
+TOL_LANE_SHARE = 0.02  # share of vehicle-steps on different lanes
+TOL_CRASH_STEPS = 2  # decisions between the first AV collisions
+
+
+@dataclasses.dataclass
+class Trajectory:
+    x: np.ndarray  # [T, V]
+    y: np.ndarray
+    speed: np.ndarray
+    lane: np.ndarray
+    present: np.ndarray  # [V]
+    crash_step: int | None  # first decision (1-based) that ended with an AV collision
+    steps: int
+
+
+def rollout(backend: str, params: Scenario, initial, policy: Policy, seed: int = 0,
+            horizon: int | None = None) -> Trajectory:
+    core = make_core(backend, params)
+    obs, info = core.reset(seed=seed, initial=initial)
+    rng = np.random.default_rng(seed)
+    rows: dict[str, list] = {"x": [], "y": [], "speed": [], "lane": []}
+    crash = None
+    horizon = horizon or params.horizon
+    for t in range(horizon):
+        actions = policy(t, obs, info, rng)
+        obs, _, terminated, truncated, info = core.step(actions)
+        a = core.arrays()
+        for k in rows:
+            rows[k].append(np.asarray(a[k], np.float64))
+        if terminated:
+            crash = t + 1
+            break
+        if truncated:
+            break
+    present = core.arrays()["present"]
+    return Trajectory(**{k: np.stack(v) for k, v in rows.items()}, present=present,
+                      crash_step=crash, steps=len(rows["x"]))
+
+
+# -- scripted policies -------------------------------------------------------------------------
+def idle(t, obs, info, rng):
+    return np.full(info["action_mask"].shape[0], IDLE, np.int32)
+
+
+def speed_up(t, obs, info, rng):
+    a = idle(t, obs, info, rng)
+    if t < 2:
+        a[:] = FASTER
+    return a
+
+
+def merge_at(step: int) -> Policy:
+    """Ramp AVs (slots >= 2) ask for LANE_LEFT from ``step`` on whenever it is available."""
+
+    def policy(t, obs, info, rng):
+        a = idle(t, obs, info, rng)
+        if t >= step:
+            ok = info["action_mask"][:, LANE_LEFT].astype(bool)
+            ok[:2] = False
+            a[ok] = LANE_LEFT
+        return a
+
+    return policy
+
+
+def main_lane_change(step: int) -> Policy:
+    """AV 0 moves right to lane 1 at ``step`` and back left ten decisions later."""
+
+    def policy(t, obs, info, rng):
+        a = idle(t, obs, info, rng)
+        if t == step:
+            a[0] = LANE_RIGHT
+        if t == step + 10:
+            a[0] = LANE_LEFT
+        return a
+
+    return policy
+
+
+def random_valid(t, obs, info, rng):
+    mask = info["action_mask"].astype(bool)
+    return np.array([rng.choice(np.flatnonzero(m)) for m in mask], np.int32)
+
+
+def always_merge(t, obs, info, rng):
+    """IDLE, except that an AV on the merge lane changes lane as soon as it can."""
+    a = idle(t, obs, info, rng)
+    a[info["action_mask"][:, LANE_LEFT].astype(bool) & (np.arange(a.size) >= 2)] = LANE_LEFT
+    return a
+
+
+# -- deterministic cases -----------------------------------------------------------------------
+def _hdv_only(sc: Scenario) -> dict[str, np.ndarray]:
+    """HDVs as spawned, one AV parked far ahead of everybody (av_count needs >= 1)."""
+    import jax
+
+    initial = merge.initial_conditions(jax.random.key(11), sc)
+    n_av = sc.max_avs
+    initial["present"][1:n_av] = False
+    initial["x"][0], initial["lane"][0], initial["y"][0] = 1500.0, 0, sc.main_lane_y[0]
+    return initial
+
+
+def deterministic_cases(sc: Scenario) -> list[tuple[str, dict[str, np.ndarray], Policy]]:
+    import jax
+
+    def spawn(seed):
+        return merge.initial_conditions(jax.random.key(seed), sc)
+
+    return [
+        ("HDVs only (IDM + MOBIL)", _hdv_only(sc), idle),
+        ("AVs keep lane (IDLE)", spawn(1), idle),
+        ("AVs speed up (FASTER x2)", spawn(2), speed_up),
+        ("ramp AVs merge from step 25", spawn(3), merge_at(25)),
+        ("AV 0 changes lane at step 5 and back at 15", spawn(4), main_lane_change(5)),
+    ]
+
+
+def compare(a: Trajectory, b: Trajectory) -> dict[str, Any]:
+    """Differences over the decisions both runs completed before either had an AV collision."""
+    n = min(a.steps, b.steps)
+    if a.crash_step is not None or b.crash_step is not None:
+        first = min(s for s in (a.crash_step, b.crash_step) if s is not None)
+        n = min(n, first - 1)
+    pres = a.present & b.present
+    if n <= 0:
+        dpos = dspeed = lane_share = 0.0
+    else:
+        dx = np.abs(a.x[:n, pres] - b.x[:n, pres])
+        dy = np.abs(a.y[:n, pres] - b.y[:n, pres])
+        dpos = float(max(dx.max(initial=0.0), dy.max(initial=0.0)))
+        dspeed = float(np.abs(a.speed[:n, pres] - b.speed[:n, pres]).max(initial=0.0))
+        lane_share = float((a.lane[:n, pres] != b.lane[:n, pres]).mean()) if pres.any() else 0.0
+    crash_a, crash_b = a.crash_step, b.crash_step
+    if crash_a is None and crash_b is None:
+        crash_diff = 0
+    elif crash_a is None or crash_b is None:
+        crash_diff = math.inf
+    else:
+        crash_diff = abs(crash_a - crash_b)
+    ok = (dpos <= TOL_POSITION and dspeed <= TOL_SPEED and lane_share <= TOL_LANE_SHARE
+          and crash_diff <= TOL_CRASH_STEPS)
+    return {"steps_compared": n, "max_position_diff_m": dpos, "max_speed_diff_mps": dspeed,
+            "lane_mismatch_share": lane_share, "crash_step_jax": crash_a,
+            "crash_step_highway_env": crash_b, "crash_step_diff": crash_diff, "within_tolerance": ok}
+
+
+def deterministic(sc: Scenario) -> list[dict[str, Any]]:
+    rows = []
+    for name, initial, policy in deterministic_cases(sc):
+        fast = rollout("jax", sc, initial, policy)
+        ref = rollout("highway-env", sc, initial, policy)
+        rows.append({"case": name} | compare(fast, ref))
+    return rows
+
+
+# -- statistical check -------------------------------------------------------------------------
+METRICS = ("crashed", "success", "avg_speed", "length", "return")
+
+
+def episodes(backend: str, sc: Scenario, policy: Policy, n: int, seed: int = 0,
+             progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    core = make_core(backend, sc)
+    rng = np.random.default_rng(seed)
+    out: dict[str, list] = {m: [] for m in METRICS}
+    core.reset(seed=seed)
+    for ep in range(n):
+        obs, info = core.reset(seed=seed * 100_003 + ep)
+        ret, speeds, steps, crashed, success = 0.0, [], 0, False, False
+        while True:
+            obs, _, terminated, truncated, info = core.step(policy(steps, obs, info, rng))
+            steps += 1
+            ret += float(info["mean_reward"])
+            speeds.append(float(info["mean_speed"]))
+            if terminated or truncated:
+                crashed, success = bool(terminated), bool(info["success"])
+                break
+        for m, v in zip(METRICS, (crashed, success, np.mean(speeds), steps, ret)):
+            out[m].append(float(v))
+        if progress:
+            progress(ep + 1)
+    return {m: np.asarray(v) for m, v in out.items()}
+
+
+def mean_ci(values: np.ndarray) -> tuple[float, float]:
+    n = values.size
+    se = values.std(ddof=1) / math.sqrt(n) if n > 1 else 0.0
+    return float(values.mean()), float(1.96 * se)
+
+
+def agreement(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
+    ma, ca = mean_ci(a)
+    mb, cb = mean_ci(b)
+    half = math.sqrt(ca**2 + cb**2)  # 95% half-width of the difference of the means
+    return {"jax": ma, "jax_ci95": ca, "highway_env": mb, "highway_env_ci95": cb,
+            "difference": ma - mb, "difference_ci95": half, "agree": abs(ma - mb) <= half + 1e-12}
+
+
+def statistical(sc: Scenario, n: int = 200, seed: int = 0, progress=None) -> list[dict[str, Any]]:
+    rows = []
+    for name, policy in (("random valid actions", random_valid), ("always merge", always_merge)):
+        fast = episodes("jax", sc, policy, n, seed, progress)
+        ref = episodes("highway-env", sc, policy, n, seed, progress)
+        for m in METRICS:
+            rows.append({"policy": name, "metric": m, "episodes": n} | agreement(fast[m], ref[m]))
+    return rows
+
+
+def format_deterministic(rows) -> str:
+    lines = [
+        "| case | steps | max pos. diff m | max speed diff m/s | lane mismatch | first crash jax / hw | ok |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['case']} | {r['steps_compared']} | {r['max_position_diff_m']:.3f} | "
+            f"{r['max_speed_diff_mps']:.3f} | {r['lane_mismatch_share']:.3f} | "
+            f"{r['crash_step_jax']} / {r['crash_step_highway_env']} | "
+            f"{'yes' if r['within_tolerance'] else 'NO'} |"
+        )
+    return "\n".join(lines)
+
+
+def format_statistical(rows) -> str:
+    lines = ["| policy | metric | jax (95% CI) | highway-env (95% CI) | difference (95% CI) | agree |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['policy']} | {r['metric']} | {r['jax']:.3f} ± {r['jax_ci95']:.3f} | "
+            f"{r['highway_env']:.3f} ± {r['highway_env_ci95']:.3f} | "
+            f"{r['difference']:+.3f} ± {r['difference_ci95']:.3f} | {'yes' if r['agree'] else 'NO'} |"
+        )
+    return "\n".join(lines)
