@@ -3,6 +3,7 @@
     camappo run                  the main job (for now: random-policy simulation statistics)
     camappo simulate [...]       random-policy rollouts: outcomes and throughput
     camappo bench [...]          policy steps per second at several batch sizes
+    camappo fidelity [...]       does the fast backend match highway-env?
 
 Scenario fields can be changed on any command with ``--set FIELD=VALUE`` (repeatable), e.g.
 ``--set av_count="(5, 5)" --set attack_target=first-straight --set attack_k=1.0``.
@@ -57,8 +58,21 @@ def build_parser() -> argparse.ArgumentParser:
     p_bench.add_argument("--devices", type=_positive_int, nargs="+", default=None,
                          help="device counts to shard the batch over, each measured "
                               "(default: 1 and the number of CPU cores)")
+    p_bench.add_argument("--compare", action="store_true",
+                         help="also measure the highway-env backend (batch 1) and print ratios")
+    p_bench.add_argument("--reference-steps", type=_positive_int, default=200,
+                         help="decisions timed on the highway-env backend with --compare")
     p_bench.add_argument("--json", metavar="PATH", help="write the results as JSON")
     _add_scenario(p_bench)
+
+    p_fid = sub.add_parser("fidelity", help="compare the fast backend with highway-env")
+    p_fid.add_argument("--episodes", type=_positive_int, default=200,
+                       help="episodes per backend and policy in the statistical check")
+    p_fid.add_argument("--skip-statistical", action="store_true",
+                       help="only the deterministic scripted cases")
+    p_fid.add_argument("--seed", type=int, default=0)
+    p_fid.add_argument("--json", metavar="PATH", help="also write the tables as JSON")
+    _add_scenario(p_fid)
     return parser
 
 
@@ -75,6 +89,45 @@ def _simulate(args, batch: int, steps: int, seed: int, json_path: str | None) ->
         atomic_write_text(json_path, json.dumps(stats, indent=2) + "\n")
         print(f"wrote {json_path}")
     return 0
+
+
+def _fidelity(args) -> int:
+    import json
+
+    from camappo.experiments import fidelity
+    from camappo.util import atomic_write_text, scenario_from_overrides
+
+    params = scenario_from_overrides(args.overrides)
+    print("deterministic check: same initial state, scripted AV actions, up to 100 decisions")
+    det = fidelity.deterministic(params)
+    print(fidelity.format_deterministic(det))
+    print(f"tolerances: position {fidelity.TOL_POSITION} m, speed {fidelity.TOL_SPEED} m/s, "
+          f"lane mismatch {fidelity.TOL_LANE_SHARE}, first crash {fidelity.TOL_CRASH_STEPS} "
+          "decisions")
+    out = {"deterministic": det}
+    ok = all(r["within_tolerance"] for r in det)
+    if not args.skip_statistical:
+        n = args.episodes
+        print(f"\nstatistical check: {n} episodes per backend and policy (paired seeds)")
+        from tqdm import tqdm
+
+        bar = tqdm(total=4 * n, desc="episodes", unit="ep", leave=False)
+        last = [0]
+
+        def progress(done):
+            bar.update(1 if done > last[0] else 1)
+            last[0] = done % n
+
+        stat = fidelity.statistical(params, n=n, seed=args.seed, progress=progress)
+        bar.close()
+        print(fidelity.format_statistical(stat))
+        out["statistical"] = stat
+        ok = ok and all(r["agree"] for r in stat)
+    if args.json:
+        atomic_write_text(args.json, json.dumps(out, indent=2, default=float) + "\n")
+        print(f"wrote {args.json}")
+    print("fidelity: " + ("all within tolerance" if ok else "SOME CHECKS FAILED"))
+    return 0 if ok else 1
 
 
 def use_host_devices(n: int) -> None:
@@ -110,10 +163,30 @@ def main(argv: list[str] | None = None) -> int:
                   f"({info['backend']})")
             print(bench.HEADER)
             result = bench.run_bench(params, cfg)
+            if args.compare:
+                refs = {
+                    "reference": bench.reference_steps_per_s(params, steps=args.reference_steps),
+                    "native": bench.native_highway_env_steps_per_s(steps=args.reference_steps),
+                }
+                result["references"] = refs
+                result["comparison"] = bench.compare_rows(result, refs)
+                ref, nat = refs["reference"], refs["native"]
+                print(f"\nreference backend (highway-env dynamics, shared scoring), batch 1: "
+                      f"{ref['steps_per_s']:.1f} policy steps/s")
+                print(f"highway-env native multi-agent pipeline, batch 1: "
+                      f"{nat['steps_per_s']:.1f} policy steps/s")
+                print("| loop | batch | devices | steps/s | x reference backend | x native |\n"
+                      "|---|---|---|---|---|---|")
+                for r in result["comparison"]:
+                    print(f"| {r['mode']} | {r['batch']} | {r['devices']} | "
+                          f"{r['steps_per_s']:,.0f} | {r['ratio_to_reference']:,.0f} | "
+                          f"{r['ratio_to_native']:,.0f} |")
             if args.json:
                 bench.write_json(result, args.json)
                 print(f"wrote {args.json}")
             return 0
+        if args.command == "fidelity":
+            return _fidelity(args)
     except ScenarioError as err:
         print(f"camappo {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -189,6 +189,70 @@ def run_bench(params: Scenario, cfg: BenchConfig, progress=print) -> dict[str, A
     }
 
 
+def reference_steps_per_s(params: Scenario, steps: int = 200, seed: int = 0) -> dict[str, Any]:
+    """Policy steps per second of the highway-env backend (one environment, random available
+    actions, a new episode whenever one ends), with the same observation and reward code."""
+    from camappo.envs.single import make_core
+
+    core = make_core("highway-env", params)
+    rng = np.random.default_rng(seed)
+    _, info = core.reset(seed=seed)
+    core.step(np.ones(params.max_avs, np.int32))  # compile the shared scoring first
+    _, info = core.reset(seed=seed + 1)
+    episodes = 0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mask = info["action_mask"].astype(bool)
+        actions = np.array([rng.choice(np.flatnonzero(m)) for m in mask], np.int32)
+        _, _, terminated, truncated, info = core.step(actions)
+        if terminated or truncated:
+            episodes += 1
+            _, info = core.reset()
+    elapsed = time.perf_counter() - t0
+    return {"backend": "highway-env", "batch": 1, "steps": steps, "episodes": episodes,
+            "steps_per_s": steps / elapsed}
+
+
+def native_highway_env_steps_per_s(steps: int = 100, seed: int = 0) -> dict[str, Any]:
+    """highway-env's own multi-agent pipeline, the kind the paper's code runs: ``highway-v0``
+    with 5 controlled vehicles and 5 others on 2 lanes, MultiAgentAction of DiscreteMetaAction
+    and MultiAgentObservation of (pandas-built) Kinematics with 8 rows; random actions. Not the
+    merge geometry (highway-env ships no multi-agent merge), the same per-step machinery."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    env = gym.make("highway-v0", config={
+        "controlled_vehicles": 5, "vehicles_count": 5, "lanes_count": 2,
+        "simulation_frequency": 15, "policy_frequency": 5, "duration": 20,
+        "observation": {"type": "MultiAgentObservation", "observation_config": {
+            "type": "Kinematics", "vehicles_count": 8,
+            "features": ["presence", "x", "y", "vx", "vy"]}},
+        "action": {"type": "MultiAgentAction", "action_config": {"type": "DiscreteMetaAction"}},
+    })
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    elapsed = time.perf_counter() - t0
+    env.close()
+    return {"backend": "highway-env native (highway-v0, 5 AVs + 5 HDVs)", "batch": 1,
+            "steps": steps, "steps_per_s": steps / elapsed}
+
+
+def compare_rows(result: dict[str, Any], references: dict[str, dict[str, Any]]):
+    rows = []
+    for r in result["results"]:
+        row = {"mode": r["mode"], "batch": r["batch"], "devices": r["devices"],
+               "steps_per_s": r["steps_per_s"]}
+        for name, ref in references.items():
+            row[f"ratio_to_{name}"] = r["steps_per_s"] / ref["steps_per_s"]
+        rows.append(row)
+    return rows
+
+
 def format_row(row: dict[str, Any]) -> str:
     temp = "-" if row["xla_temp_mb"] is None else f"{row['xla_temp_mb']:.1f}"
     return (
