@@ -112,13 +112,7 @@ def _fidelity(args) -> int:
         from tqdm import tqdm
 
         bar = tqdm(total=4 * n, desc="episodes", unit="ep", leave=False)
-        last = [0]
-
-        def progress(done):
-            bar.update(1 if done > last[0] else 1)
-            last[0] = done % n
-
-        stat = fidelity.statistical(params, n=n, seed=args.seed, progress=progress)
+        stat = fidelity.statistical(params, n=n, seed=args.seed, progress=lambda _: bar.update(1))
         bar.close()
         print(fidelity.format_statistical(stat))
         out["statistical"] = stat

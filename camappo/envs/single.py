@@ -14,7 +14,7 @@ PettingZoo environments, the fidelity check and cross-backend evaluation are bui
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -161,3 +161,41 @@ class ReferenceCore(_Core):
 def make_core(backend: str, params: Scenario) -> _Core:
     check_backend(backend)
     return FastCore(params) if backend == "jax" else ReferenceCore(params)
+
+
+METRICS = ("crashed", "success", "avg_speed", "length", "return")
+
+
+Policy = Callable[[int, np.ndarray, dict[str, Any], np.random.Generator], np.ndarray]
+METRICS = ("crashed", "success", "avg_speed", "length", "return")
+
+
+def run_episodes(backend: str, sc: Scenario, policy: Policy, n: int, seed: int = 0,
+                 progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Roll ``policy(t, obs, info, rng) -> actions`` out for ``n`` episodes on ``backend``.
+
+    The same call serves both backends (and trained policies: ``obs`` is the [A, N, 5]
+    observation, ``info["action_mask"]`` the [A, 5] mask). Returns per-episode arrays of
+    ``crashed``, ``success``, ``avg_speed`` (mean AV speed over decisions), ``length`` and
+    ``return`` (sum of the mean AV reward). Episode k uses seed ``seed * 100003 + k`` on either
+    backend, so the two see the same initial states.
+    """
+    core = make_core(backend, sc)
+    rng = np.random.default_rng(seed)
+    out: dict[str, list] = {m: [] for m in METRICS}
+    for ep in range(n):
+        obs, info = core.reset(seed=seed * 100_003 + ep)
+        ret, speeds, steps, crashed, success = 0.0, [], 0, False, False
+        while True:
+            obs, _, terminated, truncated, info = core.step(policy(steps, obs, info, rng))
+            steps += 1
+            ret += float(info["mean_reward"])
+            speeds.append(float(info["mean_speed"]))
+            if terminated or truncated:
+                crashed, success = bool(terminated), bool(info["success"])
+                break
+        for m, v in zip(METRICS, (crashed, success, np.mean(speeds), steps, ret)):
+            out[m].append(float(v))
+        if progress:
+            progress(ep + 1)
+    return {m: np.asarray(v) for m, v in out.items()}

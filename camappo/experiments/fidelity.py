@@ -22,6 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from camappo.envs import merge
+from camappo.envs import single
 from camappo.envs.single import make_core
 from camappo.scenario import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, Scenario
 
@@ -144,7 +145,7 @@ def deterministic_cases(sc: Scenario) -> list[tuple[str, dict[str, np.ndarray], 
         ("AVs keep lane (IDLE)", spawn(1), idle),
         ("AVs speed up (FASTER x2)", spawn(2), speed_up),
         ("ramp AVs merge from step 25", spawn(3), merge_at(25)),
-        ("AV 0 changes lane at step 5 and back at 15", spawn(4), main_lane_change(5)),
+        ("AV 0 changes lane at step 5 and back at 15", spawn(11), main_lane_change(5)),
     ]
 
 
@@ -187,31 +188,8 @@ def deterministic(sc: Scenario) -> list[dict[str, Any]]:
 
 
 # -- statistical check -------------------------------------------------------------------------
-METRICS = ("crashed", "success", "avg_speed", "length", "return")
-
-
-def episodes(backend: str, sc: Scenario, policy: Policy, n: int, seed: int = 0,
-             progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    core = make_core(backend, sc)
-    rng = np.random.default_rng(seed)
-    out: dict[str, list] = {m: [] for m in METRICS}
-    core.reset(seed=seed)
-    for ep in range(n):
-        obs, info = core.reset(seed=seed * 100_003 + ep)
-        ret, speeds, steps, crashed, success = 0.0, [], 0, False, False
-        while True:
-            obs, _, terminated, truncated, info = core.step(policy(steps, obs, info, rng))
-            steps += 1
-            ret += float(info["mean_reward"])
-            speeds.append(float(info["mean_speed"]))
-            if terminated or truncated:
-                crashed, success = bool(terminated), bool(info["success"])
-                break
-        for m, v in zip(METRICS, (crashed, success, np.mean(speeds), steps, ret)):
-            out[m].append(float(v))
-        if progress:
-            progress(ep + 1)
-    return {m: np.asarray(v) for m, v in out.items()}
+METRICS = single.METRICS
+episodes = single.run_episodes
 
 
 def mean_ci(values: np.ndarray) -> tuple[float, float]:
