@@ -66,3 +66,10 @@ def render_frame(sc: Scenario, x, y, heading, present, is_av, crashed, attacked=
         outline = (230, 0, 230) if i < attacked.size and attacked[i] else (20, 20, 20)
         draw.polygon([to_img(a, b) for a, b in corners], fill=colour, outline=outline)
     return np.asarray(img, dtype=np.uint8)
+
+
+def render_state(sc: Scenario, arrays) -> np.ndarray:
+    """A frame from a backend core's ``arrays()`` (per-slot state, AV slots first)."""
+    is_av = np.arange(sc.max_vehicles) < sc.max_avs
+    return render_frame(sc, arrays["x"], arrays["y"], arrays["heading"], arrays["present"], is_av,
+                        arrays["crashed"], arrays["attacked"])

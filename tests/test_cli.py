@@ -69,3 +69,17 @@ def test_bench_needs_the_devices_it_shards_over():
         bench.run_bench(Scenario(), cfg, progress=lambda _: None)
     with pytest.raises(ScenarioError, match="divide evenly"):
         bench.BenchConfig(batches=(3,), devices=(2,))
+
+
+def test_bench_compare_reports_both_references(tmp_path, capsys):
+    path = tmp_path / "cmp.json"
+    rc = cli.main(["bench", "--batch", "4", "--steps", "2", "--repeats", "1", "--mode", "step",
+                   "--devices", "1", "--compare", "--reference-steps", "3", "--json", str(path)])
+    assert rc == 0
+    data = json.loads(path.read_text())
+    refs = data["references"]
+    assert refs["reference"]["steps_per_s"] > 0 and refs["native"]["steps_per_s"] > 0
+    (row,) = data["comparison"]
+    assert row["ratio_to_reference"] == pytest.approx(
+        row["steps_per_s"] / refs["reference"]["steps_per_s"])
+    assert "x native" in capsys.readouterr().out

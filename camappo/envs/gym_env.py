@@ -13,9 +13,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from camappo.envs.single import make_core
-from camappo.render import render_frame
-from camappo.scenario import N_ACTIONS, Scenario, ScenarioError
+from camappo.envs.single import make_core, resolve
+from camappo.render import render_state
+from camappo.scenario import N_ACTIONS, Scenario
 
 ENV_ID = "camappo/MultiLaneMerge-v0"
 
@@ -25,10 +25,7 @@ class MultiLaneMergeEnv(gym.Env):
 
     def __init__(self, backend: str = "highway-env", render_mode: str | None = None,
                  scenario: Scenario | None = None, **overrides: Any) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ScenarioError(f"render_mode={render_mode!r} is invalid: allowed None, 'rgb_array'")
-        base = scenario if scenario is not None else Scenario()
-        self.params = base.with_overrides(**overrides) if overrides else base
+        self.params = resolve(scenario, overrides, render_mode)
         self.core = make_core(backend, self.params)
         self.render_mode = render_mode
         n_av, clip = self.params.max_avs, self.params.obs_clip
@@ -55,10 +52,7 @@ class MultiLaneMergeEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        a = self.core.arrays()
-        is_av = np.arange(self.params.max_vehicles) < self.params.max_avs
-        return render_frame(self.params, a["x"], a["y"], a["heading"], a["present"], is_av,
-                            a["crashed"], a["attacked"])
+        return render_state(self.params, self.core.arrays())
 
 
 def register() -> None:

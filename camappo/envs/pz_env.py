@@ -22,8 +22,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from camappo.envs.single import make_core
-from camappo.render import render_frame
+from camappo.envs.single import make_core, resolve
+from camappo.render import render_state
 from camappo.scenario import N_ACTIONS, Scenario, ScenarioError
 
 STATE_FEATURES = ("presence", "x", "y", "vx", "vy", "is_av", "crashed")
@@ -35,10 +35,7 @@ class MergeParallelEnv(ParallelEnv):
 
     def __init__(self, backend: str = "jax", render_mode: str | None = None,
                  scenario: Scenario | None = None, **overrides: Any) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ScenarioError(f"render_mode={render_mode!r} is invalid: allowed None, 'rgb_array'")
-        base = scenario if scenario is not None else Scenario()
-        self.params = base.with_overrides(**overrides) if overrides else base
+        self.params = resolve(scenario, overrides, render_mode)
         self.backend = backend
         self.core = make_core(backend, self.params)
         self.render_mode = render_mode
@@ -127,10 +124,7 @@ class MergeParallelEnv(ParallelEnv):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        a = self.core.arrays()
-        is_av = np.arange(self.params.max_vehicles) < self.params.max_avs
-        return render_frame(self.params, a["x"], a["y"], a["heading"], a["present"], is_av,
-                            a["crashed"], a["attacked"])
+        return render_state(self.params, self.core.arrays())
 
     def close(self) -> None:
         pass

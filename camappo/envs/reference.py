@@ -83,45 +83,27 @@ def _classes(sc: Scenario):
                     rear = v
             return front, rear
 
-    class HDV(hw["IDMVehicle"]):
-        ACC_MAX = sc.idm_acc_max
-        COMFORT_ACC_MAX = sc.idm_comfort_acc
-        COMFORT_ACC_MIN = -sc.idm_comfort_dec
-        DISTANCE_WANTED = sc.idm_distance_wanted
-        TIME_WANTED = sc.idm_time_wanted
-        DELTA = sc.idm_delta
-        POLITENESS = sc.mobil_politeness
-        LANE_CHANGE_MIN_ACC_GAIN = sc.mobil_min_acc_gain
-        LANE_CHANGE_MAX_BRAKING_IMPOSED = sc.mobil_max_braking
-        LANE_CHANGE_DELAY = sc.mobil_delay
-        LENGTH = sc.vehicle_length
-        WIDTH = sc.vehicle_width
-        MAX_SPEED = sc.max_speed
-        MIN_SPEED = -sc.max_speed
-
-    class AV(hw["MDPVehicle"]):
-        LENGTH = sc.vehicle_length
-        WIDTH = sc.vehicle_width
-        MAX_SPEED = sc.max_speed
-        MIN_SPEED = -sc.max_speed
-        TAU_ACC = sc.tau_acc
-        TAU_HEADING = sc.tau_heading
-        TAU_LATERAL = sc.tau_lateral
-        TAU_PURSUIT = sc.tau_pursuit
-        KP_A = 1 / sc.tau_acc
-        KP_HEADING = 1 / sc.tau_heading
-        KP_LATERAL = 1 / sc.tau_lateral
-        MAX_STEERING_ANGLE = sc.max_steering
-
-    class Obstacle(hw["Obstacle"]):
-        LENGTH = sc.obstacle_length
-        WIDTH = sc.obstacle_width
-
-    for cls in (HDV,):
-        cls.TAU_ACC, cls.TAU_HEADING, cls.TAU_LATERAL = sc.tau_acc, sc.tau_heading, sc.tau_lateral
-        cls.TAU_PURSUIT, cls.MAX_STEERING_ANGLE = sc.tau_pursuit, sc.max_steering
-        cls.KP_A, cls.KP_HEADING = 1 / sc.tau_acc, 1 / sc.tau_heading
-        cls.KP_LATERAL = 1 / sc.tau_lateral
+    # Constants of every controlled vehicle (highway-env ControlledVehicle / Vehicle).
+    common = {
+        "LENGTH": sc.vehicle_length, "WIDTH": sc.vehicle_width,
+        "MAX_SPEED": sc.max_speed, "MIN_SPEED": -sc.max_speed,
+        "TAU_ACC": sc.tau_acc, "TAU_HEADING": sc.tau_heading, "TAU_LATERAL": sc.tau_lateral,
+        "TAU_PURSUIT": sc.tau_pursuit, "KP_A": 1 / sc.tau_acc, "KP_HEADING": 1 / sc.tau_heading,
+        "KP_LATERAL": 1 / sc.tau_lateral, "MAX_STEERING_ANGLE": sc.max_steering,
+    }
+    # IDM and MOBIL (highway-env IDMVehicle).
+    behaviour = {
+        "ACC_MAX": sc.idm_acc_max, "COMFORT_ACC_MAX": sc.idm_comfort_acc,
+        "COMFORT_ACC_MIN": -sc.idm_comfort_dec, "DISTANCE_WANTED": sc.idm_distance_wanted,
+        "TIME_WANTED": sc.idm_time_wanted, "DELTA": sc.idm_delta,
+        "POLITENESS": sc.mobil_politeness, "LANE_CHANGE_MIN_ACC_GAIN": sc.mobil_min_acc_gain,
+        "LANE_CHANGE_MAX_BRAKING_IMPOSED": sc.mobil_max_braking,
+        "LANE_CHANGE_DELAY": sc.mobil_delay,
+    }
+    HDV = type("HDV", (hw["IDMVehicle"],), common | behaviour)
+    AV = type("AV", (hw["MDPVehicle"],), common)
+    Obstacle = type("Obstacle", (hw["Obstacle"],),
+                    {"LENGTH": sc.obstacle_length, "WIDTH": sc.obstacle_width})
     return RampRoad, HDV, AV, Obstacle
 
 

@@ -158,6 +158,14 @@ class ReferenceCore(_Core):
         return self.sim.arrays() | {"attacked": self._attacked}
 
 
+def resolve(scenario: Scenario | None, overrides: dict[str, Any], render_mode=None) -> Scenario:
+    """The scenario of an environment constructor (base + overrides), checking render_mode."""
+    if render_mode not in (None, "rgb_array"):
+        raise ScenarioError(f"render_mode={render_mode!r} is invalid: allowed None, 'rgb_array'")
+    base = scenario if scenario is not None else Scenario()
+    return base.with_overrides(**overrides) if overrides else base
+
+
 def make_core(backend: str, params: Scenario) -> _Core:
     check_backend(backend)
     return FastCore(params) if backend == "jax" else ReferenceCore(params)

@@ -11,7 +11,6 @@ and the push of a few centimetres.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 
@@ -53,7 +52,4 @@ def collisions(x, y, cos_h, sin_h, speed, half_length, half_width, present, dt):
     near = cx**2 + cy**2 <= reach**2
     upper = jnp.arange(n)[None, :] > jnp.arange(n)[:, None]
     hit = upper & near & ~sep & present[:, None] & present[None, :]
-    # Materialise the pair matrix once: fused into the two reductions below, XLA would test
-    # every pair twice.
-    hit = jax.lax.optimization_barrier(hit)
     return jnp.any(hit, axis=1) | jnp.any(hit, axis=0)
