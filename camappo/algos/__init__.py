@@ -1,0 +1,1 @@
+"""Learners: ppo (MAPPO / Ad-MAPPO / CA-MAPPO), curriculum (Algorithm 1)."""

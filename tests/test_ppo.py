@@ -1,0 +1,109 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from camappo.algos import ppo
+from camappo.algos.curriculum import Curriculum, CurriculumConfig
+from camappo.scenario import Scenario, ScenarioError
+
+
+def test_gae_hand_computed_with_termination():
+    # 3 steps, gamma 0.9, lambda 0.5; the episode terminates at t = 1 (no bootstrap there)
+    r = jnp.array([1.0, 2.0, 3.0])
+    v = jnp.array([0.5, 1.0, 1.5])
+    nv = jnp.array([1.0, 1.5, 2.0])  # V(s_{t+1}); after t = 1 it is a new episode's value
+    done = jnp.array([0.0, 1.0, 0.0])
+    zeros = jnp.zeros(3)
+    adv, ret = ppo.gae(r, v, nv, done, zeros, zeros, 0.9, 0.5)
+    d2 = 3.0 + 0.9 * 2.0 - 1.5
+    d1 = 2.0 - 1.0  # terminated: no bootstrap
+    d0 = 1.0 + 0.9 * 1.0 - 0.5
+    a2, a1 = d2, d1  # the recursion is cut at the terminal step
+    a0 = d0 + 0.9 * 0.5 * a1
+    assert np.allclose(adv, [a0, a1, a2]) and np.allclose(ret, adv + v)
+
+
+def test_gae_bootstraps_through_truncation_only():
+    r, v, nv = jnp.array([1.0]), jnp.array([0.0]), jnp.array([9.0])  # nv: next episode, ignored
+    done, fv = jnp.array([1.0]), jnp.array([4.0])
+    term, _ = ppo.gae(r, v, nv, done, fv, jnp.array([0.0]), 0.9, 0.95)
+    trunc, _ = ppo.gae(r, v, nv, done, fv, jnp.array([1.0]), 0.9, 0.95)
+    assert float(term[0]) == pytest.approx(1.0)
+    assert float(trunc[0]) == pytest.approx(1.0 + 0.9 * 4.0)
+
+
+def test_clipped_objective_on_known_numbers():
+    w = jnp.ones(2)
+    # ratio e^0.5 = 1.6487 > 1.2 with A > 0: clipped to 1.2; ratio e^-0.5 < 0.8 with A < 0: min
+    # picks the clipped 0.8 * A (more pessimistic)
+    loss = ppo.clipped_policy_loss(jnp.array([0.5, -0.5]), jnp.zeros(2), jnp.array([2.0, -1.0]), 0.2, w)
+    assert float(loss) == pytest.approx(-(1.2 * 2.0 + 0.8 * -1.0) / 2, rel=1e-6)
+    unclipped = ppo.clipped_policy_loss(jnp.array([0.1]), jnp.zeros(1), jnp.array([1.0]), 0.2, jnp.ones(1))
+    assert float(unclipped) == pytest.approx(-math.exp(0.1), rel=1e-6)
+
+
+def test_huber_loss_on_known_numbers():
+    w = jnp.ones(3)
+    loss = ppo.huber_value_loss(jnp.array([0.0, 0.0, 0.0]), jnp.array([0.5, 2.0, -3.0]), 1.0, w)
+    assert float(loss) == pytest.approx((0.5 * 0.25 + (2.0 - 0.5) + (3.0 - 0.5)) / 3)
+
+
+def test_absent_agents_contribute_nothing():
+    logp, old, adv = jnp.array([0.1, 0.7]), jnp.zeros(2), jnp.array([1.0, 5.0])
+    w = jnp.array([1.0, 0.0])
+    a = ppo.clipped_policy_loss(logp, old, adv, 0.2, w)
+    b = ppo.clipped_policy_loss(logp.at[1].set(-3.0), old, adv.at[1].set(-100.0), 0.2, w)
+    assert float(a) == float(b) == pytest.approx(-math.exp(0.1))
+
+
+def test_masked_action_is_never_sampled():
+    logits = jnp.zeros((20000, 5)).at[:, 2].set(5.0)  # the most likely action is impossible
+    mask = jnp.array([True, True, False, True, False])
+    a = jax.random.categorical(jax.random.key(0), ppo.masked_logits(logits, mask))
+    assert set(np.unique(a).tolist()) == {0, 1, 3}
+
+
+def test_curriculum_rule():
+    c = Curriculum(CurriculumConfig(k0=1.0, k_step=1.5, k_target=5.0))
+    ks = [c.update(r) for r in [10.0, 5.0, 11.0, 11.0, 12.0, 13.0, 14.0, 2.0]]
+    # rises only on a new best, never past the target
+    assert ks == [2.5, 2.5, 4.0, 4.0, 5.0, 5.0, 5.0, 5.0]
+    assert c.best_reward == 14.0 and c.k >= 1.0
+    with pytest.raises(ScenarioError, match="k0"):
+        CurriculumConfig(k0=6.0, k_target=5.0)
+    with pytest.raises(ScenarioError, match="k_step"):
+        CurriculumConfig(k_step=-1.0)
+
+
+def test_config_is_validated():
+    with pytest.raises(ScenarioError, match="num_minibatches"):
+        ppo.PPOConfig(num_envs=6, num_minibatches=4)
+    with pytest.raises(ScenarioError, match="gamma"):
+        ppo.PPOConfig(gamma=1.5)
+
+
+def test_short_training_changes_loss_and_reward():
+    cfg = ppo.PPOConfig(num_envs=8, num_steps=32, total_env_steps=8 * 32 * 6, num_minibatches=2,
+                        update_epochs=2, hidden=(32, 32))
+    sc = Scenario()
+    net, tx, init, update = ppo.make_update(cfg, sc)
+    runner = init(jax.random.key(0))
+    params0 = runner.params
+    history = []
+    for _ in range(cfg.num_updates):
+        runner, m = update(runner, sc)
+        history.append(jax.device_get(m))
+    assert int(runner.update) == cfg.num_updates
+    changed = jax.tree_util.tree_map(lambda a, b: bool(jnp.any(a != b)), params0, runner.params)
+    assert all(jax.tree_util.tree_leaves(changed))
+    losses = [h["value_loss"] for h in history]
+    assert all(np.isfinite(losses)) and len(set(np.round(losses, 6))) > 1
+    assert sum(h["episodes"] for h in history) > 0
+    returns = [h["episode_return"] for h in history if h["episodes"] > 0]
+    assert len(set(np.round(returns, 4))) > 1
+    # K is a dynamic input: another K reuses the compiled update
+    runner, m = update(runner, sc.replace(attack_k=2.0, attack_target=1))
+    assert float(m["k"]) == 2.0 and update._cache_size() == 1
