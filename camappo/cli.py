@@ -4,6 +4,8 @@
     camappo simulate [...]       random-policy rollouts: outcomes and throughput
     camappo bench [...]          policy steps per second at several batch sizes
     camappo fidelity [...]       does the fast backend match highway-env?
+    camappo train --algo A --out DIR [...]   train MAPPO / Ad-MAPPO / CA-MAPPO
+    camappo evaluate RUN_DIR [--k K]         the paper's three test scenarios
 
 Scenario fields can be changed on any command with ``--set FIELD=VALUE`` (repeatable), e.g.
 ``--set av_count="(5, 5)" --set attack_target=first-straight --set attack_k=1.0``.
@@ -65,6 +67,23 @@ def build_parser() -> argparse.ArgumentParser:
     p_bench.add_argument("--json", metavar="PATH", help="write the results as JSON")
     _add_scenario(p_bench)
 
+    p_train = sub.add_parser("train", help="train MAPPO / Ad-MAPPO / CA-MAPPO into a run dir")
+    p_train.add_argument("--algo", required=True, choices=["mappo", "ad-mappo", "ca-mappo"])
+    p_train.add_argument("--k-target", type=float, default=None,
+                         help="target noise intensity (ad-mappo, ca-mappo)")
+    p_train.add_argument("--seed", type=int, default=0)
+    p_train.add_argument("--out", required=True, help="run directory")
+    p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
+                         help="training budget in environment decisions")
+    p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    _add_scenario(p_train)
+
+    p_eval = sub.add_parser("evaluate", help="evaluate a trained run in the three test scenarios")
+    p_eval.add_argument("run_dir")
+    p_eval.add_argument("--k", type=float, default=1.0, help="noise intensity of the attacks")
+    p_eval.add_argument("--episodes", type=_positive_int, default=100)
+    p_eval.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
+
     p_fid = sub.add_parser("fidelity", help="compare the fast backend with highway-env")
     p_fid.add_argument("--episodes", type=_positive_int, default=200,
                        help="episodes per backend and policy in the statistical check")
@@ -88,6 +107,62 @@ def _simulate(args, batch: int, steps: int, seed: int, json_path: str | None) ->
     if json_path:
         atomic_write_text(json_path, json.dumps(stats, indent=2) + "\n")
         print(f"wrote {json_path}")
+    return 0
+
+
+def _train(args) -> int:
+    import dataclasses
+
+    from camappo.algos.ppo import PPOConfig
+    from camappo.experiments.train import Run, TrainConfig
+    from camappo.util import scenario_from_overrides
+
+    ppo_cfg = PPOConfig()
+    if args.total_env_steps:
+        ppo_cfg = dataclasses.replace(ppo_cfg, total_env_steps=args.total_env_steps)
+    cfg = TrainConfig(algo=args.algo, k_target=args.k_target, seed=args.seed, ppo=ppo_cfg)
+    last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
+    print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
+          f"last rollout success {last.get('episode_success', float('nan')):.2f}, "
+          f"K {last.get('k', 0.0):.2f}; policy in {args.out}/policy.msgpack")
+    return 0
+
+
+def _evaluate(args) -> int:
+    import json
+    import os
+
+    from camappo.experiments import evaluate as ev
+    from camappo.experiments.train import _act, load_policy
+    from camappo.scenario import Scenario
+    from camappo.util import atomic_write_text
+
+    net, params, conf = load_policy(args.run_dir)
+    base = Scenario().with_overrides(**{
+        k: tuple(v) if isinstance(v, list) else v for k, v in conf["scenario"].items()
+        if k not in ("attack_k", "attack_target")
+    })
+    evaluator = ev.make_evaluator(_act(net), args.episodes, base.horizon)
+    results = ev.evaluate_scenarios(evaluator, params, base, args.k, args.seed)
+    lines = [f"policy: greedy (argmax of the masked logits); K = {args.k}; "
+             f"{args.episodes} episodes per scenario; evaluation stream seed {args.seed}",
+             "", "| scenario | success rate | avg. speed [m/s] | avg. reward | collision rate | "
+             "episode length |", "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(
+            f"| {name} | {r['success_rate']:.2f} ± {r['success_rate_ci95']:.2f} | "
+            f"{r['avg_speed']:.2f} ± {r['avg_speed_ci95']:.2f} | "
+            f"{r['avg_reward']:.2f} ± {r['avg_reward_ci95']:.2f} | "
+            f"{r['collision_rate']:.2f} ± {r['collision_rate_ci95']:.2f} | "
+            f"{r['episode_length']:.1f} ± {r['episode_length_ci95']:.1f} |")
+    table = "\n".join(lines)
+    print(table)
+    stem = os.path.join(args.run_dir, f"eval_k{args.k:g}")
+    atomic_write_text(stem + ".json", json.dumps(
+        {"k": args.k, "episodes": args.episodes, "policy": "greedy", "results": results},
+        indent=2) + "\n")
+    atomic_write_text(stem + ".md", table + "\n")
+    print(f"wrote {stem}.json and {stem}.md")
     return 0
 
 
@@ -181,7 +256,16 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "fidelity":
             return _fidelity(args)
+        if args.command == "train":
+            return _train(args)
+        if args.command == "evaluate":
+            return _evaluate(args)
     except ScenarioError as err:
+        print(f"camappo {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except RuntimeError as err:  # CheckpointError and friends: a clear one-line message
+        if type(err).__name__ != "CheckpointError":
+            raise
         print(f"camappo {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 1

@@ -1,0 +1,101 @@
+"""The paper's evaluation protocol (Section 5.2) on the fast backend, jitted and vmapped.
+
+A policy is run for whole episodes (no auto-reset) in a test scenario: ideal (no attack), attack on
+the AV of the first straight, attack on the AV of the second straight, at a given K. Metrics per
+episode: success (100 decisions without an AV collision), collision, avg. speed (mean AV speed over
+the episode's decisions), avg. reward (episode sum of the mean AV reward, unscaled) and length;
+summarised with 95% confidence intervals. Evaluation keys come from their own stream
+(``EVAL_STREAM``), separate from the training stream.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from camappo.envs import merge
+from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, ATTACK_SECOND, Scenario, ScenarioError
+
+SCENARIOS = {"ideal": ATTACK_NONE, "attack-first": ATTACK_FIRST, "attack-second": ATTACK_SECOND}
+EVAL_STREAM = 0x5EED_E7A1  # folded into the seed's key: evaluation draws never reuse training's
+TRAIN_STREAM = 0x7EA1_0000
+
+
+def eval_key(seed: int):
+    return jax.random.fold_in(jax.random.key(seed), EVAL_STREAM)
+
+
+def train_key(seed: int):
+    return jax.random.fold_in(jax.random.key(seed), TRAIN_STREAM)
+
+
+def make_evaluator(act: Callable, episodes: int, horizon: int):
+    """A jitted (key, net_params, scenario) -> per-episode metrics.
+
+    ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy."""
+
+    def one_episode(key, net_params, scenario: Scenario):
+        k_reset, k_run = jax.random.split(key)
+        obs, state = merge.reset(k_reset, scenario)
+        mask = merge.action_mask(state, scenario)
+
+        def body(carry, k):
+            obs, state, mask, alive, ret, speed, length, crashed, success = carry
+            k_act, k_env = jax.random.split(k)
+            actions = act(net_params, k_act, obs, mask)
+            obs2, state2, _, done, info = merge.step(k_env, state, actions, scenario)
+            live = alive.astype(jnp.float32)
+            ret = ret + live * info["mean_reward"]
+            speed = speed + live * info["mean_speed"]
+            length = length + alive.astype(jnp.int32)
+            crashed = crashed | (alive & info["terminated"])
+            success = success | (alive & info["success"])
+            alive = alive & ~done
+            return (obs2, state2, info["action_mask"], alive, ret, speed, length, crashed,
+                    success), None
+
+        init = (obs, state, mask, jnp.array(True), 0.0, 0.0, jnp.int32(0), jnp.array(False),
+                jnp.array(False))
+        out, _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
+        _, _, _, _, ret, speed, length, crashed, success = out
+        return {"return": ret, "avg_speed": speed / jnp.maximum(length, 1), "length": length,
+                "crashed": crashed.astype(jnp.float32), "success": success.astype(jnp.float32)}
+
+    def evaluate(key, net_params, scenario):
+        keys = jax.random.split(key, episodes)
+        return jax.vmap(one_episode, in_axes=(0, None, None))(keys, net_params, scenario)
+
+    return jax.jit(evaluate)
+
+
+def summarize(per_episode: dict[str, Any]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    names = {"success": "success_rate", "crashed": "collision_rate", "avg_speed": "avg_speed",
+             "return": "avg_reward", "length": "episode_length"}
+    for k, name in names.items():
+        v = np.asarray(per_episode[k], np.float64)
+        n = v.size
+        out[name] = float(v.mean())
+        out[name + "_ci95"] = float(1.96 * v.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+    out["episodes"] = int(np.asarray(per_episode["success"]).size)
+    return out
+
+
+def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: int,
+                       scenarios=tuple(SCENARIOS)) -> dict[str, dict[str, float]]:
+    if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
+        raise ScenarioError(f"k={k!r} is invalid: noise intensity must be a finite number >= 0")
+    results = {}
+    for i, name in enumerate(scenarios):
+        if name not in SCENARIOS:
+            raise ScenarioError(f"scenario={name!r} is invalid: allowed {', '.join(SCENARIOS)}")
+        sc = base.replace(attack_k=float(k) if name != "ideal" else 0.0,
+                          attack_target=SCENARIOS[name])
+        per_episode = jax.device_get(evaluator(jax.random.fold_in(eval_key(seed), i),
+                                               net_params, sc))
+        results[name] = summarize(per_episode)
+    return results

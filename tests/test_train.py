@@ -1,0 +1,99 @@
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from camappo import cli
+from camappo.algos.ppo import PPOConfig
+from camappo.experiments.train import CheckpointError, Run, TrainConfig, load_policy
+from camappo.scenario import ScenarioError
+
+TINY = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 5, num_minibatches=2,
+                 update_epochs=1, hidden=(16, 16))
+
+
+def cfg(**kw):
+    base = dict(algo="ca-mappo", k_target=3.0, ppo=TINY, test_every=2, test_episodes=2,
+                test_av_counts=(4,), checkpoint_every=2)
+    return TrainConfig(**(base | kw))
+
+
+def lines(path):
+    return [json.loads(l) for l in open(path)]
+
+
+def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
+    out = str(tmp_path / "run")
+    run = Run(cfg(), out, progress=False)
+    real_update, calls = run._update, [0]
+
+    def flaky(runner, sc):
+        calls[0] += 1
+        if calls[0] == 4:
+            raise KeyboardInterrupt  # killed during update 4 (checkpoint at 2)
+        return real_update(runner, sc)
+
+    run._update = flaky
+    with pytest.raises(KeyboardInterrupt):
+        run.train()
+    assert [l["update"] for l in lines(f"{out}/metrics.jsonl")] == [1, 2, 3]
+    last = Run(cfg(), out, resume=True, progress=False).train()
+    updates = [l["update"] for l in lines(f"{out}/metrics.jsonl")]
+    assert updates == [1, 2, 3, 4, 5] and last["update"] == 5
+    # the curriculum tested at updates 2 and 4 and K never left [K0, K_target]
+    ks = [l["k"] for l in lines(f"{out}/metrics.jsonl")]
+    assert all(1.0 <= k <= 3.0 for k in ks)
+    assert [l["test_reward"] is not None for l in lines(f"{out}/metrics.jsonl")] == [
+        False, True, False, True, False]
+
+
+def test_checkpoint_round_trip_and_policy(tmp_path):
+    out = str(tmp_path / "run")
+    run = Run(cfg(algo="mappo", k_target=None), out, progress=False)
+    run.train()
+    template = run._init(jax.random.key(1))
+    restored = Run(cfg(algo="mappo", k_target=None), out, resume=True, progress=False)._load(template)
+    assert int(restored.update) == 5
+    net, params, conf = load_policy(out)
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(restored.params)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert conf["train"]["algo"] == "mappo"
+    # the evaluation protocol on it: three scenarios, every metric with an interval
+    assert cli.main(["evaluate", out, "--k", "2", "--episodes", "4"]) == 0
+    res = json.load(open(f"{out}/eval_k2.json"))
+    assert set(res["results"]) == {"ideal", "attack-first", "attack-second"}
+    for r in res["results"].values():
+        assert r["episodes"] == 4 and 0 <= r["success_rate"] <= 1
+        assert r["success_rate"] + r["collision_rate"] == pytest.approx(1.0)
+        assert {"avg_speed_ci95", "avg_reward_ci95", "episode_length"} <= set(r)
+
+
+def test_missing_and_corrupt_checkpoints_give_clear_errors(tmp_path, capsys):
+    out = tmp_path / "run"
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        Run(cfg(), str(out), resume=True, progress=False)
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "checkpoints" / "latest.msgpack").write_bytes(b"\x00not msgpack")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        Run(cfg(), str(out), resume=True, progress=False).train()
+    assert cli.main(["evaluate", str(tmp_path / "nowhere")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(algo="dqn"), "algo"), (dict(algo="ad-mappo", k_target=None), "k_target"),
+    (dict(algo="ca-mappo", k_target=-1.0), "k_target"), (dict(seed=-3), "seed"),
+    (dict(test_every=0), "test_every"),
+])
+def test_train_config_is_validated(kw, field):
+    with pytest.raises(ScenarioError, match=field):
+        cfg(**kw)
+
+
+def test_evaluation_and_training_streams_differ():
+    from camappo.experiments import evaluate as ev
+
+    a = jax.random.key_data(ev.eval_key(0))
+    b = jax.random.key_data(ev.train_key(0))
+    assert not np.array_equal(a, b)
