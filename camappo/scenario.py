@@ -46,6 +46,14 @@ class ScenarioError(ValueError):
     """A scenario field has a value outside what is allowed."""
 
 
+def require_ints(obj: Any, names: tuple[str, ...] | list[str], minimum: int = 1) -> None:
+    """Raise ScenarioError unless each named attribute of ``obj`` is an int >= ``minimum``."""
+    for name in names:
+        value = getattr(obj, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+            raise ScenarioError(f"{name}={value!r} is invalid: must be an integer >= {minimum}")
+
+
 def static(default: Any) -> Any:
     """A field that is part of the compiled program (changing it recompiles)."""
     return struct.field(pytree_node=False, default=default)
@@ -229,10 +237,7 @@ def _validate(sc: Scenario) -> None:
     ):
         finite(name, nonneg=True)
 
-    for name in ("simulation_frequency", "policy_frequency", "horizon", "obs_vehicles"):
-        value = getattr(sc, name)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            _fail(name, value, "must be an integer >= 1")
+    require_ints(sc, ("simulation_frequency", "policy_frequency", "horizon", "obs_vehicles"))
     if sc.simulation_frequency % sc.policy_frequency != 0:
         _fail(
             "policy_frequency", sc.policy_frequency,

@@ -27,7 +27,7 @@ import numpy as np
 import optax
 
 from camappo.envs import wrappers
-from camappo.scenario import N_ACTIONS, Scenario, ScenarioError
+from camappo.scenario import N_ACTIONS, Scenario, ScenarioError, require_ints
 
 
 # ---------------------------------------------------------------------------------------------
@@ -69,10 +69,8 @@ class PPOConfig:
     """Hidden layer widths of the actor and of the critic."""
 
     def __post_init__(self) -> None:
-        for name in ("num_envs", "num_steps", "total_env_steps", "update_epochs", "num_minibatches"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ScenarioError(f"{name}={value!r} is invalid: must be an integer >= 1")
+        require_ints(self, ("num_envs", "num_steps", "total_env_steps", "update_epochs",
+                            "num_minibatches"))
         if self.num_envs % self.num_minibatches:
             raise ScenarioError(
                 f"num_minibatches={self.num_minibatches} is invalid: must divide "

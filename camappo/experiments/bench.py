@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from camappo.envs import merge, wrappers
-from camappo.scenario import Scenario, ScenarioError
+from camappo.scenario import Scenario, ScenarioError, require_ints
 from camappo.util import atomic_write_text
 
 MODES = ("step", "autoreset")
@@ -53,10 +53,7 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if not self.batches or any(not isinstance(b, int) or b < 1 for b in self.batches):
             raise ScenarioError(f"batches={self.batches!r} is invalid: integers >= 1")
-        for name in ("steps", "repeats"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ScenarioError(f"{name}={value!r} is invalid: must be an integer >= 1")
+        require_ints(self, ("steps", "repeats"))
         if not self.devices or any(not isinstance(d, int) or d < 1 for d in self.devices):
             raise ScenarioError(f"devices={self.devices!r} is invalid: integers >= 1")
         if any(b % d for b in self.batches if b > 1 for d in self.devices):

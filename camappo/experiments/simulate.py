@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from camappo.envs import merge, wrappers
-from camappo.scenario import Scenario, ScenarioError
+from camappo.scenario import Scenario, require_ints
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,12 +28,8 @@ class SimulateConfig:
     """PRNG seed of the scenario draws and the random policy."""
 
     def __post_init__(self) -> None:
-        for name in ("batch", "steps"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ScenarioError(f"{name}={value!r} is invalid: must be an integer >= 1")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ScenarioError(f"seed={self.seed!r} is invalid: must be an integer >= 0")
+        require_ints(self, ("batch", "steps"))
+        require_ints(self, ("seed",), minimum=0)
 
 
 def make_rollout(params: Scenario, batch: int, steps: int):

@@ -29,7 +29,7 @@ from flax import serialization
 from camappo.algos import ppo
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.experiments import evaluate as ev
-from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, Scenario, ScenarioError
+from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, Scenario, ScenarioError, require_ints
 from camappo.util import atomic_write_bytes, atomic_write_text
 
 ALGOS = ("mappo", "ad-mappo", "ca-mappo")
@@ -68,12 +68,8 @@ class TrainConfig:
             k = self.k_target
             if not isinstance(k, (int, float)) or not math.isfinite(k) or k < 0:
                 raise ScenarioError(f"k_target={k!r} is invalid: {self.algo} needs a finite K >= 0")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ScenarioError(f"seed={self.seed!r} is invalid: must be an integer >= 0")
-        for name in ("test_every", "test_episodes", "checkpoint_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ScenarioError(f"{name}={value!r} is invalid: must be an integer >= 1")
+        require_ints(self, ("seed",), minimum=0)
+        require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
     def curriculum_config(self) -> CurriculumConfig:
         base = self.curriculum or CurriculumConfig(k0=min(1.0, self.k_target), k_step=1.0,
