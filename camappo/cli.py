@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
                          help="training budget in environment decisions")
     p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p_train.add_argument("--ppo", dest="ppo_overrides", action="append", default=[],
+                         metavar="FIELD=VALUE", help="override a PPOConfig field (repeatable)")
     _add_scenario(p_train)
 
     p_eval = sub.add_parser("evaluate", help="evaluate a trained run in the three test scenarios")
@@ -117,9 +119,18 @@ def _train(args) -> int:
     from camappo.experiments.train import Run, TrainConfig
     from camappo.util import scenario_from_overrides
 
-    ppo_cfg = PPOConfig()
+    from camappo.scenario import ScenarioError
+    from camappo.util import parse_overrides
+
+    ppo_over = parse_overrides(args.ppo_overrides)
+    known = {f.name for f in dataclasses.fields(PPOConfig)}
+    for name in ppo_over:
+        if name not in known:
+            raise ScenarioError(f"--ppo {name}=...: unknown PPOConfig field; known: "
+                                f"{', '.join(sorted(known))}")
     if args.total_env_steps:
-        ppo_cfg = dataclasses.replace(ppo_cfg, total_env_steps=args.total_env_steps)
+        ppo_over["total_env_steps"] = args.total_env_steps
+    ppo_cfg = dataclasses.replace(PPOConfig(), **ppo_over)
     cfg = TrainConfig(algo=args.algo, k_target=args.k_target, seed=args.seed, ppo=ppo_cfg)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "

@@ -85,7 +85,13 @@ def state_from_vehicles(params: Scenario, avs, hdvs=(), key=None, speed_index=No
     vehicle sits on the lane's centre line (or at ``y``), heading along the lane. They fill the
     first AV / HDV slots; the remaining slots are absent.
     """
-    from camappo.sim.spawn import FAR_AWAY, Spawn
+    return state_from_initial(params, vehicles_to_initial(params, avs, hdvs),
+                              jax.random.key(0) if key is None else key, speed_index)
+
+
+def vehicles_to_initial(params: Scenario, avs, hdvs=()) -> dict[str, np.ndarray]:
+    """The initial-condition dict (see initial_conditions) of explicit vehicles."""
+    from camappo.sim.spawn import FAR_AWAY
 
     n_av, n_hdv = params.max_avs, params.max_hdvs
     if len(avs) > n_av or len(hdvs) > n_hdv:
@@ -94,23 +100,22 @@ def state_from_vehicles(params: Scenario, avs, hdvs=(), key=None, speed_index=No
             f"{n_hdv} HDV slots (av_count / hdv_count upper bounds)"
         )
     n_v = params.max_vehicles
-    x = np.full(n_v, 0.0, np.float32)
-    y = np.zeros(n_v, np.float32)
-    lane = np.zeros(n_v, np.int32)
-    speed = np.zeros(n_v, np.float32)
-    present = np.zeros(n_v, bool)
+    init = {"x": np.zeros(n_v, np.float32), "y": np.zeros(n_v, np.float32),
+            "speed": np.zeros(n_v, np.float32), "lane": np.zeros(n_v, np.int32),
+            "present": np.zeros(n_v, bool)}
     for offset, vehicles in ((0, avs), (n_av, hdvs)):
         for k, v in enumerate(vehicles):
             i = offset + k
-            x[i], lane[i], speed[i] = v[0], v[1], v[2]
-            y[i] = v[3] if len(v) > 3 else float(road.lane_center_y(params, np.int32(v[1]), v[0]))
-            present[i] = True
-    x = np.where(present, x, FAR_AWAY - 100.0 * np.arange(n_v)).astype(np.float32)
-    heading = np.where(present, np.asarray(road.lane_heading(params, lane, x)), 0.0)
-    sp = Spawn(jnp.asarray(x), jnp.asarray(y), jnp.asarray(heading, jnp.float32), jnp.asarray(speed),
-               jnp.asarray(lane), jnp.asarray(present), jnp.int32(len(avs)), jnp.int32(len(hdvs)))
-    key = jax.random.key(0) if key is None else key
-    return make_state(params, key, initial_traffic(params, sp), speed_index=speed_index)
+            init["x"][i], init["lane"][i], init["speed"][i] = v[0], v[1], v[2]
+            init["y"][i] = v[3] if len(v) > 3 else float(
+                road.lane_center_y(params, np.int32(v[1]), v[0]))
+            init["present"][i] = True
+    present = init["present"]
+    init["x"] = np.where(present, init["x"], FAR_AWAY - 100.0 * np.arange(n_v)).astype(np.float32)
+    init["heading"] = np.where(
+        present, np.asarray(road.lane_heading(params, init["lane"], init["x"])), 0.0
+    ).astype(np.float32)
+    return init
 
 
 def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
@@ -121,7 +126,8 @@ def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
             ("x", "y", "heading", "speed", "lane", "present")}
 
 
-def state_from_initial(params: Scenario, initial: dict[str, Any], key) -> EnvState:
+def state_from_initial(params: Scenario, initial: dict[str, Any], key,
+                       speed_index=None) -> EnvState:
     """The fast backend's EnvState for an initial-condition dict (see initial_conditions)."""
     from camappo.sim.spawn import Spawn
 
@@ -137,7 +143,7 @@ def state_from_initial(params: Scenario, initial: dict[str, Any], key) -> EnvSta
                arrays["heading"].astype(jnp.float32), arrays["speed"].astype(jnp.float32),
                arrays["lane"].astype(jnp.int32), present,
                jnp.sum(present[: params.max_avs]), jnp.sum(present[params.max_avs:]))
-    return make_state(params, key, initial_traffic(params, sp))
+    return make_state(params, key, initial_traffic(params, sp), speed_index=speed_index)
 
 
 def observe(key, state: EnvState, params: Scenario):
@@ -217,7 +223,7 @@ def _transition(state: EnvState, actions, params: Scenario):
         tr = frame(sc, tr, is_av)
 
     state = state.replace(traffic=tr, speed_index=speed_index, t=state.t + 1)
-    return (*score(state, lane_change, sc),)
+    return score(state, lane_change, sc)
 
 
 def score(state: EnvState, lane_change, params: Scenario):
