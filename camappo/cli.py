@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--k", type=float, default=1.0, help="noise intensity of the attacks")
     p_eval.add_argument("--episodes", type=_positive_int, default=100)
     p_eval.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
+    p_eval.add_argument("--policy", choices=["sample", "greedy"], default="sample",
+                        help="sample actions from the policy (default) or take the most likely")
 
     p_fid = sub.add_parser("fidelity", help="compare the fast backend with highway-env")
     p_fid.add_argument("--episodes", type=_positive_int, default=200,
@@ -153,9 +155,11 @@ def _evaluate(args) -> int:
         k: tuple(v) if isinstance(v, list) else v for k, v in conf["scenario"].items()
         if k not in ("attack_k", "attack_target")
     })
-    evaluator = ev.make_evaluator(_act(net), args.episodes, base.horizon)
+    greedy = args.policy == "greedy"
+    evaluator = ev.make_evaluator(_act(net, greedy), args.episodes, base.horizon)
     results = ev.evaluate_scenarios(evaluator, params, base, args.k, args.seed)
-    lines = [f"policy: greedy (argmax of the masked logits); K = {args.k}; "
+    how = "greedy (argmax of the masked logits)" if greedy else "sampled from the masked logits"
+    lines = [f"policy: {how}; K = {args.k}; "
              f"{args.episodes} episodes per scenario; evaluation stream seed {args.seed}",
              "", "| scenario | success rate | avg. speed [m/s] | avg. reward | collision rate | "
              "episode length |", "|---|---|---|---|---|---|"]
@@ -168,9 +172,9 @@ def _evaluate(args) -> int:
             f"{r['episode_length']:.1f} ± {r['episode_length_ci95']:.1f} |")
     table = "\n".join(lines)
     print(table)
-    stem = os.path.join(args.run_dir, f"eval_k{args.k:g}")
+    stem = os.path.join(args.run_dir, f"eval_k{args.k:g}_{args.policy}")
     atomic_write_text(stem + ".json", json.dumps(
-        {"k": args.k, "episodes": args.episodes, "policy": "greedy", "results": results},
+        {"k": args.k, "episodes": args.episodes, "policy": args.policy, "results": results},
         indent=2) + "\n")
     atomic_write_text(stem + ".md", table + "\n")
     print(f"wrote {stem}.json and {stem}.md")

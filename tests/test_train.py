@@ -60,8 +60,9 @@ def test_checkpoint_round_trip_and_policy(tmp_path):
         assert np.array_equal(np.asarray(a), np.asarray(b))
     assert conf["train"]["algo"] == "mappo"
     # the evaluation protocol on it: three scenarios, every metric with an interval
-    assert cli.main(["evaluate", out, "--k", "2", "--episodes", "4"]) == 0
-    res = json.load(open(f"{out}/eval_k2.json"))
+    assert cli.main(["evaluate", out, "--k", "2", "--episodes", "4", "--policy", "greedy"]) == 0
+    res = json.load(open(f"{out}/eval_k2_greedy.json"))
+    assert res["policy"] == "greedy"
     assert set(res["results"]) == {"ideal", "attack-first", "attack-second"}
     for r in res["results"].values():
         assert r["episodes"] == 4 and 0 <= r["success_rate"] <= 1

@@ -86,10 +86,14 @@ def _training_scenario(cfg: TrainConfig, base: Scenario, k: float) -> Scenario:
     return base.replace(attack_k=float(k), attack_target=ATTACK_FIRST)
 
 
-def _act(net):
+def _act(net, greedy: bool = True):
+    """act(params, key, obs, mask): the most probable available action, or a sample."""
+
     def act(params, key, obs, mask):
-        logits, _ = net.apply(params, obs)
-        return jnp.argmax(ppo.masked_logits(logits, mask), axis=-1)
+        logits = ppo.masked_logits(net.apply(params, obs)[0], mask)
+        if greedy:
+            return jnp.argmax(logits, axis=-1)
+        return jax.random.categorical(key, logits)
 
     return act
 
