@@ -121,7 +121,6 @@ def _train(args) -> int:
     from camappo.experiments.train import Run, TrainConfig
     from camappo.util import scenario_from_overrides
 
-    from camappo.scenario import ScenarioError
     from camappo.util import parse_overrides
 
     ppo_over = parse_overrides(args.ppo_overrides)
@@ -146,7 +145,8 @@ def _evaluate(args) -> int:
     import os
 
     from camappo.experiments import evaluate as ev
-    from camappo.experiments.train import _act, load_policy
+    from camappo.algos.ppo import policy_fn
+    from camappo.experiments.train import load_policy
     from camappo.scenario import Scenario
     from camappo.util import atomic_write_text
 
@@ -156,7 +156,7 @@ def _evaluate(args) -> int:
         if k not in ("attack_k", "attack_target")
     })
     greedy = args.policy == "greedy"
-    evaluator = ev.make_evaluator(_act(net, greedy), args.episodes, base.horizon)
+    evaluator = ev.make_evaluator(policy_fn(net, greedy), args.episodes, base.horizon)
     results = ev.evaluate_scenarios(evaluator, params, base, args.k, args.seed)
     how = "greedy (argmax of the masked logits)" if greedy else "sampled from the masked logits"
     lines = [f"policy: {how}; K = {args.k}; "

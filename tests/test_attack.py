@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from camappo.envs import merge
-from camappo.scenario import ATTACK_ALL, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario
+from camappo.scenario import ATTACK_ALL, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND
 from camappo.sim import attack
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from camappo.envs import MergeEnv, merge, wrappers
-from camappo.scenario import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, ScenarioError
+from camappo.scenario import FASTER, IDLE, LANE_RIGHT, SLOWER, ScenarioError
 
 SOLO = dict(av_count=(1, 1), hdv_count=(0, 0))
 

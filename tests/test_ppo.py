@@ -107,3 +107,22 @@ def test_short_training_changes_loss_and_reward():
     # K is a dynamic input: another K reuses the compiled update
     runner, m = update(runner, sc.replace(attack_k=2.0, attack_target=1))
     assert float(m["k"]) == 2.0 and update._cache_size() == 1
+
+
+def test_a_network_policy_runs_on_either_backend():
+    from camappo.envs.single import run_episodes
+
+    sc = Scenario(av_count=(4, 4))
+    net = ppo.ActorCritic((8,))
+    params = net.init(jax.random.key(0), jnp.zeros(sc.obs_shape))
+    seen = []
+
+    def policy(t, obs, info, rng, inner=ppo.numpy_policy(net, params)):
+        a = inner(t, obs, info, rng)
+        seen.append(bool(info["action_mask"][np.arange(a.size), a].all()))
+        return a
+
+    for backend in ("jax", "highway-env"):
+        out = run_episodes(backend, sc, policy, n=2)
+        assert out["length"].shape == (2,) and (out["length"] >= 1).all()
+    assert seen and all(seen)  # every chosen action was available

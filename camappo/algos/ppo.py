@@ -316,37 +316,30 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
     return net, tx, jax.jit(init), jax.jit(update)
 
 
-def greedy_policy(net: ActorCritic, params):
-    """obs [.., N, 5], mask [.., 5] -> the most probable available action."""
+def policy_fn(net: ActorCritic, greedy: bool = False):
+    """act(params, key, obs [.., N, 5], mask [.., 5]) -> actions: a sample from the masked
+    logits, or with ``greedy`` the most probable available action (the key is then unused)."""
 
-    def act(obs, mask):
-        logits, _ = net.apply(params, obs)
-        return jnp.argmax(masked_logits(logits, mask), axis=-1)
-
-    return act
-
-
-def sample_policy(net: ActorCritic, params):
-    def act(key, obs, mask):
-        logits, _ = net.apply(params, obs)
-        return jax.random.categorical(key, masked_logits(logits, mask))
+    def act(params, key, obs, mask):
+        logits = masked_logits(net.apply(params, obs)[0], mask)
+        if greedy:
+            return jnp.argmax(logits, axis=-1)
+        return jax.random.categorical(key, logits)
 
     return act
 
 
-def numpy_policy(net: ActorCritic, params, greedy: bool = True):
+def numpy_policy(net: ActorCritic, params, greedy: bool = False):
     """A policy(t, obs, info, rng) for :func:`camappo.envs.single.run_episodes` (either backend)."""
-    act = jax.jit(greedy_policy(net, params)) if greedy else jax.jit(sample_policy(net, params))
+    act = jax.jit(policy_fn(net, greedy))
 
     def policy(t, obs, info, rng):
-        mask = jnp.asarray(info["action_mask"], bool)
-        if greedy:
-            return np.asarray(act(jnp.asarray(obs), mask), np.int32)
         key = jax.random.key(int(rng.integers(2**31 - 1)))
-        return np.asarray(act(key, jnp.asarray(obs), mask), np.int32)
+        mask = jnp.asarray(info["action_mask"], bool)
+        return np.asarray(act(params, key, jnp.asarray(obs), mask), np.int32)
 
     return policy
 
 
 __all__ = ["PPOConfig", "ActorCritic", "make_update", "gae", "clipped_policy_loss",
-           "huber_value_loss", "masked_logits", "greedy_policy", "numpy_policy"]
+           "huber_value_loss", "masked_logits", "policy_fn", "numpy_policy"]

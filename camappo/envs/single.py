@@ -124,7 +124,7 @@ class ReferenceCore(_Core):
 
     def _state(self) -> merge.EnvState:
         a = self.sim.arrays()
-        n_v, sc = self.params.max_vehicles, self.params
+        n_v = self.params.max_vehicles
         tr = Traffic(
             x=a["x"], y=a["y"], heading=a["heading"], speed=a["speed"], lane=a["lane"],
             target_lane=a["target_lane"], target_speed=np.zeros(n_v, np.float32),
@@ -145,7 +145,7 @@ class ReferenceCore(_Core):
         if self.sim.road is None:
             raise RuntimeError("call reset() before step()")
         actions = self._check(actions)
-        lane_change = self.sim.step(actions) & self.sim.arrays()["present"][: self.params.max_avs]
+        lane_change = self.sim.step(actions)  # False for absent slots
         self.t += 1
         obs, reward, info = _score_and_observe(
             self._next_key(), self._state(), jnp.asarray(lane_change), self.params

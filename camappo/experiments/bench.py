@@ -216,7 +216,7 @@ def native_highway_env_steps_per_s(steps: int = 100, seed: int = 0) -> dict[str,
     and MultiAgentObservation of (pandas-built) Kinematics with 8 rows; random actions. Not the
     merge geometry (highway-env ships no multi-agent merge), the same per-step machinery."""
     import gymnasium as gym
-    import highway_env  # noqa: F401  (registers the environments)
+    import highway_env  # noqa: F401  (importing it registers highway-v0)
 
     env = gym.make("highway-v0", config={
         "controlled_vehicles": 5, "vehicles_count": 5, "lanes_count": 2,

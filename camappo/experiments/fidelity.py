@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +26,7 @@ from camappo.envs import single
 from camappo.envs.single import make_core
 from camappo.scenario import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, Scenario
 
-Policy = Callable[[int, np.ndarray, dict[str, Any], np.random.Generator], np.ndarray]
+Policy = single.Policy
 
 # Tolerances of the deterministic check (see the README's fidelity section for why).
 TOL_POSITION = 1.0  # m, largest |dx|, |dy| of any vehicle while neither run has crashed

@@ -86,18 +86,6 @@ def _training_scenario(cfg: TrainConfig, base: Scenario, k: float) -> Scenario:
     return base.replace(attack_k=float(k), attack_target=ATTACK_FIRST)
 
 
-def _act(net, greedy: bool = True):
-    """act(params, key, obs, mask): the most probable available action, or a sample."""
-
-    def act(params, key, obs, mask):
-        logits = ppo.masked_logits(net.apply(params, obs)[0], mask)
-        if greedy:
-            return jnp.argmax(logits, axis=-1)
-        return jax.random.categorical(key, logits)
-
-    return act
-
-
 class Run:
     """One training run in ``out``: fresh or resumed."""
 
@@ -151,7 +139,8 @@ class Run:
     def _test_reward(self, params, k: float, index: int) -> float:
         if self._testers is None:
             self._testers = {
-                n: ev.make_evaluator(_act(self.net), self.cfg.test_episodes, self.scenario.horizon)
+                n: ev.make_evaluator(ppo.policy_fn(self.net, greedy=True),
+                                     self.cfg.test_episodes, self.scenario.horizon)
                 for n in self.cfg.test_av_counts
             }
         rewards = []
@@ -182,7 +171,7 @@ class Run:
 
             bar = tqdm(total=total * steps_per_update, initial=start * steps_per_update,
                        unit="step", unit_scale=True, desc=f"{cfg.algo} seed {cfg.seed}")
-        t0, wall0 = time.perf_counter(), 0.0
+        t0 = time.perf_counter()
         last: dict[str, Any] = {}
         for u in range(start, total):
             runner, metrics = self._update(runner, _training_scenario(cfg, self.scenario, k))

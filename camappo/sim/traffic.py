@@ -57,12 +57,10 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     eon_lane = jnp.concatenate(
         [road.on_lane_all(sc, tr.x, tr.y), road.on_lane_all(sc, ex[-1:], ey[-1:])], axis=0
     )
-    evehicle = jnp.arange(n_v + 1) < n_v
     espeed, etarget = ext(tr.speed, 0.0), ext(tr.target_speed, 0.0)
     ecos, esin = ext(cos_h, 1.0), ext(sin_h, 0.0)
 
-    def gather(values, index):
-        return behaviour.gather(values, index)
+    gather = behaviour.gather
 
     def idm_between(follower, leader):
         """IDM acceleration of entity ``follower`` behind entity ``leader`` (-1: none), [V]."""
