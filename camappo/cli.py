@@ -4,8 +4,9 @@
     camappo simulate [...]       random-policy rollouts: outcomes and throughput
     camappo bench [...]          policy steps per second at several batch sizes
     camappo fidelity [...]       does the fast backend match highway-env?
-    camappo train --algo A --out DIR [...]   train MAPPO / Ad-MAPPO / CA-MAPPO
+    camappo train --algo A --out DIR [...]   train MAPPO / Ad-MAPPO / CA-MAPPO / MAACKTR
     camappo evaluate RUN_DIR [--k K]         the paper's three test scenarios
+    camappo summarize RUN_DIR... [--k K]     evaluate runs; results/summary.json and .md
 
 Scenario fields can be changed on any command with ``--set FIELD=VALUE`` (repeatable), e.g.
 ``--set av_count="(5, 5)" --set attack_target=first-straight --set attack_k=1.0``.
@@ -67,8 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_bench.add_argument("--json", metavar="PATH", help="write the results as JSON")
     _add_scenario(p_bench)
 
-    p_train = sub.add_parser("train", help="train MAPPO / Ad-MAPPO / CA-MAPPO into a run dir")
-    p_train.add_argument("--algo", required=True, choices=["mappo", "ad-mappo", "ca-mappo"])
+    p_train = sub.add_parser("train", help="train MAPPO / Ad-MAPPO / CA-MAPPO / MAACKTR into a run dir")
+    p_train.add_argument("--algo", required=True,
+                         choices=["mappo", "ad-mappo", "ca-mappo", "maacktr"])
     p_train.add_argument("--k-target", type=float, default=None,
                          help="target noise intensity (ad-mappo, ca-mappo)")
     p_train.add_argument("--seed", type=int, default=0)
@@ -76,9 +78,18 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
                          help="training budget in environment decisions")
     p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    p_train.add_argument("--ppo", dest="ppo_overrides", action="append", default=[],
-                         metavar="FIELD=VALUE", help="override a PPOConfig field (repeatable)")
+    p_train.add_argument("--hp", "--ppo", dest="hp_overrides", action="append", default=[],
+                         metavar="FIELD=VALUE",
+                         help="override a field of the learner's config: PPOConfig, or "
+                              "ACKTRConfig for maacktr (repeatable)")
     _add_scenario(p_train)
+
+    p_sum = sub.add_parser("summarize", help="evaluate finished runs and write summary.json/.md")
+    p_sum.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    p_sum.add_argument("--k", type=float, default=5.0, help="noise intensity of the attacks")
+    p_sum.add_argument("--episodes", type=_positive_int, default=100)
+    p_sum.add_argument("--policy", choices=["sample", "greedy"], default="sample")
+    p_sum.add_argument("--out", default="results", help="folder for summary.json and summary.md")
 
     p_eval = sub.add_parser("evaluate", help="evaluate a trained run in the three test scenarios")
     p_eval.add_argument("run_dir")
@@ -115,24 +126,11 @@ def _simulate(args, batch: int, steps: int, seed: int, json_path: str | None) ->
 
 
 def _train(args) -> int:
-    import dataclasses
-
-    from camappo.algos.ppo import PPOConfig
-    from camappo.experiments.train import Run, TrainConfig
+    from camappo.experiments.train import Run, config_from_args
     from camappo.util import scenario_from_overrides
 
-    from camappo.util import parse_overrides
-
-    ppo_over = parse_overrides(args.ppo_overrides)
-    known = {f.name for f in dataclasses.fields(PPOConfig)}
-    for name in ppo_over:
-        if name not in known:
-            raise ScenarioError(f"--ppo {name}=...: unknown PPOConfig field; known: "
-                                f"{', '.join(sorted(known))}")
-    if args.total_env_steps:
-        ppo_over["total_env_steps"] = args.total_env_steps
-    ppo_cfg = dataclasses.replace(PPOConfig(), **ppo_over)
-    cfg = TrainConfig(algo=args.algo, k_target=args.k_target, seed=args.seed, ppo=ppo_cfg)
+    cfg = config_from_args(args.algo, args.k_target, args.seed, args.total_env_steps,
+                           args.hp_overrides)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "
@@ -141,23 +139,16 @@ def _train(args) -> int:
 
 
 def _evaluate(args) -> int:
-    import json
     import os
 
-    from camappo.experiments import evaluate as ev
-    from camappo.algos.ppo import policy_fn
+    from camappo.experiments.summary import evaluate_run
     from camappo.experiments.train import load_policy
-    from camappo.scenario import Scenario
     from camappo.util import atomic_write_text
 
-    net, params, conf = load_policy(args.run_dir)
-    base = Scenario().with_overrides(**{
-        k: tuple(v) if isinstance(v, list) else v for k, v in conf["scenario"].items()
-        if k not in ("attack_k", "attack_target")
-    })
+    load_policy(args.run_dir)  # clear errors for a missing or corrupt run before any work
     greedy = args.policy == "greedy"
-    evaluator = ev.make_evaluator(policy_fn(net, greedy), args.episodes, base.horizon)
-    results = ev.evaluate_scenarios(evaluator, params, base, args.k, args.seed)
+    results = evaluate_run(args.run_dir, args.k, args.episodes, args.policy, args.seed,
+                           cache=False)["results"]
     how = "greedy (argmax of the masked logits)" if greedy else "sampled from the masked logits"
     lines = [f"policy: {how}; K = {args.k}; "
              f"{args.episodes} episodes per scenario; evaluation stream seed {args.seed}",
@@ -173,11 +164,17 @@ def _evaluate(args) -> int:
     table = "\n".join(lines)
     print(table)
     stem = os.path.join(args.run_dir, f"eval_k{args.k:g}_{args.policy}")
-    atomic_write_text(stem + ".json", json.dumps(
-        {"k": args.k, "episodes": args.episodes, "policy": args.policy, "results": results},
-        indent=2) + "\n")
     atomic_write_text(stem + ".md", table + "\n")
     print(f"wrote {stem}.json and {stem}.md")
+    return 0
+
+
+def _summarize(args) -> int:
+    from camappo.experiments.summary import summarize
+
+    rows = summarize(args.run_dirs, args.k, args.out, args.episodes, args.policy)
+    print(f"wrote {len(rows)} rows to {args.out}/summary.json and the table to "
+          f"{args.out}/summary.md")
     return 0
 
 
@@ -275,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
             return _train(args)
         if args.command == "evaluate":
             return _evaluate(args)
+        if args.command == "summarize":
+            return _summarize(args)
     except ScenarioError as err:
         print(f"camappo {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -68,6 +68,56 @@ def test_checkpoint_round_trip_and_policy(tmp_path):
         assert r["episodes"] == 4 and 0 <= r["success_rate"] <= 1
         assert r["success_rate"] + r["collision_rate"] == pytest.approx(1.0)
         assert {"avg_speed_ci95", "avg_reward_ci95", "episode_length"} <= set(r)
+    # summary rows in the results format, the table beside the paper
+    from camappo.experiments.summary import summarize
+
+    rows = summarize([out, str(tmp_path / "unfinished")], 2.0, str(tmp_path / "res"), episodes=3,
+                     progress=False)
+    assert len(rows) == 3 and {r["scenario"] for r in rows} == {"ideal", "attack-first",
+                                                                 "attack-second"}
+    for r in rows:
+        assert {"algo", "k_target", "seed", "scenario", "k", "episodes", "success_rate",
+                "avg_speed", "avg_reward", "collision_rate"} <= set(r)
+        assert r["algo"] == "mappo" and r["k_target"] is None and r["k"] == 2.0
+        assert r["episodes"] == 3 and r["train_env_steps"] == 4 * 16 * 5
+    assert json.load(open(tmp_path / "res" / "summary.json")) == rows
+    md = open(tmp_path / "res" / "summary.md").read()
+    assert "| 2 | mappo | - | ideal | 1 |" in md and "env steps/s" in md
+
+
+def test_maacktr_uses_the_same_run_directory_checkpoints_and_evaluation(tmp_path):
+    from camappo.algos.acktr import ACKTRConfig
+    from camappo.experiments.train import config_from_args
+
+    tiny = ACKTRConfig(num_envs=4, num_steps=8, total_env_steps=4 * 8 * 4, hidden=(16,),
+                       burnin_steps=1)
+    out = str(tmp_path / "acktr")
+    c = TrainConfig(algo="maacktr", acktr=tiny, checkpoint_every=2)
+    run = Run(c, out, progress=False)
+    real, calls = run._update, [0]
+
+    def flaky(runner, sc):
+        calls[0] += 1
+        if calls[0] == 4:
+            raise KeyboardInterrupt
+        return real(runner, sc)
+
+    run._update = flaky
+    with pytest.raises(KeyboardInterrupt):
+        run.train()
+    last = Run(c, out, resume=True, progress=False).train()  # K-FAC state restored from msgpack
+    assert [l["update"] for l in lines(f"{out}/metrics.jsonl")] == [1, 2, 3, 4]
+    assert last["update"] == 4 and np.isfinite(last["loss"])
+    conf = json.load(open(f"{out}/config.json"))["train"]
+    assert conf["algo"] == "maacktr" and "acktr" in conf and "ppo" not in conf
+    net, params, _ = load_policy(out)
+    assert cli.main(["evaluate", out, "--k", "1", "--episodes", "2"]) == 0
+    # the CLI's learner overrides go to the learner of the algorithm, and are checked
+    assert config_from_args("maacktr", None, 0, None, ["kl_clip=0.002"]).acktr.kl_clip == 0.002
+    with pytest.raises(ScenarioError, match="clip_eps"):
+        config_from_args("maacktr", None, 0, None, ["clip_eps=0.1"])
+    with pytest.raises(ScenarioError, match="k_target"):
+        TrainConfig(algo="maacktr", k_target=3.0)
 
 
 def test_missing_and_corrupt_checkpoints_give_clear_errors(tmp_path, capsys):

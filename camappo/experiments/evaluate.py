@@ -33,6 +33,14 @@ def train_key(seed: int):
     return jax.random.fold_in(jax.random.key(seed), TRAIN_STREAM)
 
 
+def scenario_of(conf: dict[str, Any]) -> Scenario:
+    """The scenario a run was trained in (its config.json), without its attack settings."""
+    return Scenario().with_overrides(**{
+        k: tuple(v) if isinstance(v, list) else v for k, v in conf["scenario"].items()
+        if k not in ("attack_k", "attack_target")
+    })
+
+
 def make_evaluator(act: Callable, episodes: int, horizon: int):
     """A jitted (key, net_params, scenario) -> per-episode metrics.
 

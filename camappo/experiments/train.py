@@ -1,4 +1,4 @@
-"""Training runs: ``camappo train --algo {mappo,ad-mappo,ca-mappo} --k-target K --seed S --out DIR``.
+"""Training runs: ``camappo train --algo {mappo,ad-mappo,ca-mappo,maacktr} [--k-target K] --seed S --out DIR``.
 
 A run directory holds ``config.json`` (everything resolved), ``metrics.jsonl`` (one line per
 update), ``checkpoints/latest.msgpack`` (written atomically every ``checkpoint_every`` updates;
@@ -10,6 +10,8 @@ dropping metric lines written after it, so no finished work is lost or counted t
   the start; CA-MAPPO with that attack at the curriculum's K (Algorithm 1): every
   ``test_every`` updates the greedy policy is tested for ``test_episodes`` episodes with each
   number of AVs in ``test_av_counts`` at the current K, and K rises on a new best average reward.
+- MAACKTR trains without noise, with the K-FAC learner of ``camappo.algos.acktr``; everything
+  else (run directory, metrics, checkpoints, resume, evaluation) is the same code.
 """
 
 from __future__ import annotations
@@ -26,13 +28,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from camappo.algos import ppo
+from camappo.algos import acktr, ppo
+from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.experiments import evaluate as ev
 from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, Scenario, ScenarioError, require_ints
 from camappo.util import atomic_write_bytes, atomic_write_text
 
-ALGOS = ("mappo", "ad-mappo", "ca-mappo")
+ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr")
+NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 
 
 class CheckpointError(RuntimeError):
@@ -42,12 +46,15 @@ class CheckpointError(RuntimeError):
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     algo: str = "mappo"
-    """mappo (no noise), ad-mappo (attack at K_target throughout), ca-mappo (curriculum)."""
+    """mappo, maacktr (no noise), ad-mappo (attack at K_target throughout), ca-mappo (curriculum)."""
     k_target: float | None = None
-    """Target noise intensity (required for ad-mappo and ca-mappo; must be None for mappo)."""
+    """Target noise intensity (required for ad-mappo and ca-mappo; None for mappo and maacktr)."""
     seed: int = 0
     """Seed of the training stream (network init, environments, sampling)."""
     ppo: ppo.PPOConfig = ppo.PPOConfig()
+    """Hyperparameters of the PPO family (mappo, ad-mappo, ca-mappo)."""
+    acktr: acktr.ACKTRConfig = acktr.ACKTRConfig()
+    """Hyperparameters of maacktr."""
     curriculum: CurriculumConfig | None = None
     """CA-MAPPO's K0 and dK (k_target is taken from k_target)."""
     test_every: int = 10
@@ -62,9 +69,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ScenarioError(f"algo={self.algo!r} is invalid: allowed {', '.join(ALGOS)}")
-        if self.algo == "mappo" and self.k_target is not None:
-            raise ScenarioError("k_target is invalid for mappo (it trains without noise): omit it")
-        if self.algo != "mappo":
+        if self.algo in NOISELESS and self.k_target is not None:
+            raise ScenarioError(f"k_target is invalid for {self.algo} (it trains without noise): "
+                                "omit it")
+        if self.algo not in NOISELESS:
             k = self.k_target
             if not isinstance(k, (int, float)) or not math.isfinite(k) or k < 0:
                 raise ScenarioError(f"k_target={k!r} is invalid: {self.algo} needs a finite K >= 0")
@@ -76,12 +84,43 @@ class TrainConfig:
                                                    k_target=self.k_target)
         return dataclasses.replace(base, k_target=float(self.k_target))
 
+    @property
+    def learner(self):
+        """The active learner's hyperparameters."""
+        return self.acktr if self.algo == "maacktr" else self.ppo
+
+    @property
+    def learner_module(self):
+        return acktr if self.algo == "maacktr" else ppo
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(self)
+        out.pop("ppo" if self.algo == "maacktr" else "acktr")  # only the learner that runs
+        return out
+
+
+def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
+                     overrides=()) -> TrainConfig:
+    """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
+    the learner's config (PPOConfig, or ACKTRConfig for maacktr)."""
+    from camappo.util import parse_overrides
+
+    base = TrainConfig(algo=algo, k_target=k_target, seed=seed)
+    learner = base.learner
+    over = parse_overrides(list(overrides))
+    known = {f.name for f in dataclasses.fields(learner)}
+    for name in over:
+        if name not in known:
+            raise ScenarioError(f"{name}=...: unknown {type(learner).__name__} field; known: "
+                                f"{', '.join(sorted(known))}")
+    if total_env_steps:
+        over["total_env_steps"] = total_env_steps
+    field = "acktr" if algo == "maacktr" else "ppo"
+    return dataclasses.replace(base, **{field: dataclasses.replace(learner, **over)})
 
 
 def _training_scenario(cfg: TrainConfig, base: Scenario, k: float) -> Scenario:
-    if cfg.algo == "mappo":
+    if cfg.algo in NOISELESS:
         return base.replace(attack_k=0.0, attack_target=ATTACK_NONE)
     return base.replace(attack_k=float(k), attack_target=ATTACK_FIRST)
 
@@ -100,24 +139,37 @@ class Run:
         if not resume and os.path.exists(self.ckpt_path):
             raise ScenarioError(f"out={out!r} already holds a run: pass --resume or a new folder")
         self.resume = resume
-        self.net, _, self._init, self._update = ppo.make_update(cfg.ppo, self.scenario)
+        self.net, _, self._init, self._update = cfg.learner_module.make_update(cfg.learner,
+                                                                              self.scenario)
         self.curriculum = Curriculum(cfg.curriculum_config()) if cfg.algo == "ca-mappo" else None
         self._testers = None
 
     # -- persistence ------------------------------------------------------------------------
-    def _save(self, runner: ppo.RunnerState) -> None:
+    def _save(self, runner: RunnerState) -> None:
+        # The runner as its list of leaves (works for any optimizer state, kfac-jax's included);
+        # msgpack of arrays executes no code when loaded.
+        leaves = jax.tree_util.tree_leaves(runner._replace(key=jax.random.key_data(runner.key)))
         state = {
-            "runner": serialization.to_state_dict(runner._replace(key=jax.random.key_data(runner.key))),
+            "leaves": {str(i): np.asarray(leaf) for i, leaf in enumerate(jax.device_get(leaves))},
             "curriculum": self.curriculum.state_dict() if self.curriculum else {},
         }
-        atomic_write_bytes(self.ckpt_path, serialization.msgpack_serialize(jax.device_get(state)))
+        atomic_write_bytes(self.ckpt_path, serialization.msgpack_serialize(state))
 
-    def _load(self, template: ppo.RunnerState) -> ppo.RunnerState:
+    def _load(self, template: RunnerState) -> RunnerState:
+        shaped = template._replace(key=jax.random.key_data(template.key))
+        t_leaves, treedef = jax.tree_util.tree_flatten(shaped)
         try:
             with open(self.ckpt_path, "rb") as f:
                 raw = serialization.msgpack_restore(f.read())
-            shaped = template._replace(key=jax.random.key_data(template.key))
-            runner = serialization.from_state_dict(shaped, raw["runner"])
+            stored = raw["leaves"]
+            if len(stored) != len(t_leaves):
+                raise ValueError(f"{len(stored)} arrays, this configuration has {len(t_leaves)}")
+            leaves = []
+            for i, t in enumerate(t_leaves):
+                value = np.asarray(stored[str(i)])
+                if value.shape != np.shape(t):
+                    raise ValueError(f"array {i} has shape {value.shape}, expected {np.shape(t)}")
+                leaves.append(jnp.asarray(value, dtype=jnp.asarray(t).dtype))
         except FileNotFoundError:
             raise CheckpointError(f"checkpoint {self.ckpt_path} is missing") from None
         except Exception as err:  # msgpack / structure errors: say which file and why
@@ -126,7 +178,8 @@ class Run:
             ) from None
         if self.curriculum and raw.get("curriculum"):
             self.curriculum.load_state_dict(raw["curriculum"])
-        return runner._replace(key=jax.random.wrap_key_data(jnp.asarray(runner.key)))
+        runner = jax.tree_util.tree_unflatten(treedef, leaves)
+        return runner._replace(key=jax.random.wrap_key_data(runner.key))
 
     def _trim_metrics(self, upto: int) -> None:
         if not os.path.exists(self.metrics_path):
@@ -163,8 +216,8 @@ class Run:
             runner = self._load(runner)
             self._trim_metrics(int(runner.update))
         k = self.curriculum.k if self.curriculum else (cfg.k_target or 0.0)
-        steps_per_update = cfg.ppo.num_envs * cfg.ppo.num_steps
-        start, total = int(runner.update), cfg.ppo.num_updates
+        steps_per_update = cfg.learner.steps_per_update
+        start, total = int(runner.update), cfg.learner.num_updates
         bar = None
         if self.progress:
             from tqdm import tqdm
@@ -201,16 +254,23 @@ class Run:
         return last
 
 
-def load_policy(run_dir: str, hidden: tuple[int, ...] | None = None):
-    """(net, params) of a finished run's ``policy.msgpack`` (or its latest checkpoint)."""
+def load_policy(run_dir: str):
+    """(net, params, config dict) of a finished run's ``policy.msgpack``."""
     cfg_path = os.path.join(run_dir, "config.json")
     if not os.path.exists(cfg_path):
         raise CheckpointError(f"{run_dir!r} is not a run directory: no config.json")
-    with open(cfg_path) as f:
-        conf = json.load(f)
-    hidden = tuple(hidden or conf["train"]["ppo"]["hidden"])
-    net = ppo.ActorCritic(hidden)
-    template = net.init(jax.random.key(0), jnp.zeros((conf["scenario"]["obs_vehicles"], 5)))
+    try:
+        with open(cfg_path) as f:
+            conf = json.load(f)
+        train = conf["train"]
+        learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
+        net = make_network(ppo.PPOConfig(hidden=tuple(learner["hidden"]),
+                                         central_critic=bool(learner.get("central_critic"))))
+        sc = conf["scenario"]
+        obs = jnp.zeros((sc["av_count"][1], sc["obs_vehicles"], 5))
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
+    template = net.init(jax.random.key(0), obs)
     path = os.path.join(run_dir, "policy.msgpack")
     if not os.path.exists(path):
         raise CheckpointError(f"{path} is missing: the run has not finished (resume it first)")

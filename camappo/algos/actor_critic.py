@@ -1,0 +1,280 @@
+"""What every learner here shares: the networks, the rollout, GAE and the episode metrics.
+
+MAPPO (``ppo.py``) and MAACKTR (``acktr.py``) differ only in how they turn a rollout into a
+parameter update; the actor-critic they train, the way they collect experience from the vmapped
+auto-resetting fast environment and the advantages they compute are defined once, here.
+
+- ``ActorCritic``: one actor and one critic shared by all AVs (parameter sharing), each AV acting
+  on its own observation [N, 5] (decentralised execution). With ``central_critic`` the critic sees
+  the observations of every AV slot of the episode (centralised training), the actor never does.
+- ``make_rollout``: ``num_steps`` decisions of ``num_envs`` environments under ``lax.scan``, with
+  action masks on the logits, rewards scaled for learning only, the bootstrap value of the final
+  observation at truncations (time limits) but not at collisions, and GAE (Eq. 12).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from camappo.envs import wrappers
+from camappo.scenario import N_ACTIONS, Scenario, ScenarioError, require_ints
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Fields every learner has (its own dataclass inherits them, with its own defaults)."""
+
+    num_envs: int = 64
+    """Environments stepped in parallel (vmapped)."""
+    num_steps: int = 128
+    """Decisions per environment per rollout (the rollout is num_envs * num_steps decisions)."""
+    total_env_steps: int = 2_000_000
+    """Training budget in environment decisions (all environments together)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda (Eq. 12); 1 gives Monte-Carlo / n-step returns."""
+    reward_scale: float = 20.0
+    """Rewards are divided by this for learning only (MARL_CAVs); reports stay unscaled."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer widths of the actor and of the critic."""
+    central_critic: bool = False
+    """Critic on the observations of all AVs of the episode (the paper's default is False)."""
+
+    def __post_init__(self) -> None:
+        require_ints(self, ("num_envs", "num_steps", "total_env_steps"))
+        for name in ("gamma", "gae_lambda"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ScenarioError(f"{name}={value!r} is invalid: must be in [0, 1]")
+        positive(self, ("reward_scale",))
+        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ScenarioError(f"hidden={self.hidden!r} is invalid: positive integer widths")
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, self.total_env_steps // self.steps_per_update)
+
+
+def positive(cfg, names, allow_zero: bool = False) -> None:
+    """Validate finite numbers > 0 (>= 0 with ``allow_zero``), naming the field."""
+    for name in names:
+        value = getattr(cfg, name)
+        ok = isinstance(value, (int, float)) and math.isfinite(value)
+        ok = ok and (value >= 0 if allow_zero else value > 0)
+        if not ok:
+            bound = ">= 0" if allow_zero else "> 0"
+            raise ScenarioError(f"{name}={value!r} is invalid: must be a finite number {bound}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------
+class MLP(nn.Module):
+    hidden: tuple[int, ...]
+    out: int
+    out_scale: float
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+class ActorCritic(nn.Module):
+    """Actor logits [.., A, 5] and critic values [.., A] from the AVs' observations [.., A, N, 5].
+
+    The actor reads each AV's own rows; the critic too, unless ``central_critic``, when every AV's
+    value also sees the (flattened) observations of all A slots, its own first.
+    """
+
+    hidden: tuple[int, ...]
+    central_critic: bool = False
+
+    @nn.compact
+    def __call__(self, obs):
+        own = obs.reshape(obs.shape[:-2] + (-1,))  # [.., A, N * 5]
+        logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
+        critic_in = own
+        if self.central_critic:
+            n = own.shape[-2]
+            # Row i: AV i's rows, then the others' in slot order (rolled so "self" comes first).
+            rolled = jnp.stack([jnp.roll(own, -i, axis=-2) for i in range(n)], axis=-3)
+            critic_in = rolled.reshape(rolled.shape[:-2] + (-1,))
+        value = MLP(self.hidden, 1, 1.0, name="critic")(critic_in)[..., 0]
+        return logits, value
+
+
+def make_network(cfg: RolloutConfig) -> ActorCritic:
+    return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic))
+
+
+def masked_logits(logits, mask):
+    """Impossible actions get a logit of -1e9: never sampled, no gradient."""
+    return jnp.where(mask, logits, -1e9)
+
+
+def log_prob(logits, action):
+    return jnp.take_along_axis(jax.nn.log_softmax(logits), action[..., None], -1)[..., 0]
+
+
+def weighted_mean(x, weight):
+    return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def entropy(logits, mask):
+    logp = jax.nn.log_softmax(logits)
+    return -jnp.sum(jnp.where(mask, jnp.exp(logp) * logp, 0.0), axis=-1)
+
+
+def normalised(adv, weight):
+    """Advantages standardised over the present AVs of a batch."""
+    mean = weighted_mean(adv, weight)
+    std = jnp.sqrt(weighted_mean((adv - mean) ** 2, weight) + 1e-8)
+    return (adv - mean) / std
+
+
+def gae(rewards, values, next_values, dones, truncated_values, truncs, gamma, lam):
+    """Generalised advantage estimation over a [T, ...] rollout (Eq. 12).
+
+    ``values[t]`` is V(s_t); ``next_values[t]`` V(s_{t+1}) (the next state in the rollout, which
+    is a fresh episode after a done); ``dones[t]`` ends the episode at t (terminated or
+    truncated); ``truncated_values[t]`` is V(final observation) and ``truncs[t]`` flags a time
+    limit, through which the target bootstraps. Returns (advantages, returns).
+    """
+    not_done = 1.0 - dones
+    bootstrap = gamma * (not_done * next_values + truncs * truncated_values)
+    deltas = rewards + bootstrap - values
+
+    def back(carry, x):
+        delta, nd = x
+        carry = delta + gamma * lam * nd * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(deltas[0]), (deltas, not_done), reverse=True)
+    return adv, adv + values
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollout
+# ---------------------------------------------------------------------------------------------
+class Transition(NamedTuple):
+    obs: jnp.ndarray  # [E, A, N, 5]
+    mask: jnp.ndarray  # [E, A, 5] action masks
+    agent: jnp.ndarray  # [E, A] AV present
+    action: jnp.ndarray  # [E, A]
+    logp: jnp.ndarray  # [E, A]
+    value: jnp.ndarray  # [E, A]
+    reward: jnp.ndarray  # [E, A] scaled regional reward
+    done: jnp.ndarray  # [E]
+    trunc: jnp.ndarray  # [E]
+    final_value: jnp.ndarray  # [E, A] V(final observation)
+    episode: dict  # finished-episode statistics (wrappers.step)
+
+
+class RunnerState(NamedTuple):
+    params: Any
+    opt_state: Any
+    env_state: Any
+    obs: jnp.ndarray
+    mask: jnp.ndarray
+    agent: jnp.ndarray
+    key: jnp.ndarray
+    update: jnp.ndarray  # int, updates done
+
+
+class Rollout(NamedTuple):
+    traj: Transition  # [T, E, ...]
+    advantages: jnp.ndarray  # [T, E, A]
+    targets: jnp.ndarray  # [T, E, A] value targets
+
+
+def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
+    """(reset(key, params, opt_state) -> RunnerState, rollout(runner, scenario) -> (runner, Rollout)).
+
+    Neither function is jitted here: each learner jits them inside its own update.
+    """
+    n_av = env_params.max_avs
+    v_reset = jax.vmap(wrappers.reset, in_axes=(0, None))
+    v_step = jax.vmap(wrappers.step, in_axes=(0, 0, 0, None))
+    v_mask = jax.vmap(wrappers.action_mask, in_axes=(0, None))
+
+    def reset(key, params, opt_state) -> RunnerState:
+        k_env, k_run = jax.random.split(key)
+        obs, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), env_params)
+        agent = env_state.env.traffic.present[:, :n_av]
+        return RunnerState(params, opt_state, env_state, obs, v_mask(env_state, env_params),
+                           agent, k_run, jnp.zeros((), jnp.int32))
+
+    def rollout(runner: RunnerState, scenario: Scenario):
+        def env_step(r: RunnerState, _):
+            key, k_act, k_env = jax.random.split(r.key, 3)
+            logits, value = net.apply(r.params, r.obs)
+            logits = masked_logits(logits, r.mask)
+            action = jax.random.categorical(k_act, logits)
+            obs, env_state, reward, done, info = v_step(
+                jax.random.split(k_env, cfg.num_envs), r.env_state, action, scenario
+            )
+            _, final_value = net.apply(r.params, info["final_obs"])
+            t = Transition(
+                obs=r.obs, mask=r.mask, agent=r.agent, action=action,
+                logp=log_prob(logits, action), value=value, reward=reward / cfg.reward_scale,
+                done=done.astype(jnp.float32), trunc=info["truncated"].astype(jnp.float32),
+                final_value=final_value, episode=info["episode"],
+            )
+            agent = env_state.env.traffic.present[:, :n_av]
+            r = r._replace(env_state=env_state, obs=obs, mask=info["action_mask"], agent=agent,
+                           key=key)
+            return r, t
+
+        runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
+        _, last_value = net.apply(runner.params, runner.obs)
+        next_values = jnp.concatenate([traj.value[1:], last_value[None]], axis=0)
+        adv, targets = gae(traj.reward, traj.value, next_values, traj.done[..., None],
+                           traj.final_value, traj.trunc[..., None], cfg.gamma, cfg.gae_lambda)
+        return runner, Rollout(traj, adv, targets)
+
+    return reset, rollout
+
+
+def episode_metrics(traj: Transition, scenario: Scenario) -> dict[str, jnp.ndarray]:
+    """Means over the episodes that finished during a rollout (unscaled), and the current K."""
+    ep = traj.episode
+    finished = ep["done"].astype(jnp.float32)
+    n_done = jnp.sum(finished)
+
+    def mean(x):
+        return jnp.sum(x * finished) / jnp.maximum(n_done, 1)
+
+    return {
+        "episodes": n_done,
+        "episode_return": mean(ep["return"]),
+        "episode_avg_speed": mean(ep["avg_speed"]),
+        "episode_success": mean(ep["success"]),
+        "episode_length": mean(ep["length"]),
+        "k": jnp.asarray(scenario.attack_k, jnp.float32),
+    }
+
+
+def policy_fn(net: ActorCritic, greedy: bool = False):
+    """act(params, key, obs [.., A, N, 5], mask [.., A, 5]) -> actions [.., A]: a sample from
+    the masked logits, or with ``greedy`` the most probable available action (key unused)."""
+
+    def act(params, key, obs, mask):
+        logits = masked_logits(net.apply(params, obs)[0], mask)
+        if greedy:
+            return jnp.argmax(logits, axis=-1)
+        return jax.random.categorical(key, logits)
+
+    return act

@@ -1,0 +1,158 @@
+"""Results from run directories: ``summary.json`` rows and a markdown table beside the paper.
+
+``camappo summarize RUN_DIR [RUN_DIR ...] --k K --out DIR`` evaluates every finished run that
+has no evaluation at K yet (``camappo evaluate``'s protocol, written into the run directory),
+then writes ``DIR/summary.json``: a list of rows with the fields
+
+    algo, k_target (null when trained without noise), seed, scenario, k, episodes,
+    success_rate, avg_speed, avg_reward, collision_rate
+
+(plus the 95% half-widths, the episode length and the policy's action choice), and
+``DIR/summary.md``: per algorithm and scenario the mean over seeds with a 95% interval across
+seeds, beside the paper's number where the paper has one (``paper_tables.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+from camappo.util import atomic_write_text
+
+FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
+PAPER_TABLE = {1.0: "table3_k1", 3.0: "table4_k3", 5.0: "table5_k5"}
+ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
+
+
+def eval_path(run_dir: str, k: float, policy: str) -> str:
+    return os.path.join(run_dir, f"eval_k{k:g}_{policy}.json")
+
+
+def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
+                 seed: int = 0, cache: bool = True) -> dict[str, Any]:
+    """The three-scenario evaluation of one run, written to ``eval_k{K}_{policy}.json`` in the
+    run directory (reused when ``cache`` and it holds the same number of episodes and seed)."""
+    from camappo.algos.actor_critic import policy_fn
+    from camappo.experiments import evaluate as ev
+    from camappo.experiments.train import load_policy
+
+    path = eval_path(run_dir, k, policy)
+    if os.path.exists(path):
+        with open(path) as f:
+            cached = json.load(f)
+        if cache and cached.get("episodes") == episodes and cached.get("seed", 0) == seed:
+            return cached
+    net, params, conf = load_policy(run_dir)
+    base = ev.scenario_of(conf)
+    evaluator = ev.make_evaluator(policy_fn(net, policy == "greedy"), episodes, base.horizon)
+    results = ev.evaluate_scenarios(evaluator, params, base, k, seed)
+    out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "results": results}
+    atomic_write_text(path, json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def training_time(run_dir: str) -> dict[str, float]:
+    """Wall time, env steps and env steps/s of a run (its last metrics line; a resumed run's
+    wall time counts the last session only)."""
+    last: dict[str, Any] = {}
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                if line.strip():
+                    last = json.loads(line)
+    return {"train_env_steps": last.get("env_steps"), "train_wall_s": last.get("wall_s"),
+            "train_steps_per_s": last.get("steps_per_s")}
+
+
+def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
+    with open(os.path.join(run_dir, "config.json")) as f:
+        train = json.load(f)["train"]
+    timing = training_time(run_dir)
+    rows = []
+    for scenario, r in evaluation["results"].items():
+        row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
+               "scenario": scenario, "k": evaluation["k"], "episodes": r["episodes"],
+               "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
+        for name in FIELDS + ("episode_length",):
+            row[name] = r[name]
+            row[name + "_ci95"] = r[name + "_ci95"]
+        rows.append(row | timing)
+    return rows
+
+
+PAPER_TABLES = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data",
+                            "paper_tables.json")
+
+
+def load_paper(path: str | None = None) -> dict[str, Any]:
+    """The paper's Tables 2-5 (``camappo/data/paper_tables.json`` unless ``path``)."""
+    with open(path or PAPER_TABLES) as f:
+        return json.load(f)
+
+
+def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
+    """Mean over seeds ± 95% interval across seeds (t-free 1.96 s / sqrt(n)), paper in brackets."""
+    groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r["algo"], r["k_target"], r["k"], r["scenario"])].append(r)
+
+    def order(key):
+        algo, kt, k, sc = key
+        return (k, ALGO_ORDER.index(algo) if algo in ALGO_ORDER else 99, kt or 0.0,
+                ("ideal", "attack-first", "attack-second").index(sc))
+
+    lines = ["| eval K | algorithm | K_target | scenario | seeds | success rate | avg. speed [m/s] "
+             "| avg. reward | collision rate |", "|---|---|---|---|---|---|---|---|---|"]
+    for key in sorted(groups, key=order):
+        algo, kt, k, sc = key
+        g = groups[key]
+        ref = paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
+        cells = []
+        for name in FIELDS:
+            v = np.array([r[name] for r in g], np.float64)
+            half = 1.96 * v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0
+            cell = f"{v.mean():.2f} ± {half:.2f}"
+            if name in ref:
+                cell += f" ({ref[name]:g})"
+            cells.append(cell)
+        kt_s = "-" if kt is None else f"{kt:g}"
+        lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Mean over seeds ± 95% interval across seeds; the paper's number in brackets "
+                 "(its Tables 3-5, where it has the cell).")
+    lines += ["", "| run | env steps | training wall time [s] | env steps/s |", "|---|---|---|---|"]
+    seen = set()
+    for r in rows:
+        if r["run"] in seen or r.get("train_wall_s") is None:
+            continue
+        seen.add(r["run"])
+        lines.append(f"| {r['run']} | {r['train_env_steps']:,} | {r['train_wall_s']:.0f} | "
+                     f"{r['train_steps_per_s']:,.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 100,
+              policy: str = "sample", paper_path: str | None = None,
+              progress: bool = True) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for run_dir in run_dirs:
+        if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
+            if progress:
+                print(f"skip {run_dir}: not finished (no policy.msgpack)")
+            continue
+        evaluation = evaluate_run(run_dir, k, episodes, policy)
+        rows.extend(rows_of(run_dir, evaluation))
+        if progress:
+            best = evaluation["results"]
+            print(f"{run_dir}: " + ", ".join(
+                f"{s} {r['success_rate']:.2f}" for s, r in best.items()))
+    os.makedirs(out, exist_ok=True)
+    atomic_write_text(os.path.join(out, "summary.json"), json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(os.path.join(out, "summary.md"), markdown(rows, load_paper(paper_path)))
+    return rows
