@@ -1,12 +1,15 @@
 """The ``camappo`` command line.
 
-    camappo run                  the main job (for now: random-policy simulation statistics)
+    camappo run                  the main job: the quick reproduction into runs/quick
     camappo simulate [...]       random-policy rollouts: outcomes and throughput
     camappo bench [...]          policy steps per second at several batch sizes
     camappo fidelity [...]       does the fast backend match highway-env?
     camappo train --algo A --out DIR [...]   train MAPPO / Ad-MAPPO / CA-MAPPO / MAACKTR
     camappo evaluate RUN_DIR [--k K]         the paper's three test scenarios
     camappo summarize RUN_DIR... [--k K]     evaluate runs; results/summary.json and .md
+    camappo render RUN_DIR --out ep.gif      an animation of one episode
+    camappo reproduce --preset quick|paper   the paper's grid, evaluated, with REPORT.md
+    camappo report DIR                       rebuild a reproduction's report
 
 Scenario fields can be changed on any command with ``--set FIELD=VALUE`` (repeatable), e.g.
 ``--set av_count="(5, 5)" --set attack_target=first-straight --set attack_k=1.0``.
@@ -42,8 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="camappo", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p_run = sub.add_parser("run", help="the main job with its embedded defaults")
-    _add_scenario(p_run)
+    sub.add_parser("run", help="the main job: the quick reproduction (reproduce --preset quick)")
 
     p_sim = sub.add_parser("simulate", help="random-policy rollouts: outcomes and throughput")
     p_sim.add_argument("--batch", type=_positive_int, default=256, help="parallel environments")
@@ -83,6 +85,24 @@ def build_parser() -> argparse.ArgumentParser:
                          help="override a field of the learner's config: PPOConfig, or "
                               "ACKTRConfig for maacktr (repeatable)")
     _add_scenario(p_train)
+
+    p_render = sub.add_parser("render", help="a GIF/MP4 of one episode of a trained policy")
+    p_render.add_argument("run_dir")
+    p_render.add_argument("--scenario", default="ideal",
+                          choices=["ideal", "attack-first", "attack-second"])
+    p_render.add_argument("--k", type=float, default=1.0, help="noise intensity of the attack")
+    p_render.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
+    p_render.add_argument("--policy", choices=["sample", "greedy"], default="sample")
+    p_render.add_argument("--fps", type=_positive_int, default=5)
+    p_render.add_argument("--out", default="episode.gif", help="output file (.gif or .mp4)")
+
+    p_rep = sub.add_parser("reproduce", help="the paper's grid: train, evaluate, report")
+    p_rep.add_argument("--preset", choices=["quick", "paper"], default="quick")
+    p_rep.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
+    p_rep.add_argument("--executor", choices=["local"], default="local")
+
+    p_report = sub.add_parser("report", help="REPORT.md, summary.json and figures of a reproduction")
+    p_report.add_argument("out", help="a reproduction's folder")
 
     p_sum = sub.add_parser("summarize", help="evaluate finished runs and write summary.json/.md")
     p_sum.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
@@ -169,6 +189,36 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _render(args) -> int:
+    from camappo.experiments.render import render_run
+
+    info = render_run(args.run_dir, args.out, args.scenario, args.k, args.seed,
+                      args.policy == "greedy", args.fps)
+    print(f"wrote {info['out']}: {info['frames']} frames of {info['size'][0]}x{info['size'][1]}, "
+          f"episode ended: {info['outcome']}")
+    return 0
+
+
+def _reproduce(args) -> int:
+    from camappo.experiments.reproduce import reproduce
+
+    out = args.out or f"runs/{args.preset}"
+    result = reproduce(args.preset, out, args.executor)
+    print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/REPORT.md")
+    return 1 if result["failures"] else 0
+
+
+def _report(args) -> int:
+    import os
+
+    from camappo.experiments.report import report
+
+    if not os.path.isdir(os.path.join(args.out, "trials")):
+        raise ScenarioError(f"out={args.out!r} is invalid: no trials/ folder (not a reproduction)")
+    report(args.out)
+    return 0
+
+
 def _summarize(args) -> int:
     from camappo.experiments.summary import summarize
 
@@ -223,9 +273,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "run":
-            print("camappo main job: random-policy simulation of the merge scenario "
-                  "(training arrives with the learning issue)")
-            return _simulate(args, batch=256, steps=400, seed=0, json_path="runs/simulate.json")
+            print("camappo main job: the quick reproduction of the paper's study (small "
+                  "budgets; `camappo reproduce --preset paper` is the full one) into runs/quick")
+            args.preset, args.out, args.executor = "quick", "runs/quick", "local"
+            return _reproduce(args)
         if args.command == "simulate":
             return _simulate(args, args.batch, args.steps, args.seed, args.json)
         if args.command == "bench":
@@ -274,6 +325,12 @@ def main(argv: list[str] | None = None) -> int:
             return _evaluate(args)
         if args.command == "summarize":
             return _summarize(args)
+        if args.command == "render":
+            return _render(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
+        if args.command == "report":
+            return _report(args)
     except ScenarioError as err:
         print(f"camappo {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -1,7 +1,8 @@
 """Top-down RGB frames of the merge scenario, from plain per-vehicle arrays (any backend).
 
 Lanes grey with white lines, the ramp and its obstacle, AVs blue, HDVs yellow, crashed vehicles
-red, the attacked AV outlined in magenta. The view follows the AVs' mean x.
+red, the attacked AV outlined in magenta and, optionally, where its noisy observation puts the
+vehicles it sees ("ghosts", magenta outlines). The view follows the AVs' mean x.
 """
 
 from __future__ import annotations
@@ -22,9 +23,13 @@ AV_COLOUR, HDV_COLOUR, CRASH_COLOUR = (50, 110, 230), (230, 190, 40), (220, 40, 
 ROAD_COLOUR, LINE_COLOUR, GRASS = (90, 90, 90), (235, 235, 235), (100, 160, 90)
 
 
+GHOST_COLOUR = (230, 0, 230)
+
+
 def render_frame(sc: Scenario, x, y, heading, present, is_av, crashed, attacked=None,
-                 centre_x: float | None = None) -> np.ndarray:
-    """An [HEIGHT, WIDTH, 3] uint8 image."""
+                 centre_x: float | None = None, ghosts=None, caption: str = "") -> np.ndarray:
+    """An [HEIGHT, WIDTH, 3] uint8 image; ``ghosts`` is an optional [G, 2] array of believed
+    (x, y) positions, drawn as outlined boxes; ``caption`` is written in the top-left corner."""
     x, y, heading = (np.asarray(a, float) for a in (x, y, heading))
     present, is_av, crashed = (np.asarray(a, bool) for a in (present, is_av, crashed))
     if centre_x is None:
@@ -65,6 +70,10 @@ def render_frame(sc: Scenario, x, y, heading, present, is_av, crashed, attacked=
         colour = CRASH_COLOUR if crashed[i] else (AV_COLOUR if is_av[i] else HDV_COLOUR)
         outline = (230, 0, 230) if i < attacked.size and attacked[i] else (20, 20, 20)
         draw.polygon([to_img(a, b) for a, b in corners], fill=colour, outline=outline)
+    for gx, gy in np.asarray(ghosts if ghosts is not None else np.zeros((0, 2)), float):
+        draw.rectangle([to_img(gx - hl, gy - hw), to_img(gx + hl, gy + hw)], outline=GHOST_COLOUR)
+    if caption:
+        draw.text((4, 2), caption, fill=(255, 255, 255))
     return np.asarray(img, dtype=np.uint8)
 
 

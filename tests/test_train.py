@@ -83,6 +83,17 @@ def test_checkpoint_round_trip_and_policy(tmp_path):
     assert json.load(open(tmp_path / "res" / "summary.json")) == rows
     md = open(tmp_path / "res" / "summary.md").read()
     assert "| 2 | mappo | - | ideal | 1 |" in md and "env steps/s" in md
+    # an animation of one attacked episode: one frame per decision (plus the start), all one size
+    from PIL import Image
+
+    gif = str(tmp_path / "ep.gif")
+    assert cli.main(["render", out, "--scenario", "attack-first", "--k", "5", "--out", gif]) == 0
+    with Image.open(gif) as im:
+        n_frames, size = im.n_frames, im.size
+    from camappo.render import HEIGHT, WIDTH
+
+    assert size == (WIDTH, HEIGHT) and 2 <= n_frames <= 101
+    assert cli.main(["render", out, "--out", str(tmp_path / "ep.avi")]) == 2
 
 
 def test_maacktr_uses_the_same_run_directory_checkpoints_and_evaluation(tmp_path):

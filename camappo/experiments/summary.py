@@ -27,6 +27,10 @@ from camappo.util import atomic_write_text
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
 PAPER_TABLE = {1.0: "table3_k1", 3.0: "table4_k3", 5.0: "table5_k5"}
 ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
+SCENARIO_ORDER = ("ideal", "attack-first", "attack-second")
+
+
+_EVALUATORS: dict[tuple, Any] = {}
 
 
 def eval_path(run_dir: str, k: float, policy: str) -> str:
@@ -49,7 +53,11 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
             return cached
     net, params, conf = load_policy(run_dir)
     base = ev.scenario_of(conf)
-    evaluator = ev.make_evaluator(policy_fn(net, policy == "greedy"), episodes, base.horizon)
+    key = (net, policy, episodes, base.horizon)
+    if key not in _EVALUATORS:  # one compilation per network shape, not per run and K
+        _EVALUATORS[key] = ev.make_evaluator(policy_fn(net, policy == "greedy"), episodes,
+                                             base.horizon)
+    evaluator = _EVALUATORS[key]
     results = ev.evaluate_scenarios(evaluator, params, base, k, seed)
     out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "results": results}
     atomic_write_text(path, json.dumps(out, indent=2) + "\n")
@@ -96,16 +104,34 @@ def load_paper(path: str | None = None) -> dict[str, Any]:
         return json.load(f)
 
 
-def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
-    """Mean over seeds ± 95% interval across seeds (t-free 1.96 s / sqrt(n)), paper in brackets."""
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and 95% half-width (1.96 s / sqrt(n)) of per-seed values."""
+    v = np.asarray(values, np.float64)
+    half = 1.96 * v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0
+    return float(v.mean()), float(half)
+
+
+def cell(values, ref: float | None = None) -> str:
+    mean, half = mean_ci(values)
+    out = f"{mean:.2f} ± {half:.2f}"
+    return out if ref is None else out + f" ({ref:g})"
+
+
+def group(rows: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         groups[(r["algo"], r["k_target"], r["k"], r["scenario"])].append(r)
+    return groups
+
+
+def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
+    """Mean over seeds ± 95% interval across seeds, the paper's number in brackets."""
+    groups = group(rows)
 
     def order(key):
         algo, kt, k, sc = key
         return (k, ALGO_ORDER.index(algo) if algo in ALGO_ORDER else 99, kt or 0.0,
-                ("ideal", "attack-first", "attack-second").index(sc))
+                SCENARIO_ORDER.index(sc))
 
     lines = ["| eval K | algorithm | K_target | scenario | seeds | success rate | avg. speed [m/s] "
              "| avg. reward | collision rate |", "|---|---|---|---|---|---|---|---|---|"]
@@ -113,20 +139,18 @@ def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
         algo, kt, k, sc = key
         g = groups[key]
         ref = paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
-        cells = []
-        for name in FIELDS:
-            v = np.array([r[name] for r in g], np.float64)
-            half = 1.96 * v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0
-            cell = f"{v.mean():.2f} ± {half:.2f}"
-            if name in ref:
-                cell += f" ({ref[name]:g})"
-            cells.append(cell)
+        cells = [cell([r[name] for r in g], ref.get(name)) for name in FIELDS]
         kt_s = "-" if kt is None else f"{kt:g}"
         lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Mean over seeds ± 95% interval across seeds; the paper's number in brackets "
                  "(its Tables 3-5, where it has the cell).")
-    lines += ["", "| run | env steps | training wall time [s] | env steps/s |", "|---|---|---|---|"]
+    lines += ["", timing_table(rows)]
+    return "\n".join(lines) + "\n"
+
+
+def timing_table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| run | env steps | training wall time [s] | env steps/s |", "|---|---|---|---|"]
     seen = set()
     for r in rows:
         if r["run"] in seen or r.get("train_wall_s") is None:
@@ -134,7 +158,7 @@ def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
         seen.add(r["run"])
         lines.append(f"| {r['run']} | {r['train_env_steps']:,} | {r['train_wall_s']:.0f} | "
                      f"{r['train_steps_per_s']:,.0f} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 100,

@@ -1,0 +1,111 @@
+"""``camappo render RUN_DIR --scenario S --k K --out episode.gif``: one episode of a trained policy.
+
+The episode runs on the fast backend; every decision becomes one frame (5 frames per second of
+simulated time at the default ``fps``). With an attack, the attacked AV is outlined and the
+vehicles as its noisy observation places them are drawn as magenta ghosts: the observation's
+rows turned back into metres (the ego row is absolute, the others relative to it).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+
+from camappo.algos.actor_critic import policy_fn
+from camappo.envs import merge
+from camappo.experiments import evaluate as ev
+from camappo.render import render_frame
+from camappo.scenario import Scenario, ScenarioError
+
+FORMATS = (".gif", ".mp4")
+
+
+def believed_positions(sc: Scenario, obs_row_block) -> np.ndarray:
+    """[G, 2] (x, y) in metres of the vehicles an AV observes, from its normalised rows [N, 5]."""
+    rows = np.asarray(obs_row_block, float)
+    scale = np.asarray(sc.obs_range[:2], float)
+    ego = rows[0, 1:3] * scale
+    seen = rows[1:, 0] > 0.5
+    return ego[None, :] + rows[1:, 1:3][seen] * scale[None, :]
+
+
+def episode_trace(net, params, sc: Scenario, key, greedy: bool = False):
+    """[(state, obs)] at the start and after every decision of one episode, and its outcome.
+
+    The initial state depends on ``key`` only, not on the attack: the same key gives the same
+    traffic in every test scenario (Fig. 5)."""
+    act = jax.jit(policy_fn(net, greedy))
+    step = jax.jit(merge.step)
+    k_reset, key = jax.random.split(key)
+    obs, state = jax.jit(merge.reset)(k_reset, sc)
+    mask = merge.action_mask(state, sc)
+    trace, outcome = [(state, obs)], "truncated"
+    for _ in range(sc.horizon):
+        key, k_act, k_env = jax.random.split(key, 3)
+        actions = act(params, k_act, obs, mask)
+        obs, state, _, done, info = step(k_env, state, actions, sc)
+        mask = info["action_mask"]
+        trace.append((state, obs))
+        if bool(done):
+            outcome = "collision" if bool(info["terminated"]) else "success"
+            break
+    return trace, outcome
+
+
+def record_episode(net, params, sc: Scenario, key, greedy: bool = False):
+    """Frames [T, H, W, 3] of one episode and its outcome."""
+    is_av = np.arange(sc.max_vehicles) < sc.max_avs
+    trace, outcome = episode_trace(net, params, sc, key, greedy)
+    frames = []
+    for t, (state, obs) in enumerate(trace):
+        tr = jax.device_get(state.traffic)
+        attacked = np.asarray(state.attacked)
+        ghosts = None
+        if sc.attack_k > 0 and attacked.any():
+            ghosts = believed_positions(sc, np.asarray(obs)[int(np.argmax(attacked))])
+        caption = f"t = {t / sc.policy_frequency:4.1f} s   K = {float(sc.attack_k):g}"
+        frames.append(render_frame(sc, tr.x, tr.y, tr.heading, tr.present, is_av, tr.crashed,
+                                   attacked, ghosts=ghosts, caption=caption))
+    return np.stack(frames), outcome
+
+
+def scenario_for(base: Scenario, scenario: str, k: float) -> Scenario:
+    """``base`` in one of the three test scenarios at noise intensity ``k`` (validated)."""
+    if scenario not in ev.SCENARIOS:
+        raise ScenarioError(f"scenario={scenario!r} is invalid: allowed {', '.join(ev.SCENARIOS)}")
+    if not (np.isfinite(k) and k >= 0):
+        raise ScenarioError(f"k={k!r} is invalid: noise intensity must be a finite number >= 0")
+    return base.replace(attack_k=float(k) if scenario != "ideal" else 0.0,
+                        attack_target=ev.SCENARIOS[scenario])
+
+
+def render_run(run_dir: str, out: str, scenario: str = "ideal", k: float = 1.0, seed: int = 0,
+               greedy: bool = False, fps: int = 5) -> dict:
+    """Write the GIF (or MP4, with imageio-ffmpeg installed) of one evaluation episode."""
+    import imageio.v2 as imageio
+
+    from camappo.experiments.train import load_policy
+
+    ext = os.path.splitext(out)[1].lower()
+    if ext not in FORMATS:
+        raise ScenarioError(f"out={out!r} is invalid: the file must end in {' or '.join(FORMATS)}")
+    scenario_for(Scenario(), scenario, k)  # bad input fails before the run is loaded
+    net, params, conf = load_policy(run_dir)
+    sc = scenario_for(ev.scenario_of(conf), scenario, k)
+    frames, outcome = record_episode(net, params, sc, jax.random.fold_in(ev.eval_key(seed), 99),
+                                     greedy)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    tmp = out + ".tmp" + ext
+    if ext == ".gif":
+        imageio.mimsave(tmp, list(frames), duration=1000 / fps, loop=0)
+    else:
+        try:
+            imageio.mimsave(tmp, list(frames), fps=fps)
+        except Exception as err:  # no ffmpeg backend
+            raise ScenarioError(f"out={out!r}: MP4 needs imageio-ffmpeg "
+                                f"(pip install imageio-ffmpeg): {err}") from None
+    os.replace(tmp, out)
+    return {"frames": int(frames.shape[0]), "outcome": outcome, "out": out,
+            "size": (int(frames.shape[2]), int(frames.shape[1]))}

@@ -1,0 +1,279 @@
+"""``camappo report DIR``: REPORT.md, summary.json and figures from a reproduction's run dirs.
+
+Everything is read from ``DIR/trials/*`` (config.json, metrics.jsonl, eval_k*_sample.json), so
+the report can be rebuilt at any time, also from a partly finished grid:
+
+- Table 2: MAPPO (trained without noise) at K = 1 in the three scenarios;
+- Tables 3-5: the four algorithms at K = 1, 3, 5 (Ad-MAPPO and CA-MAPPO trained at that K),
+  mean ± 95% interval over seeds, each cell beside the paper's number;
+- Fig. 3: MAPPO's success rate, speed and reward against N (observed vehicles), ideal scenario;
+- Fig. 5: the speed of each AV over one episode, ideal and attacked, same initial state;
+- Figs. 6 and 7: training reward and average speed against env steps, mean and band over seeds,
+  one panel per K_target;
+- the wall time and env steps/s of the reproduction and of each trial.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+from camappo.experiments.summary import (
+    ALGO_ORDER, FIELDS, SCENARIO_ORDER, cell, group, load_paper, rows_of, timing_table,
+)
+from camappo.util import atomic_write_text
+
+PAPER_TABLES = {"table2_k1": 1.0, "table3_k1": 1.0, "table4_k3": 3.0, "table5_k5": 5.0}
+NAMES = {"success_rate": "success rate", "avg_speed": "avg. speed [m/s]",
+         "avg_reward": "avg. reward", "collision_rate": "collision rate"}
+
+
+def load_trials(out: str) -> list[dict[str, Any]]:
+    trials = []
+    for run_dir in sorted(glob.glob(os.path.join(out, "trials", "*"))):
+        cfg_path = os.path.join(run_dir, "config.json")
+        if not os.path.exists(cfg_path):
+            continue
+        with open(cfg_path) as f:
+            conf = json.load(f)
+        metrics = []
+        path = os.path.join(run_dir, "metrics.jsonl")
+        if os.path.exists(path):
+            with open(path) as f:
+                metrics = [json.loads(line) for line in f if line.strip()]
+        evals = []
+        for e in sorted(glob.glob(os.path.join(run_dir, "eval_k*_sample.json"))):
+            with open(e) as f:
+                evals.append(json.load(f))
+        trials.append({"dir": run_dir, "conf": conf, "metrics": metrics, "evals": evals,
+                       "obs_vehicles": conf["scenario"]["obs_vehicles"]})
+    return trials
+
+
+def table(rows, k: float, algos, paper_cells: dict[str, Any]) -> str:
+    groups = group(rows)
+    lines = ["| algorithm | scenario | seeds | " + " | ".join(NAMES[f] for f in FIELDS) + " |",
+             "|---|---|---|" + "---|" * len(FIELDS)]
+    for algo, kt in algos:
+        for sc in SCENARIO_ORDER:
+            g = groups.get((algo, kt, k, sc))
+            if not g:
+                continue
+            ref = paper_cells.get(algo, {}).get(sc, {})
+            cells = [cell([r[f] for r in g], ref.get(f)) for f in FIELDS]
+            label = algo if kt is None else f"{algo} (K_target {kt:g})"
+            lines.append(f"| {label} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def curves(trials, metric: str):
+    """{(algo, k_target): (env_steps, [seeds x points])} of the main grid (N = 8)."""
+    out: dict[tuple, list] = defaultdict(list)
+    for t in trials:
+        if t["obs_vehicles"] != 8 or not t["metrics"]:
+            continue
+        tr = t["conf"]["train"]
+        out[(tr["algo"], tr["k_target"])].append(
+            (np.array([m["env_steps"] for m in t["metrics"]]),
+             np.array([m[metric] for m in t["metrics"]])))
+    result = {}
+    for key, series in out.items():
+        n = min(len(x) for x, _ in series)
+        result[key] = (series[0][0][:n], np.stack([y[:n] for _, y in series]))
+    return result
+
+
+def smooth(y, width: int = 10):
+    if y.shape[-1] < width:
+        return y
+    kernel = np.ones(width) / width
+    return np.stack([np.convolve(row, kernel, mode="valid") for row in np.atleast_2d(y)])
+
+
+def plot_curves(trials, metric: str, ylabel: str, path: str, k_targets) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = curves(trials, metric)
+    if not data:
+        return False
+    k_targets = sorted({kt for (_, kt) in data if kt is not None}) or [None]
+    fig, axes = plt.subplots(1, len(k_targets), figsize=(5 * len(k_targets), 3.6), squeeze=False)
+    for ax, kt in zip(axes[0], k_targets):
+        for (algo, akt), (x, ys) in sorted(data.items(), key=lambda kv: ALGO_ORDER.index(kv[0][0])):
+            if akt not in (None, kt):
+                continue
+            ys = smooth(ys)
+            xs = x[len(x) - ys.shape[1]:]
+            mean = ys.mean(0)
+            ax.plot(xs, mean, label=algo)
+            if ys.shape[0] > 1:
+                ax.fill_between(xs, ys.min(0), ys.max(0), alpha=0.2)
+        ax.set_title("K_target = " + ("-" if kt is None else f"{kt:g}"))
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def plot_obs_sweep(trials, path: str) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = {}
+    for t in trials:
+        tr = t["conf"]["train"]
+        if tr["algo"] != "mappo" or not t["evals"]:
+            continue
+        ev = min(t["evals"], key=lambda e: e["k"])["results"]["ideal"]
+        points.setdefault(t["obs_vehicles"], ev)
+    if len(points) < 2:
+        return False
+    ns = sorted(points)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, (field, label) in zip(axes, (("success_rate", "success rate"),
+                                         ("avg_speed", "avg. speed [m/s]"),
+                                         ("avg_reward", "avg. reward"))):
+        ax.errorbar(ns, [points[n][field] for n in ns],
+                    yerr=[points[n][field + "_ci95"] for n in ns], marker="o", capsize=3)
+        ax.set_xlabel("N (observed vehicles)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle("MAPPO, ideal scenario (Fig. 3)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def plot_speed_trajectories(trials, path: str, k: float) -> bool:
+    """Fig. 5: each AV's speed over one episode of the MAPPO run (first seed, N = 8)."""
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from camappo.experiments import evaluate as ev
+    from camappo.experiments.render import episode_trace, scenario_for
+    from camappo.experiments.train import load_policy
+
+    runs = [t for t in trials if t["conf"]["train"]["algo"] in ("mappo", "ca-mappo")
+            and t["obs_vehicles"] == 8
+            and os.path.exists(os.path.join(t["dir"], "policy.msgpack"))]
+    runs.sort(key=lambda t: (t["conf"]["train"]["algo"] != "mappo", t["conf"]["train"]["seed"]))
+    if not runs:
+        return False
+    run = runs[0]
+    net, params, conf = load_policy(run["dir"])
+    base = ev.scenario_of(conf)
+    key = jax.random.fold_in(ev.eval_key(0), 5)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4), sharey=True)
+    for ax, name in zip(axes, SCENARIO_ORDER):
+        sc = scenario_for(base, name, k)
+        trace, outcome = episode_trace(net, params, sc, key)
+        speeds = np.array([np.asarray(s.traffic.speed)[: sc.max_avs] for s, _ in trace])
+        present = np.asarray(trace[0][0].traffic.present)[: sc.max_avs]
+        attacked = np.asarray(trace[0][0].attacked)
+        t = np.arange(len(trace)) / sc.policy_frequency
+        for i in np.flatnonzero(present):
+            style = "--" if attacked[i] and name != "ideal" else "-"
+            ax.plot(t, speeds[:, i], style, label=f"AV {i}" + (" (attacked)" if style == "--" else ""))
+        ax.set_title(f"{name}" + ("" if name == "ideal" else f", K = {k:g}") + f": {outcome}")
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("speed [m/s]")
+    axes[-1].legend(fontsize=7)
+    fig.suptitle(f"{conf['train']['algo']} seed {conf['train']['seed']}: one episode, same "
+                 "initial state (Fig. 5)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def report(out: str, progress: bool = True) -> str:
+    trials = load_trials(out)
+    paper = load_paper()
+    rows = []
+    for t in trials:
+        if t["obs_vehicles"] != 8:
+            continue
+        for e in t["evals"]:
+            rows.extend(rows_of(t["dir"], e))
+    atomic_write_text(os.path.join(out, "summary.json"), json.dumps(rows, indent=2) + "\n")
+    lines = [f"# Reproduction report: `{out}`", ""]
+    preset_path = os.path.join(out, "preset.json")
+    if os.path.exists(preset_path):
+        with open(preset_path) as f:
+            preset = json.load(f)
+        lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, {preset['episodes']} "
+                  f"evaluation episodes per scenario and K, {preset['ppo_steps']:,} env steps "
+                  f"(PPO family), {preset['acktr_steps']:,} (MAACKTR). Sampled actions. Cells: "
+                  "mean over seeds ± 95% interval across seeds (the paper's number).", ""]
+    ks = sorted({r["k"] for r in rows})
+    if 1.0 in ks:
+        lines += ["## Table 2: MAPPO trained without noise, tested at K = 1", "",
+                  table(rows, 1.0, [("mappo", None)], paper.get("table2_k1", {})), ""]
+    for name, k in PAPER_TABLES.items():
+        if name == "table2_k1" or k not in ks:
+            continue
+        algos = [("mappo", None), ("maacktr", None), ("ad-mappo", k), ("ca-mappo", k)]
+        lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}", "",
+                  table(rows, k, algos, paper.get(name, {})), ""]
+    for k in ks:
+        if k not in PAPER_TABLES.values():
+            algos = [(a, kt) for a in ALGO_ORDER for kt in sorted(
+                {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
+            lines += [f"## K = {k:g}", "", table(rows, k, algos, {}), ""]
+    figures = []
+    if plot_curves(trials, "episode_return", "training episode reward",
+                   os.path.join(out, "fig6_reward.png"), None):
+        figures.append(("Fig. 6: training reward", "fig6_reward.png"))
+    if plot_curves(trials, "episode_avg_speed", "training avg. speed [m/s]",
+                   os.path.join(out, "fig7_speed.png"), None):
+        figures.append(("Fig. 7: training average speed", "fig7_speed.png"))
+    if plot_obs_sweep(trials, os.path.join(out, "fig3_obs_sweep.png")):
+        figures.append(("Fig. 3: MAPPO against N", "fig3_obs_sweep.png"))
+    if ks and plot_speed_trajectories(trials, os.path.join(out, "fig5_speeds.png"), max(ks)):
+        figures.append(("Fig. 5: AV speeds over one episode", "fig5_speeds.png"))
+    for title, png in figures:
+        lines += [f"## {title}", "", f"![{title}]({png})", ""]
+    lines += ["## Time", ""]
+    timing_path = os.path.join(out, "timing.json")
+    if os.path.exists(timing_path):
+        with open(timing_path) as f:
+            sessions = json.load(f)["sessions"]
+        total = sum(s["wall_s"] for s in sessions)
+        lines += [f"Reproduction wall time: {total:,.0f} s over {len(sessions)} session(s) "
+                  "(a resumed session counts only its own time).", ""]
+    trial_rows = []
+    for t in trials:
+        if t["evals"]:
+            trial_rows.extend(rows_of(t["dir"], t["evals"][0])[:1])
+    lines += [timing_table(trial_rows), ""]
+    failures_path = os.path.join(out, "failures.json")
+    if os.path.exists(failures_path):
+        with open(failures_path) as f:
+            failures = json.load(f)
+        if failures:
+            lines += ["## Failed trials", ""] + [f"- `{k}`: {v}" for k, v in failures.items()]
+            lines.append("")
+    text = "\n".join(lines)
+    atomic_write_text(os.path.join(out, "REPORT.md"), text)
+    if progress:
+        print(f"wrote {out}/REPORT.md, {out}/summary.json and {len(figures)} figures")
+    return text

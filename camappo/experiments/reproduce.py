@@ -1,0 +1,168 @@
+"""``camappo reproduce --preset {quick,paper} --out DIR``: the paper's study as a grid of trials.
+
+A trial is (algorithm, K_target, seed[, N observed vehicles]); each trains into its own run
+directory ``DIR/trials/<name>`` (resuming from its checkpoint if one is there), is evaluated in
+the three test scenarios at every evaluation K (cached next to the run) and, with everything
+written atomically, is marked finished by ``DIR/trials/<name>/done.json``. Rerunning the same
+command skips finished trials and resumes the interrupted one; a trial that fails is recorded in
+``DIR/failures.json`` and the others go on. At the end ``report`` rebuilds ``DIR/summary.json``,
+``DIR/REPORT.md`` and the figures from the run directories alone.
+
+The grid (``paper``): MAPPO and MAACKTR without noise, Ad-MAPPO and CA-MAPPO at K_target in
+{1, 3, 5}, three seeds; evaluations at K in {1, 3, 5}; the observation-size sweep of Fig. 3
+(MAPPO, N in 4..10, one seed); Fig. 5 from the MAPPO and CA-MAPPO runs. ``quick`` is the same
+pipeline with small budgets, one seed and fewer episodes (``make run``).
+
+Executor: ``local`` runs the trials one after another in this process (XLA already spreads one
+training over all cores, so a process pool would only make trials compete for them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import traceback
+from typing import Any
+
+from camappo.scenario import ScenarioError
+from camappo.util import atomic_write_text
+
+EXECUTORS = ("local",)
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    name: str
+    seeds: tuple[int, ...]
+    """Training seeds of every grid point."""
+    k_targets: tuple[float, ...] = (1.0, 3.0, 5.0)
+    """K_target of Ad-MAPPO and CA-MAPPO."""
+    eval_ks: tuple[float, ...] = (1.0, 3.0, 5.0)
+    """Noise intensities of the evaluations (Tables 3-5)."""
+    episodes: int = 100
+    """Evaluation episodes per scenario, K and seed."""
+    ppo_steps: int = 4_000_000
+    """Training budget of the PPO family (env decisions)."""
+    acktr_steps: int = 2_000_000
+    """Training budget of MAACKTR."""
+    obs_sweep: tuple[int, ...] = (4, 5, 6, 7, 8, 9, 10)
+    """N of the Fig. 3 sweep (MAPPO, first seed); () skips it."""
+    sweep_steps: int = 2_000_000
+    """Training budget of each sweep run."""
+    num_envs: int | None = None
+    """Override of the learners' num_envs (small budgets need small rollouts)."""
+    num_steps: int | None = None
+    """Override of the learners' num_steps."""
+
+
+PRESETS = {
+    "paper": Preset("paper", seeds=(0, 1, 2)),
+    "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
+                    obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    algo: str
+    k_target: float | None
+    seed: int
+    obs_vehicles: int = 8
+
+    @property
+    def name(self) -> str:
+        k = "" if self.k_target is None else f"_k{self.k_target:g}"
+        n = "" if self.obs_vehicles == 8 else f"_n{self.obs_vehicles}"
+        return f"{self.algo}{k}{n}_s{self.seed}"
+
+
+def grid(preset: Preset) -> list[Trial]:
+    trials = []
+    for seed in preset.seeds:
+        trials.append(Trial("mappo", None, seed))
+        trials.append(Trial("maacktr", None, seed))
+        for k in preset.k_targets:
+            trials.append(Trial("ad-mappo", k, seed))
+            trials.append(Trial("ca-mappo", k, seed))
+    for n in preset.obs_sweep:
+        if n != 8:
+            trials.append(Trial("mappo", None, preset.seeds[0], n))
+    return trials
+
+
+def train_config(trial: Trial, preset: Preset):
+    from camappo.experiments.train import config_from_args
+
+    steps = preset.acktr_steps if trial.algo == "maacktr" else preset.ppo_steps
+    if trial.obs_vehicles != 8:
+        steps = preset.sweep_steps
+    over = []
+    if preset.num_envs:
+        over.append(f"num_envs={preset.num_envs}")
+    if preset.num_steps:
+        over.append(f"num_steps={preset.num_steps}")
+    return config_from_args(trial.algo, trial.k_target, trial.seed, steps, over)
+
+
+def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) and evaluate one trial; returns its done.json record."""
+    from camappo.experiments.summary import evaluate_run
+    from camappo.experiments.train import Run
+    from camappo.scenario import Scenario
+
+    run_dir = os.path.join(root, "trials", trial.name)
+    done_path = os.path.join(run_dir, "done.json")
+    if os.path.exists(done_path):
+        with open(done_path) as f:
+            return json.load(f)
+    t0 = time.perf_counter()
+    if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
+        resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
+        sc = Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
+        Run(train_config(trial, preset), run_dir, sc, resume=resume, progress=progress).train()
+    for k in preset.eval_ks:
+        evaluate_run(run_dir, k, preset.episodes)
+    record = {"trial": dataclasses.asdict(trial), "name": trial.name,
+              "wall_s": time.perf_counter() - t0}
+    atomic_write_text(done_path, json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def reproduce(preset_name: str, out: str, executor: str = "local",
+              progress: bool = True) -> dict[str, Any]:
+    if preset_name not in PRESETS:
+        raise ScenarioError(f"preset={preset_name!r} is invalid: allowed {', '.join(PRESETS)}")
+    if executor not in EXECUTORS:
+        raise ScenarioError(f"executor={executor!r} is invalid: allowed {', '.join(EXECUTORS)}")
+    preset = PRESETS[preset_name]
+    os.makedirs(out, exist_ok=True)
+    atomic_write_text(os.path.join(out, "preset.json"),
+                      json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
+    trials = grid(preset)
+    t0 = time.perf_counter()
+    failures: dict[str, str] = {}
+    for i, trial in enumerate(trials):
+        if progress:
+            print(f"[{i + 1}/{len(trials)}] {trial.name}", flush=True)
+        try:
+            run_trial(trial, out, preset, progress)
+        except (ScenarioError, RuntimeError, ValueError, FloatingPointError) as err:
+            failures[trial.name] = f"{type(err).__name__}: {err}"
+            if progress:
+                print(f"  failed: {failures[trial.name]}", flush=True)
+                traceback.print_exc()
+    atomic_write_text(os.path.join(out, "failures.json"), json.dumps(failures, indent=2) + "\n")
+    timing_path = os.path.join(out, "timing.json")
+    timing = {"sessions": []}
+    if os.path.exists(timing_path):
+        with open(timing_path) as f:
+            timing = json.load(f)
+    timing["sessions"].append({"wall_s": time.perf_counter() - t0, "trials": len(trials),
+                               "failed": len(failures)})
+    atomic_write_text(timing_path, json.dumps(timing, indent=2) + "\n")
+    from camappo.experiments.report import report
+
+    report(out, progress=progress)
+    return {"trials": len(trials), "failures": failures}

@@ -1,0 +1,60 @@
+"""The reproduction pipeline on a tiny grid: interrupted and rerun, it finishes without redoing
+finished trials, and its report has the paper's tables and the figures."""
+
+import json
+import os
+
+import pytest
+
+from camappo import cli
+from camappo.experiments import reproduce as rp
+
+TINY = rp.Preset("tiny", seeds=(0,), k_targets=(1.0,), eval_ks=(1.0,), episodes=2,
+                 ppo_steps=4 * 16 * 2, acktr_steps=4 * 16 * 2, obs_sweep=(), num_envs=4,
+                 num_steps=16)
+
+
+def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
+    monkeypatch.setitem(rp.PRESETS, "tiny", TINY)
+    out = str(tmp_path / "repro")
+    trained = []
+    real = rp.run_trial
+
+    def killed_at_third(trial, root, preset, progress=True):
+        if len(trained) == 2:
+            raise KeyboardInterrupt  # the process dies during the third trial
+        trained.append(trial.name)
+        return real(trial, root, preset, progress)
+
+    monkeypatch.setattr(rp, "run_trial", killed_at_third)
+    with pytest.raises(KeyboardInterrupt):
+        rp.reproduce("tiny", out, progress=False)
+    finished = sorted(os.listdir(os.path.join(out, "trials")))
+    assert finished == sorted(trained) and len(trained) == 2
+    stamps = {n: os.path.getmtime(os.path.join(out, "trials", n, "done.json")) for n in finished}
+
+    monkeypatch.setattr(rp, "run_trial", real)
+    result = rp.reproduce("tiny", out, progress=False)
+    assert result["failures"] == {} and result["trials"] == 4
+    for n, t in stamps.items():  # finished trials were not redone
+        assert os.path.getmtime(os.path.join(out, "trials", n, "done.json")) == t
+    rows = json.load(open(os.path.join(out, "summary.json")))
+    assert len(rows) == 4 * 3 and {r["algo"] for r in rows} == {"mappo", "maacktr", "ad-mappo",
+                                                                 "ca-mappo"}
+    report = open(os.path.join(out, "REPORT.md")).read()
+    assert "## Table 2" in report and "## Table 3" in report and "(0.72)" in report
+    for png in ("fig6_reward.png", "fig7_speed.png", "fig5_speeds.png"):
+        assert os.path.getsize(os.path.join(out, png)) > 1000
+    # the report is rebuilt from the run directories alone
+    os.remove(os.path.join(out, "REPORT.md"))
+    assert cli.main(["report", out]) == 0 and os.path.exists(os.path.join(out, "REPORT.md"))
+
+
+def test_bad_preset_and_executor_are_named(tmp_path):
+    from camappo.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match="preset"):
+        rp.reproduce("huge", str(tmp_path))
+    with pytest.raises(ScenarioError, match="executor"):
+        rp.reproduce("quick", str(tmp_path), executor="slurm")
+    assert cli.main(["report", str(tmp_path / "nothing")]) == 2
