@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: run test bench clean
+.PHONY: run test bench results clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,13 @@ test: $(VENV)/.installed-test
 
 bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json
+
+# What results/ holds: MAPPO, MAACKTR and CA-MAPPO (K_target 5), 3 seeds, evaluated at K = 5
+# (about an hour on 2 cores; rerun to resume). The run directories stay in runs/results.
+results: $(VENV)/.installed
+	$(BIN)/camappo reproduce --preset results --out runs/results
+	mkdir -p results
+	cp runs/results/REPORT.md runs/results/summary.json runs/results/*.png results/
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -97,9 +97,15 @@ def build_parser() -> argparse.ArgumentParser:
     p_render.add_argument("--out", default="episode.gif", help="output file (.gif or .mp4)")
 
     p_rep = sub.add_parser("reproduce", help="the paper's grid: train, evaluate, report")
-    p_rep.add_argument("--preset", choices=["quick", "paper"], default="quick")
+    p_rep.add_argument("--preset", choices=["quick", "paper", "results"], default="quick",
+                       help="quick (minutes), paper (the whole study), results (what results/ "
+                            "holds: MAPPO, MAACKTR, CA-MAPPO at K_target 5, 3 seeds, K = 5)")
     p_rep.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
-    p_rep.add_argument("--executor", choices=["local"], default="local")
+    p_rep.add_argument("--executor", choices=["local", "ray"], default="local",
+                       help="local (default, no server) or ray (Ray Tune; RAY_ADDRESS for a "
+                            "cluster)")
+    p_rep.add_argument("--cpus-per-trial", type=_positive_int, default=None,
+                       help="Ray resources per trial (default: this machine's cores)")
 
     p_report = sub.add_parser("report", help="REPORT.md, summary.json and figures of a reproduction")
     p_report.add_argument("out", help="a reproduction's folder")
@@ -203,7 +209,8 @@ def _reproduce(args) -> int:
     from camappo.experiments.reproduce import reproduce
 
     out = args.out or f"runs/{args.preset}"
-    result = reproduce(args.preset, out, args.executor)
+    result = reproduce(args.preset, out, args.executor,
+                       cpus_per_trial=getattr(args, "cpus_per_trial", None))
     print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/REPORT.md")
     return 1 if result["failures"] else 0
 

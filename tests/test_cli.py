@@ -38,6 +38,10 @@ def test_simulate_reports_outcomes(tmp_path, capsys):
         (["simulate", "--set", "attack_target=sideways"], "attack_target='sideways'"),
         (["simulate", "--set", "nonsense"], "FIELD=VALUE"),
         (["bench", "--set", "av_count=(2, 12)"], "av_count"),
+        (["train", "--algo", "ca-mappo", "--k-target", "-1", "--out", "x"], "k_target=-1.0"),
+        (["train", "--algo", "mappo", "--out", "x", "--hp", "nonsense=1"], "unknown PPOConfig"),
+        (["train", "--algo", "maacktr", "--out", "x", "--hp", "kl_clip=-1"], "kl_clip=-1"),
+        (["render", "nowhere", "--k", "-2"], "k=-2.0"),
     ],
 )
 def test_bad_input_fails_fast_with_the_field(args, message, capsys):

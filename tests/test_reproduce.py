@@ -58,3 +58,29 @@ def test_bad_preset_and_executor_are_named(tmp_path):
     with pytest.raises(ScenarioError, match="executor"):
         rp.reproduce("quick", str(tmp_path), executor="slurm")
     assert cli.main(["report", str(tmp_path / "nothing")]) == 2
+
+
+@pytest.mark.slow
+def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
+    pytest.importorskip("ray")
+    small = rp.Preset("two", seeds=(0,), k_targets=(), eval_ks=(1.0,), episodes=2,
+                      ppo_steps=4 * 16, acktr_steps=4 * 16, obs_sweep=(), num_envs=4,
+                      num_steps=16)
+    monkeypatch.setitem(rp.PRESETS, "two", small)
+    results = {}
+    for executor in ("local", "ray"):
+        out = str(tmp_path / executor)
+        assert rp.reproduce("two", out, executor=executor, progress=False)["failures"] == {}
+        rows = json.load(open(os.path.join(out, "summary.json")))
+        table = [l for l in open(os.path.join(out, "REPORT.md")) if l.startswith("|")]
+        results[executor] = (rows, table)
+    (lrows, ltab), (rrows, rtab) = results["local"], results["ray"]
+    key = lambda r: (r["algo"], r["scenario"])  # noqa: E731
+    assert sorted(map(key, lrows)) == sorted(map(key, rrows)) and len(lrows) == 2 * 3
+    assert [set(r) for r in sorted(lrows, key=key)] == [set(r) for r in sorted(rrows, key=key)]
+    # same table layout (headers and row labels); the same seeds give the same numbers
+    assert [l.split("|")[1:4] for l in ltab if "---" not in l][:7] == \
+        [l.split("|")[1:4] for l in rtab if "---" not in l][:7]
+    for a, b in zip(sorted(lrows, key=key), sorted(rrows, key=key)):
+        assert a["success_rate"] == b["success_rate"] and a["avg_reward"] == pytest.approx(
+            b["avg_reward"], rel=1e-4)

@@ -54,6 +54,8 @@ class PPOConfig(RolloutConfig):
     """PPO ratio clip epsilon (Eq. 10)."""
     ent_coef: float = 0.03
     """Entropy bonus weight (0.01 lets the merge-lane LANE_LEFT die out before it pays off)."""
+    ent_coef_final: float | None = None
+    """Entropy weight at the end of training, reached linearly from ent_coef (None: constant)."""
     vf_coef: float = 0.5
     """Critic (Huber, Eq. 11) loss weight."""
     huber_delta: float = 1.0
@@ -75,6 +77,15 @@ class PPOConfig(RolloutConfig):
             )
         positive(self, ("learning_rate", "clip_eps", "huber_delta", "max_grad_norm"))
         positive(self, ("ent_coef", "vf_coef"), allow_zero=True)
+        if self.ent_coef_final is not None:
+            positive(self, ("ent_coef_final",), allow_zero=True)
+
+    def entropy_weight(self, update):
+        """The entropy bonus weight at ``update`` (0-based) of ``num_updates``."""
+        if self.ent_coef_final is None:
+            return jnp.asarray(self.ent_coef, jnp.float32)
+        frac = jnp.minimum(update / max(self.num_updates - 1, 1), 1.0)
+        return self.ent_coef + frac * (self.ent_coef_final - self.ent_coef)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -110,7 +121,7 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
         params = net.init(k_net, init_obs(env_params))
         return reset(k_run, params, tx.init(params))
 
-    def loss_fn(params, batch):
+    def loss_fn(params, batch, ent_coef):
         t, adv, target = batch
         logits, value = net.apply(params, t.obs)
         logits = masked_logits(logits, t.mask)
@@ -119,7 +130,7 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
         pg = clipped_policy_loss(logp, t.logp, normalised(adv, w), cfg.clip_eps, w)
         vf = huber_value_loss(value, target, cfg.huber_delta, w)
         ent = weighted_mean(entropy(logits, t.mask), w)
-        total = pg + cfg.vf_coef * vf - cfg.ent_coef * ent
+        total = pg + cfg.vf_coef * vf - ent_coef * ent
         approx_kl = weighted_mean((jnp.exp(logp - t.logp) - 1) - (logp - t.logp), w)
         return total, {"policy_loss": pg, "value_loss": vf, "entropy": ent,
                        "approx_kl": approx_kl}
@@ -142,7 +153,8 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
 
             def minibatch(carry, batch):
                 params, opt_state = carry
-                (_, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+                (_, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                    params, batch, cfg.entropy_weight(runner.update))
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), stats
 

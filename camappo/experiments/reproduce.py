@@ -13,8 +13,12 @@ The grid (``paper``): MAPPO and MAACKTR without noise, Ad-MAPPO and CA-MAPPO at 
 (MAPPO, N in 4..10, one seed); Fig. 5 from the MAPPO and CA-MAPPO runs. ``quick`` is the same
 pipeline with small budgets, one seed and fewer episodes (``make run``).
 
-Executor: ``local`` runs the trials one after another in this process (XLA already spreads one
-training over all cores, so a process pool would only make trials compete for them).
+Executors: ``local`` (default, no server) runs the trials one after another in this process: XLA
+already spreads one training over all cores, so a process pool would only make trials compete
+for them. ``ray`` runs the same trial function under Ray Tune (``tune.Tuner``, one trial per grid
+point, ``cpus_per_trial`` CPUs each, results under ``DIR/ray``), on a local Ray started on demand
+or on the cluster named by ``RAY_ADDRESS``; every trial still writes into ``DIR/trials`` (on a
+cluster, DIR must be a shared filesystem), so skipping, resuming and the report are the same.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import Any
 from camappo.scenario import ScenarioError
 from camappo.util import atomic_write_text
 
-EXECUTORS = ("local",)
+EXECUTORS = ("local", "ray")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +41,8 @@ class Preset:
     name: str
     seeds: tuple[int, ...]
     """Training seeds of every grid point."""
+    algos: tuple[str, ...] = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
+    """Algorithms of the grid (Ad-/CA-MAPPO once per K_target)."""
     k_targets: tuple[float, ...] = (1.0, 3.0, 5.0)
     """K_target of Ad-MAPPO and CA-MAPPO."""
     eval_ks: tuple[float, ...] = (1.0, 3.0, 5.0)
@@ -59,6 +65,9 @@ class Preset:
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
+    # What results/ holds (issues 4 and 5): the hardest level only.
+    "results": Preset("results", seeds=(0, 1, 2), algos=("mappo", "maacktr", "ca-mappo"),
+                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=()),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64),
 }
@@ -81,11 +90,11 @@ class Trial:
 def grid(preset: Preset) -> list[Trial]:
     trials = []
     for seed in preset.seeds:
-        trials.append(Trial("mappo", None, seed))
-        trials.append(Trial("maacktr", None, seed))
-        for k in preset.k_targets:
-            trials.append(Trial("ad-mappo", k, seed))
-            trials.append(Trial("ca-mappo", k, seed))
+        for algo in preset.algos:
+            if algo in ("mappo", "maacktr"):
+                trials.append(Trial(algo, None, seed))
+            else:
+                trials.extend(Trial(algo, k, seed) for k in preset.k_targets)
     for n in preset.obs_sweep:
         if n != 8:
             trials.append(Trial("mappo", None, preset.seeds[0], n))
@@ -130,8 +139,53 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     return record
 
 
+def preset_from_dict(d: dict[str, Any]) -> Preset:
+    return Preset(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def _tune_trial(config: dict[str, Any]) -> None:
+    """Ray Tune's trainable: one grid point, the same function the local executor calls."""
+    from ray import tune
+
+    record = run_trial(Trial(**config["trial"]), config["root"],
+                       preset_from_dict(config["preset"]), progress=False)
+    tune.report({"wall_s": record["wall_s"], "done": 1})
+
+
+def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
+                  cpus_per_trial: int | None) -> dict[str, str]:
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise ScenarioError("executor='ray' needs Ray Tune: pip install 'camappo[ray]' "
+                            "(or pip install 'ray[tune]')") from None
+    root = os.path.abspath(out)
+    todo = [t for t in trials
+            if not os.path.exists(os.path.join(root, "trials", t.name, "done.json"))]
+    if not todo:
+        return {}
+    if not ray.is_initialized():  # RAY_ADDRESS (if set) names a cluster; else a local Ray
+        ray.init(address=os.environ.get("RAY_ADDRESS"), include_dashboard=False,
+                 log_to_driver=progress)
+    cpus = cpus_per_trial or os.cpu_count() or 1
+    tuner = tune.Tuner(
+        tune.with_resources(_tune_trial, {"cpu": cpus}),
+        param_space={"trial": tune.grid_search([dataclasses.asdict(t) for t in todo]),
+                     "root": root, "preset": dataclasses.asdict(preset)},
+        run_config=tune.RunConfig(name="reproduce", storage_path=os.path.join(root, "ray"),
+                                  verbose=1 if progress else 0),
+    )
+    failures = {}
+    for result in tuner.fit():
+        if result.error is not None:
+            name = Trial(**result.config["trial"]).name
+            failures[name] = f"{type(result.error).__name__}: {result.error}"
+    return failures
+
+
 def reproduce(preset_name: str, out: str, executor: str = "local",
-              progress: bool = True) -> dict[str, Any]:
+              progress: bool = True, cpus_per_trial: int | None = None) -> dict[str, Any]:
     if preset_name not in PRESETS:
         raise ScenarioError(f"preset={preset_name!r} is invalid: allowed {', '.join(PRESETS)}")
     if executor not in EXECUTORS:
@@ -143,7 +197,9 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
     trials = grid(preset)
     t0 = time.perf_counter()
     failures: dict[str, str] = {}
-    for i, trial in enumerate(trials):
+    if executor == "ray":
+        failures = _run_with_ray(trials, out, preset, progress, cpus_per_trial)
+    for i, trial in enumerate(trials if executor == "local" else ()):
         if progress:
             print(f"[{i + 1}/{len(trials)}] {trial.name}", flush=True)
         try:
