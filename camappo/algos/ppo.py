@@ -46,16 +46,17 @@ class PPOConfig(RolloutConfig):
     """Decisions per environment per rollout (8,192 decisions per update with num_envs)."""
     total_env_steps: int = 4_000_000
     """Training budget in environment decisions (about 7 minutes on 2 CPU cores)."""
-    learning_rate: float = 3e-4
-    """Adam step size."""
+    learning_rate: float = 5e-4
+    """Adam step size (at the start; see anneal_lr)."""
     anneal_lr: bool = True
     """Decay the learning rate linearly to 0 over training."""
     clip_eps: float = 0.2
     """PPO ratio clip epsilon (Eq. 10)."""
     ent_coef: float = 0.03
     """Entropy bonus weight (0.01 lets the merge-lane LANE_LEFT die out before it pays off)."""
-    ent_coef_final: float | None = None
-    """Entropy weight at the end of training, reached linearly from ent_coef (None: constant)."""
+    ent_coef_final: float | None = 0.0
+    """Entropy weight at the end of training, reached linearly from ent_coef (None: constant):
+    explore early, then let the policy sharpen (0.03 throughout leaves it dithering)."""
     vf_coef: float = 0.5
     """Critic (Huber, Eq. 11) loss weight."""
     huber_delta: float = 1.0
