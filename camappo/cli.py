@@ -80,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
                          help="training budget in environment decisions")
     p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p_train.add_argument("--train-attack", default="first-straight",
+                         choices=["first-straight", "second-straight", "random"],
+                         help="whose observation the training attack of ad-mappo / ca-mappo "
+                              "perturbs (the paper: first-straight)")
     p_train.add_argument("--hp", "--ppo", dest="hp_overrides", action="append", default=[],
                          metavar="FIELD=VALUE",
                          help="override a field of the learner's config: PPOConfig, or "
@@ -156,7 +160,7 @@ def _train(args) -> int:
     from camappo.util import scenario_from_overrides
 
     cfg = config_from_args(args.algo, args.k_target, args.seed, args.total_env_steps,
-                           args.hp_overrides)
+                           args.hp_overrides, args.train_attack)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "

@@ -146,7 +146,7 @@ def test_missing_and_corrupt_checkpoints_give_clear_errors(tmp_path, capsys):
 @pytest.mark.parametrize("kw, field", [
     (dict(algo="dqn"), "algo"), (dict(algo="ad-mappo", k_target=None), "k_target"),
     (dict(algo="ca-mappo", k_target=-1.0), "k_target"), (dict(seed=-3), "seed"),
-    (dict(test_every=0), "test_every"),
+    (dict(test_every=0), "test_every"), (dict(train_attack="ramp"), "train_attack"),
 ])
 def test_train_config_is_validated(kw, field):
     with pytest.raises(ScenarioError, match=field):
@@ -159,3 +159,16 @@ def test_evaluation_and_training_streams_differ():
     a = jax.random.key_data(ev.eval_key(0))
     b = jax.random.key_data(ev.train_key(0))
     assert not np.array_equal(a, b)
+
+
+def test_training_attack_targets_the_chosen_av():
+    from camappo.experiments.train import _training_scenario
+    from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, ATTACK_SECOND, Scenario
+
+    base = Scenario()
+    assert _training_scenario(cfg(algo="mappo", k_target=None), base, 3.0).attack_target == \
+        ATTACK_NONE
+    sc = _training_scenario(cfg(), base, 2.0)
+    assert sc.attack_target == ATTACK_FIRST and float(sc.attack_k) == 2.0
+    assert _training_scenario(cfg(train_attack="second-straight"), base, 2.0).attack_target == \
+        ATTACK_SECOND

@@ -59,15 +59,22 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any]) -> str:
     groups = group(rows)
     lines = ["| algorithm | scenario | seeds | " + " | ".join(NAMES[f] for f in FIELDS) + " |",
              "|---|---|---|" + "---|" * len(FIELDS)]
+    attacks = sorted({key[2] for key in groups if key[2] is not None}, key=lambda a: (
+        a != "first-straight", a))
     for algo, kt in algos:
-        for sc in SCENARIO_ORDER:
-            g = groups.get((algo, kt, k, sc))
-            if not g:
-                continue
-            ref = paper_cells.get(algo, {}).get(sc, {})
-            cells = [cell([r[f] for r in g], ref.get(f)) for f in FIELDS]
-            label = algo if kt is None else f"{algo} (K_target {kt:g})"
-            lines.append(f"| {label} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
+        for atk in ([None] if kt is None else attacks):
+            for sc in SCENARIO_ORDER:
+                g = groups.get((algo, kt, atk, k, sc))
+                if not g:
+                    continue
+                # the paper's cells are for the paper's training attack (first straight)
+                ref = paper_cells.get(algo, {}).get(sc, {}) if atk in (None, "first-straight") \
+                    else {}
+                cells = [cell([r[f] for r in g], ref.get(f)) for f in FIELDS]
+                label = algo if kt is None else f"{algo} (K_target {kt:g})"
+                if atk not in (None, "first-straight"):
+                    label += f", trained vs {atk}"
+                lines.append(f"| {label} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -78,7 +85,11 @@ def curves(trials, metric: str):
         if t["obs_vehicles"] != 8 or not t["metrics"]:
             continue
         tr = t["conf"]["train"]
-        out[(tr["algo"], tr["k_target"])].append(
+        label = tr["algo"]
+        if tr["k_target"] is not None and tr.get("train_attack", "first-straight") != \
+                "first-straight":
+            label += f" vs {tr['train_attack']}"
+        out[(label, tr["k_target"])].append(
             (np.array([m["env_steps"] for m in t["metrics"]]),
              np.array([m[metric] for m in t["metrics"]])))
     result = {}
@@ -107,7 +118,8 @@ def plot_curves(trials, metric: str, ylabel: str, path: str, k_targets) -> bool:
     k_targets = sorted({kt for (_, kt) in data if kt is not None}) or [None]
     fig, axes = plt.subplots(1, len(k_targets), figsize=(5 * len(k_targets), 3.6), squeeze=False)
     for ax, kt in zip(axes[0], k_targets):
-        for (algo, akt), (x, ys) in sorted(data.items(), key=lambda kv: ALGO_ORDER.index(kv[0][0])):
+        for (algo, akt), (x, ys) in sorted(data.items(), key=lambda kv: (
+                ALGO_ORDER.index(kv[0][0].split(" ")[0]), kv[0][0])):
             if akt not in (None, kt):
                 continue
             ys = smooth(ys)

@@ -42,7 +42,9 @@ class Preset:
     seeds: tuple[int, ...]
     """Training seeds of every grid point."""
     algos: tuple[str, ...] = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
-    """Algorithms of the grid (Ad-/CA-MAPPO once per K_target)."""
+    """Algorithms of the grid (Ad-/CA-MAPPO once per K_target and training attack)."""
+    train_attacks: tuple[str, ...] = ("first-straight",)
+    """Whose observation Ad-/CA-MAPPO train against (the paper: the first straight)."""
     k_targets: tuple[float, ...] = (1.0, 3.0, 5.0)
     """K_target of Ad-MAPPO and CA-MAPPO."""
     eval_ks: tuple[float, ...] = (1.0, 3.0, 5.0)
@@ -67,6 +69,7 @@ PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
     # What results/ holds (issues 4 and 5): the hardest level only.
     "results": Preset("results", seeds=(0, 1, 2), algos=("mappo", "maacktr", "ca-mappo"),
+                      train_attacks=("first-straight", "second-straight"),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=()),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64),
@@ -79,12 +82,14 @@ class Trial:
     k_target: float | None
     seed: int
     obs_vehicles: int = 8
+    train_attack: str = "first-straight"
 
     @property
     def name(self) -> str:
         k = "" if self.k_target is None else f"_k{self.k_target:g}"
         n = "" if self.obs_vehicles == 8 else f"_n{self.obs_vehicles}"
-        return f"{self.algo}{k}{n}_s{self.seed}"
+        a = "" if self.train_attack == "first-straight" else f"_vs-{self.train_attack}"
+        return f"{self.algo}{k}{a}{n}_s{self.seed}"
 
 
 def grid(preset: Preset) -> list[Trial]:
@@ -94,7 +99,8 @@ def grid(preset: Preset) -> list[Trial]:
             if algo in ("mappo", "maacktr"):
                 trials.append(Trial(algo, None, seed))
             else:
-                trials.extend(Trial(algo, k, seed) for k in preset.k_targets)
+                trials.extend(Trial(algo, k, seed, train_attack=a)
+                              for a in preset.train_attacks for k in preset.k_targets)
     for n in preset.obs_sweep:
         if n != 8:
             trials.append(Trial("mappo", None, preset.seeds[0], n))
@@ -112,7 +118,8 @@ def train_config(trial: Trial, preset: Preset):
         over.append(f"num_envs={preset.num_envs}")
     if preset.num_steps:
         over.append(f"num_steps={preset.num_steps}")
-    return config_from_args(trial.algo, trial.k_target, trial.seed, steps, over)
+    return config_from_args(trial.algo, trial.k_target, trial.seed, steps, over,
+                            trial.train_attack)
 
 
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:

@@ -85,6 +85,8 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for scenario, r in evaluation["results"].items():
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
+               "train_attack": (train.get("train_attack", "first-straight")
+                                if train["k_target"] is not None else None),
                "scenario": scenario, "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
         for name in FIELDS + ("episode_length",):
@@ -120,7 +122,7 @@ def cell(values, ref: float | None = None) -> str:
 def group(rows: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        groups[(r["algo"], r["k_target"], r["k"], r["scenario"])].append(r)
+        groups[(r["algo"], r["k_target"], r.get("train_attack"), r["k"], r["scenario"])].append(r)
     return groups
 
 
@@ -129,18 +131,18 @@ def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
     groups = group(rows)
 
     def order(key):
-        algo, kt, k, sc = key
-        return (k, ALGO_ORDER.index(algo) if algo in ALGO_ORDER else 99, kt or 0.0,
+        algo, kt, atk, k, sc = key
+        return (k, ALGO_ORDER.index(algo) if algo in ALGO_ORDER else 99, kt or 0.0, atk or "",
                 SCENARIO_ORDER.index(sc))
 
     lines = ["| eval K | algorithm | K_target | scenario | seeds | success rate | avg. speed [m/s] "
              "| avg. reward | collision rate |", "|---|---|---|---|---|---|---|---|---|"]
     for key in sorted(groups, key=order):
-        algo, kt, k, sc = key
+        algo, kt, atk, k, sc = key
         g = groups[key]
-        ref = paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
+        ref = {} if atk not in (None, "first-straight") else paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
         cells = [cell([r[name] for r in g], ref.get(name)) for name in FIELDS]
-        kt_s = "-" if kt is None else f"{kt:g}"
+        kt_s = "-" if kt is None else f"{kt:g}" + ("" if atk == "first-straight" else f" vs {atk}")
         lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Mean over seeds ± 95% interval across seeds; the paper's number in brackets "

@@ -32,11 +32,15 @@ from camappo.algos import acktr, ppo
 from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.experiments import evaluate as ev
-from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, Scenario, ScenarioError, require_ints
+from camappo.scenario import (
+    ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario, ScenarioError, require_ints,
+)
 from camappo.util import atomic_write_bytes, atomic_write_text
 
 ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
+TRAIN_ATTACKS = {"first-straight": ATTACK_FIRST, "second-straight": ATTACK_SECOND,
+                 "random": ATTACK_RANDOM}
 
 
 class CheckpointError(RuntimeError):
@@ -65,6 +69,10 @@ class TrainConfig:
     """AV counts tested in each curriculum test."""
     checkpoint_every: int = 10
     """Updates between checkpoints."""
+    train_attack: str = "first-straight"
+    """Whose observation Ad-/CA-MAPPO's training attack perturbs: the paper trains against the
+    attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight"
+    and "random" (one present AV drawn per episode) are the alternatives."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -76,6 +84,9 @@ class TrainConfig:
             k = self.k_target
             if not isinstance(k, (int, float)) or not math.isfinite(k) or k < 0:
                 raise ScenarioError(f"k_target={k!r} is invalid: {self.algo} needs a finite K >= 0")
+        if self.train_attack not in TRAIN_ATTACKS:
+            raise ScenarioError(f"train_attack={self.train_attack!r} is invalid: allowed "
+                                f"{', '.join(TRAIN_ATTACKS)}")
         require_ints(self, ("seed",), minimum=0)
         require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
@@ -100,12 +111,12 @@ class TrainConfig:
 
 
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
-                     overrides=()) -> TrainConfig:
+                     overrides=(), train_attack: str = "first-straight") -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr)."""
     from camappo.util import parse_overrides
 
-    base = TrainConfig(algo=algo, k_target=k_target, seed=seed)
+    base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack)
     learner = base.learner
     over = parse_overrides(list(overrides))
     known = {f.name for f in dataclasses.fields(learner)}
@@ -122,7 +133,7 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
 def _training_scenario(cfg: TrainConfig, base: Scenario, k: float) -> Scenario:
     if cfg.algo in NOISELESS:
         return base.replace(attack_k=0.0, attack_target=ATTACK_NONE)
-    return base.replace(attack_k=float(k), attack_target=ATTACK_FIRST)
+    return base.replace(attack_k=float(k), attack_target=TRAIN_ATTACKS[cfg.train_attack])
 
 
 class Run:
