@@ -32,7 +32,8 @@ bench: $(VENV)/.installed
 results: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset results --out runs/results
 	mkdir -p results
-	cp runs/results/REPORT.md runs/results/summary.json runs/results/*.png results/
+	cp runs/results/REPORT.md runs/results/summary.json runs/results/curves.json \
+	   runs/results/*.png results/
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

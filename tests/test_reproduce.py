@@ -43,6 +43,9 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
                                                                  "ca-mappo"}
     report = open(os.path.join(out, "REPORT.md")).read()
     assert "## Table 2" in report and "## Table 3" in report and "(0.72)" in report
+    curves = json.load(open(os.path.join(out, "curves.json")))
+    assert set(curves) == set(os.listdir(os.path.join(out, "trials")))
+    assert all(len(c["env_steps"]) == 2 == len(c["episode_return"]) for c in curves.values())
     for png in ("fig6_reward.png", "fig7_speed.png", "fig5_speeds.png"):
         assert os.path.getsize(os.path.join(out, png)) > 1000
     # the report is rebuilt from the run directories alone

@@ -10,7 +10,9 @@ the report can be rebuilt at any time, also from a partly finished grid:
 - Fig. 5: the speed of each AV over one episode, ideal and attacked, same initial state;
 - Figs. 6 and 7: training reward and average speed against env steps, mean and band over seeds,
   one panel per K_target;
-- the wall time and env steps/s of the reproduction and of each trial.
+- the wall time and env steps/s of the reproduction and of each trial;
+- ``curves.json``: every run's learning curve (env steps, wall time, episode reward, speed,
+  success, K per update).
 """
 
 from __future__ import annotations
@@ -227,6 +229,11 @@ def report(out: str, progress: bool = True) -> str:
         for e in t["evals"]:
             rows.extend(rows_of(t["dir"], e))
     atomic_write_text(os.path.join(out, "summary.json"), json.dumps(rows, indent=2) + "\n")
+    # The learning curves behind Figs. 6 and 7, per run, in a small file that can be committed.
+    fields = ("env_steps", "wall_s", "episode_return", "episode_avg_speed", "episode_success", "k")
+    curve_data = {os.path.basename(t["dir"]): {f: [m.get(f) for m in t["metrics"]] for f in fields}
+                  for t in trials if t["metrics"]}
+    atomic_write_text(os.path.join(out, "curves.json"), json.dumps(curve_data) + "\n")
     lines = [f"# Reproduction report: `{out}`", ""]
     preset_path = os.path.join(out, "preset.json")
     if os.path.exists(preset_path):
