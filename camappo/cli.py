@@ -328,20 +328,11 @@ def main(argv: list[str] | None = None) -> int:
                 bench.write_json(result, args.json)
                 print(f"wrote {args.json}")
             return 0
-        if args.command == "fidelity":
-            return _fidelity(args)
-        if args.command == "train":
-            return _train(args)
-        if args.command == "evaluate":
-            return _evaluate(args)
-        if args.command == "summarize":
-            return _summarize(args)
-        if args.command == "render":
-            return _render(args)
-        if args.command == "reproduce":
-            return _reproduce(args)
-        if args.command == "report":
-            return _report(args)
+        handlers = {"fidelity": _fidelity, "train": _train, "evaluate": _evaluate,
+                    "summarize": _summarize, "render": _render, "reproduce": _reproduce,
+                    "report": _report}
+        if args.command in handlers:
+            return handlers[args.command](args)
     except ScenarioError as err:
         print(f"camappo {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -1,0 +1,63 @@
+"""Where and when a trained policy's episodes end in a collision (the tuning runs of the README).
+
+    python benchmarks/diagnose_crashes.py RUN_DIR [greedy]     # a trained run
+    python benchmarks/diagnose_crashes.py scripted             # SLOWER, ramp AVs merge at once
+
+400 episodes with all default scenario settings on keys from jax.random.key(1) (not the training
+stream); prints the success rate, a histogram of the decision at which an AV collided, the
+collisions by (spawn lane, lane, x bin of 50 m, whether an HDV crashed too) and the action mix.
+This is the script behind the "success (sampled / greedy)" column of the README's tuning table.
+"""
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from camappo.envs import merge
+from camappo.scenario import Scenario
+from camappo.experiments.train import load_policy
+from camappo.algos import ppo
+sc = Scenario()
+def run(act, params, n=400, seed=1):
+    def ep(key):
+        k0, k1 = jax.random.split(key)
+        obs, st = merge.reset(k0, sc); mask = merge.action_mask(st, sc)
+        def body(c, k):
+            obs, st, mask, alive, rec = c
+            ka, ke = jax.random.split(k)
+            a = act(params, ka, obs, mask)
+            obs2, st2, _, done, info = merge.step(ke, st, a, sc)
+            tr = st2.traffic
+            newcrash = alive & info["terminated"]
+            rec = jax.tree_util.tree_map(lambda old, new: jnp.where(newcrash, new, old), rec,
+                 dict(t=st2.t, x=tr.x[:sc.max_avs], lane=tr.lane[:sc.max_avs], crashed=info["crashed"], spawn=st.spawn_lane,
+                      hx=tr.x[sc.max_avs:], hlane=tr.lane[sc.max_avs:], hcr=tr.crashed[sc.max_avs:] & tr.present[sc.max_avs:], speed=tr.speed[:sc.max_avs]))
+            return (obs2, st2, info["action_mask"], alive & ~done, rec), (a, info["av_mask"], info["lane"], tr.x[:sc.max_avs])
+        A=sc.max_avs; H=sc.max_vehicles-A
+        rec0 = dict(t=jnp.int32(0), x=jnp.zeros(A), lane=jnp.zeros(A,jnp.int32), crashed=jnp.zeros(A,bool), spawn=jnp.zeros(A,jnp.int32),
+                    hx=jnp.zeros(H), hlane=jnp.zeros(H,jnp.int32), hcr=jnp.zeros(H,bool), speed=jnp.zeros(A))
+        (o,s,m,alive,rec), traj = jax.lax.scan(body, (obs, st, mask, jnp.array(True), rec0), jax.random.split(k1, sc.horizon))
+        return rec, traj
+    rec, traj = jax.jit(jax.vmap(ep))(jax.random.split(jax.random.key(seed), n))
+    rec = jax.device_get(rec)
+    crashed_eps = rec["t"] > 0
+    print("success", 1 - crashed_eps.mean())
+    from collections import Counter
+    c = Counter(); ts=[]
+    for e in np.nonzero(crashed_eps)[0]:
+        ts.append(rec["t"][e])
+        for i in np.nonzero(rec["crashed"][e])[0]:
+            c[(int(rec["spawn"][e][i]), int(rec["lane"][e][i]), int(rec["x"][e][i]//50*50), "hdvcr" if rec["hcr"][e].any() else "")] += 1
+    print("crash t hist", np.histogram(ts, bins=10, range=(0,100))[0])
+    for k, v in sorted(c.items(), key=lambda kv: -kv[1])[:25]: print(k, v)
+    a, am = np.asarray(traj[0]), np.asarray(traj[1])
+    print("action freq", np.bincount(a[am], minlength=5) / am.sum())
+    return rec, traj
+if __name__ == "__main__":
+    if sys.argv[1] == "scripted":
+        def act(p, k, obs, mask):
+            return jnp.where(mask[:, 0] & (obs[:, 0, 2] > 0.6), 0, 4)
+        run(act, None)
+    else:
+        net, params, conf = load_policy(sys.argv[1])
+        run(ppo.policy_fn(net, greedy=len(sys.argv) > 2), params)
