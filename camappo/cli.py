@@ -307,23 +307,20 @@ def main(argv: list[str] | None = None) -> int:
             print(bench.HEADER)
             result = bench.run_bench(params, cfg)
             if args.compare:
-                refs = {
-                    "reference": bench.reference_steps_per_s(params, steps=args.reference_steps),
-                    "native": bench.native_highway_env_steps_per_s(steps=args.reference_steps),
-                }
+                refs = bench.references(params, steps=args.reference_steps)
                 result["references"] = refs
                 result["comparison"] = bench.compare_rows(result, refs)
-                ref, nat = refs["reference"], refs["native"]
-                print(f"\nreference backend (highway-env dynamics, shared scoring), batch 1: "
-                      f"{ref['steps_per_s']:.1f} policy steps/s")
-                print(f"highway-env native multi-agent pipeline, batch 1: "
-                      f"{nat['steps_per_s']:.1f} policy steps/s")
-                print("| loop | batch | devices | steps/s | x reference backend | x native |\n"
-                      "|---|---|---|---|---|---|")
+                print()
+                for name, ref in refs.items():
+                    print(f"{bench.REFERENCE_LABELS[name]}, batch 1: "
+                          f"{ref['steps_per_s']:.1f} policy steps/s")
+                print("| loop | batch | devices | steps/s | "
+                      + " | ".join(f"x {name}" for name in refs) + " |\n"
+                      + "|---" * (4 + len(refs)) + "|")
                 for r in result["comparison"]:
                     print(f"| {r['mode']} | {r['batch']} | {r['devices']} | "
-                          f"{r['steps_per_s']:,.0f} | {r['ratio_to_reference']:,.0f} | "
-                          f"{r['ratio_to_native']:,.0f} |")
+                          f"{r['steps_per_s']:,.0f} | "
+                          + " | ".join(f"{r['ratio_to_' + name]:,.0f}" for name in refs) + " |")
             if args.json:
                 bench.write_json(result, args.json)
                 print(f"wrote {args.json}")

@@ -82,8 +82,27 @@ def test_bench_compare_reports_both_references(tmp_path, capsys):
     assert rc == 0
     data = json.loads(path.read_text())
     refs = data["references"]
-    assert refs["reference"]["steps_per_s"] > 0 and refs["native"]["steps_per_s"] > 0
+    assert set(refs) == {"reference", "native", "native_merge"}
     (row,) = data["comparison"]
-    assert row["ratio_to_reference"] == pytest.approx(
-        row["steps_per_s"] / refs["reference"]["steps_per_s"])
-    assert "x native" in capsys.readouterr().out
+    for name, ref in refs.items():
+        assert ref["steps_per_s"] > 0
+        assert row[f"ratio_to_{name}"] == pytest.approx(row["steps_per_s"] / ref["steps_per_s"])
+    out = capsys.readouterr().out
+    assert "x native_merge" in out and "merge-v0 road" in out
+
+
+def test_native_merge_reference_is_a_multi_agent_merge():
+    """The bench's native-merge reference: 5 controlled vehicles (one per main lane, three on the
+    ramp), 5 HDVs, one (8, 5) Kinematics observation per AV, the episode ends on an AV crash."""
+    from camappo.experiments import bench
+
+    env = bench._native_merge_env()
+    obs, _ = env.reset(seed=0)
+    assert len(obs) == 5 and all(o.shape == (8, 5) for o in obs)
+    lanes = [v.lane_index for v in env.controlled_vehicles]
+    assert lanes[:2] == [("a", "b", 0), ("a", "b", 1)] and lanes[2:] == [("j", "k", 0)] * 3
+    assert len(env.road.vehicles) == 10
+    assert not env._is_terminated()
+    env.controlled_vehicles[3].crashed = True
+    assert env._is_terminated()
+    env.close()
