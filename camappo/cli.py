@@ -81,7 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="training budget in environment decisions")
     p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p_train.add_argument("--train-attack", default="first-straight",
-                         choices=["first-straight", "second-straight", "random"],
+                         choices=["first-straight", "second-straight", "either-straight",
+                                  "random"],
                          help="whose observation the training attack of ad-mappo / ca-mappo "
                               "perturbs (the paper: first-straight)")
     p_train.add_argument("--hp", "--ppo", dest="hp_overrides", action="append", default=[],

@@ -24,8 +24,10 @@ from typing import Any
 from flax import struct
 
 # Attack targets (Section 4.2 / 5.2.1). Stored as ints so that the target can be a traced value.
-ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", "random", "all")
-ATTACK_NONE, ATTACK_FIRST, ATTACK_SECOND, ATTACK_RANDOM, ATTACK_ALL = range(len(ATTACK_TARGETS))
+ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", "random", "all",
+                                   "either-straight")
+(ATTACK_NONE, ATTACK_FIRST, ATTACK_SECOND, ATTACK_RANDOM, ATTACK_ALL,
+ ATTACK_EITHER) = range(len(ATTACK_TARGETS))
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")

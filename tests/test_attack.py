@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from camappo.envs import merge
-from camappo.scenario import ATTACK_ALL, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND
+from camappo.scenario import (
+    ATTACK_ALL, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND,
+)
 from camappo.sim import attack
 
 
@@ -41,6 +43,10 @@ def test_targets(sc):
     picks = np.array([np.asarray(attack.attacked_avs(k, ATTACK_RANDOM, present))
                       for k in jax.random.split(key, 200)])
     assert (picks.sum(1) == 1).all() and set(np.flatnonzero(picks.sum(0))) == {0, 1, 2, 3}
+    either = np.array([np.asarray(attack.attacked_avs(k, ATTACK_EITHER, present))
+                       for k in jax.random.split(key, 400)])
+    assert (either.sum(1) == 1).all() and (either[:, 2:] == 0).all()
+    assert 0.4 < either[:, 0].mean() < 0.6  # first or second straight, 1/2 each
 
 
 def test_attack_only_changes_the_attacked_policy_input(sc, jstep):

@@ -53,6 +53,35 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     assert cli.main(["report", out]) == 0 and os.path.exists(os.path.join(out, "REPORT.md"))
 
 
+def test_paper_grid_runs_the_hardest_level_first():
+    trials = rp.grid(rp.PRESETS["paper"])
+    assert len(trials) == 3 * (2 + 2 * 3) + 6  # 24 grid points + the N != 8 sweep runs
+    assert len({t.name for t in trials}) == len(trials)
+    first = trials[:12]  # every seed's mappo, maacktr, ad-mappo K5, ca-mappo K5: Table 5
+    assert {(t.algo, t.k_target) for t in first} == {
+        ("mappo", None), ("maacktr", None), ("ad-mappo", 5.0), ("ca-mappo", 5.0)}
+    assert [t.k_target for t in trials[12:24]] == [3.0] * 6 + [1.0] * 6
+    assert all(t.obs_vehicles != 8 for t in trials[24:])
+    # the results preset's trials are the paper's (shared run directories are reused)
+    shared = {t.name for t in rp.grid(rp.PRESETS["results"]) if t.train_attack == "first-straight"}
+    assert len(shared) == 9 and shared <= {t.name for t in first}
+
+
+def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_path):
+    one = rp.Preset("one", seeds=(0,), algos=("mappo",), eval_ks=(1.0,), episodes=2,
+                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16)
+    trial = rp.Trial("mappo", None, 0)
+    rp.run_trial(trial, str(tmp_path), one, progress=False)
+    run_dir = tmp_path / "trials" / trial.name
+    assert sorted(p.name for p in run_dir.glob("eval_*.json")) == ["eval_k1_sample.json"]
+    stamp = (run_dir / "done.json").stat().st_mtime
+    rp.run_trial(trial, str(tmp_path), rp.dataclasses.replace(one, eval_ks=(1.0, 3.0)),
+                 progress=False)
+    assert sorted(p.name for p in run_dir.glob("eval_*.json")) == [
+        "eval_k1_sample.json", "eval_k3_sample.json"]
+    assert (run_dir / "done.json").stat().st_mtime == stamp  # not retrained
+
+
 def test_bad_preset_and_executor_are_named(tmp_path):
     from camappo.scenario import ScenarioError
 

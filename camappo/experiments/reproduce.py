@@ -93,14 +93,19 @@ class Trial:
 
 
 def grid(preset: Preset) -> list[Trial]:
+    """The preset's trials, hardest level first: the noise-free learners and Ad-/CA-MAPPO at the
+    largest K_target for every seed (Table 5, and what ``results/`` holds), then each smaller
+    K_target, then the Fig. 3 sweep; so a reproduction run in parts fills whole tables early."""
     trials = []
-    for seed in preset.seeds:
-        for algo in preset.algos:
-            if algo in ("mappo", "maacktr"):
-                trials.append(Trial(algo, None, seed))
-            else:
-                trials.extend(Trial(algo, k, seed, train_attack=a)
-                              for a in preset.train_attacks for k in preset.k_targets)
+    for level, k in enumerate(sorted(preset.k_targets, reverse=True)):
+        for seed in preset.seeds:
+            for algo in preset.algos:
+                if algo in ("mappo", "maacktr"):
+                    if level == 0:
+                        trials.append(Trial(algo, None, seed))
+                else:
+                    trials.extend(Trial(algo, k, seed, train_attack=a)
+                                  for a in preset.train_attacks)
     for n in preset.obs_sweep:
         if n != 8:
             trials.append(Trial("mappo", None, preset.seeds[0], n))
@@ -131,6 +136,10 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     run_dir = os.path.join(root, "trials", trial.name)
     done_path = os.path.join(run_dir, "done.json")
     if os.path.exists(done_path):
+        # Finished (perhaps by another preset sharing the trial): add any evaluation this
+        # preset needs that it lacks (evaluate_run is cached per K and episodes).
+        for k in preset.eval_ks:
+            evaluate_run(run_dir, k, preset.episodes)
         with open(done_path) as f:
             return json.load(f)
     t0 = time.perf_counter()

@@ -33,14 +33,15 @@ from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.experiments import evaluate as ev
 from camappo.scenario import (
-    ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario, ScenarioError, require_ints,
+    ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario, ScenarioError,
+    require_ints,
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
 
 ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {"first-straight": ATTACK_FIRST, "second-straight": ATTACK_SECOND,
-                 "random": ATTACK_RANDOM}
+                 "either-straight": ATTACK_EITHER, "random": ATTACK_RANDOM}
 
 
 class CheckpointError(RuntimeError):
@@ -71,8 +72,9 @@ class TrainConfig:
     """Updates between checkpoints."""
     train_attack: str = "first-straight"
     """Whose observation Ad-/CA-MAPPO's training attack perturbs: the paper trains against the
-    attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight"
-    and "random" (one present AV drawn per episode) are the alternatives."""
+    attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight",
+    "either-straight" (AV 0 or AV 1, 1/2 each per episode) and "random" (one present AV drawn
+    per episode) are the alternatives."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:

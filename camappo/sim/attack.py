@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from camappo.scenario import (
-    ATTACK_ALL, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario,
+    ATTACK_ALL, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario,
 )
 
 
@@ -21,18 +21,19 @@ def attacked_avs(key, target, av_present):
     """[A] bool: which AVs are attacked this episode for the (possibly traced) target code.
 
     first-straight / second-straight: the AV that spawned on lane 0 / 1 (AV 0 / AV 1);
-    random: one present AV drawn uniformly; all: every present AV; none: nobody.
+    random: one present AV drawn uniformly; all: every present AV; either-straight: AV 0 or AV 1
+    with probability 1/2 each (a training attack covering both test scenarios); none: nobody.
     """
     n_av = av_present.shape[0]
     idx = jnp.arange(n_av)
     logits = jnp.where(av_present, 0.0, -jnp.inf)
     pick = jax.random.categorical(key, logits)
-    mask = jnp.where(
-        target == ATTACK_FIRST, idx == 0,
-        jnp.where(
-            target == ATTACK_SECOND, idx == 1,
-            jnp.where(target == ATTACK_RANDOM, idx == pick, target == ATTACK_ALL),
-        ),
+    side = jax.random.bernoulli(jax.random.fold_in(key, 1)).astype(jnp.int32)  # 0: AV 0, 1: AV 1
+    mask = jnp.select(
+        [target == ATTACK_FIRST, target == ATTACK_SECOND, target == ATTACK_RANDOM,
+         target == ATTACK_EITHER],
+        [idx == 0, idx == 1, idx == pick, idx == side],
+        target == ATTACK_ALL,
     )
     return mask & av_present
 
