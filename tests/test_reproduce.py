@@ -43,6 +43,7 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
                                                                  "ca-mappo"}
     report = open(os.path.join(out, "REPORT.md")).read()
     assert "## Table 2" in report and "## Table 3" in report and "(0.72)" in report
+    assert "## CA-MAPPO against the 0.70 success bar" in report and "finished trials" in report
     curves = json.load(open(os.path.join(out, "curves.json")))
     assert set(curves) == set(os.listdir(os.path.join(out, "trials")))
     assert all(len(c["env_steps"]) == 2 == len(c["episode_return"]) for c in curves.values())
@@ -116,3 +117,21 @@ def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
     for a, b in zip(sorted(lrows, key=key), sorted(rrows, key=key)):
         assert a["success_rate"] == b["success_rate"] and a["avg_reward"] == pytest.approx(
             b["avg_reward"], rel=1e-4)
+
+
+def test_report_lists_the_ca_mappo_cells_below_the_bar():
+    from camappo.experiments.report import robustness_check
+
+    def row(algo, sc, success, seed, kt=5.0, k=5.0):
+        return {"algo": algo, "k_target": kt, "train_attack": "first-straight", "k": k,
+                "scenario": sc, "success_rate": success, "seed": seed}
+
+    rows = [row("ca-mappo", "ideal", s, i) for i, s in enumerate((0.75, 0.71, 0.70))]
+    rows += [row("ca-mappo", "attack-second", s, i) for i, s in enumerate((0.72, 0.60, 0.66))]
+    rows += [row("mappo", "attack-first", 0.1, 0, kt=None)]  # not CA-MAPPO: never listed
+    lines = robustness_check(rows)
+    short = [l for l in lines if l.startswith("- ")]
+    assert short == ["- K_target 5, evaluated at K = 5, attack-second: 0.66 (3 seeds)"]
+    assert "1 of 2 CA-MAPPO cells fall short (mean over seeds):" in lines
+    assert "All 1 CA-MAPPO cells" in robustness_check(rows[:3])[2]
+    assert robustness_check(rows[-1:]) == []

@@ -219,6 +219,35 @@ def plot_speed_trajectories(trials, path: str, k: float) -> bool:
     return True
 
 
+ROBUST_SUCCESS = 0.70  # issue 4 / 6: CA-MAPPO keeps at least this success rate in every cell
+
+
+def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
+    """Markdown lines: every CA-MAPPO cell (K_target, training attack, evaluation K, scenario)
+    whose mean success rate over seeds is below ``threshold``, or a line saying none is."""
+    groups = group(rows)
+    short, cells = [], 0
+    for (algo, kt, atk, k, sc), g in sorted(groups.items(), key=lambda kv: str(kv[0])):
+        if algo != "ca-mappo":
+            continue
+        cells += 1
+        mean = sum(r["success_rate"] for r in g) / len(g)
+        if mean < threshold:
+            who = "" if atk in (None, "first-straight") else f", trained vs {atk}"
+            short.append(f"- K_target {kt:g}{who}, evaluated at K = {k:g}, {sc}: "
+                         f"{mean:.2f} ({len(g)} seeds)")
+    if not cells:
+        return []
+    head = [f"## CA-MAPPO against the {threshold:.2f} success bar", ""]
+    if not short:
+        return head + [f"All {cells} CA-MAPPO cells reach a mean success rate of at least "
+                       f"{threshold:.2f}.", ""]
+    return head + [f"{len(short)} of {cells} CA-MAPPO cells fall short (mean over seeds):", ""] \
+        + short + ["", "Why, as far as we can tell: README, \"Results\" (most failures are ramp "
+                   "AVs colliding with HDVs in the merge zone, attacked or not; the attack on "
+                   "the second straight adds crashes of the attacked AV itself).", ""]
+
+
 def report(out: str, progress: bool = True) -> str:
     trials = load_trials(out)
     paper = load_paper()
@@ -258,6 +287,7 @@ def report(out: str, progress: bool = True) -> str:
             algos = [(a, kt) for a in ALGO_ORDER for kt in sorted(
                 {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
             lines += [f"## K = {k:g}", "", table(rows, k, algos, {}), ""]
+    lines += robustness_check(rows)
     figures = []
     if plot_curves(trials, "episode_return", "training episode reward",
                    os.path.join(out, "fig6_reward.png"), None):
@@ -279,6 +309,16 @@ def report(out: str, progress: bool = True) -> str:
         total = sum(s["wall_s"] for s in sessions)
         lines += [f"Reproduction wall time: {total:,.0f} s over {len(sessions)} session(s) "
                   "(a resumed session counts only its own time).", ""]
+    done = []
+    for t in trials:
+        path = os.path.join(t["dir"], "done.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                done.append(json.load(f)["wall_s"])
+    if done:
+        lines += [f"Sum of the {len(done)} finished trials' own times (training and evaluation, "
+                  f"whichever reproduction ran them): {sum(done):,.0f} s "
+                  f"({sum(done) / 3600:.2f} h).", ""]
     trial_rows = []
     for t in trials:
         if t["evals"]:
