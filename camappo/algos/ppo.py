@@ -45,11 +45,11 @@ class PPOConfig(RolloutConfig):
     num_steps: int = 64
     """Decisions per environment per rollout (8,192 decisions per update with num_envs)."""
     total_env_steps: int = 4_000_000
-    """Training budget in environment decisions (about 5 minutes on 2 CPU cores)."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer widths of the actor and of the critic. 64 trains 1.45x faster than 128 on 2
-    cores (the 4 x 4 minibatch passes dominate an update) with success rates within noise of
-    128's (README, "Hyperparameters"), which brings the 24-run paper grid to about 2 hours."""
+    """Training budget in environment decisions (about 7 minutes on 2 CPU cores)."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer widths of the actor and of the critic. 64 x 64 trains 1.45x faster on 2
+    cores and is as good for MAPPO, but CA-MAPPO loses ~0.06 success with it (README,
+    "Hyperparameters"), so the default stays 128 x 128."""
     learning_rate: float = 5e-4
     """Adam step size (at the start; see anneal_lr)."""
     anneal_lr: bool = True
