@@ -47,7 +47,7 @@ class PPOConfig(RolloutConfig):
     total_env_steps: int = 4_000_000
     """Training budget in environment decisions (about 7 minutes on 2 CPU cores)."""
     hidden: tuple[int, ...] = (128, 128)
-    """Hidden layer widths of the actor and of the critic. 64 x 64 trains 1.45x faster on 2
+    """Hidden layer widths of the actor and of the critic. 64 x 64 trains 1.6x faster on 2
     cores and is as good for MAPPO, but CA-MAPPO loses ~0.06 success with it (README,
     "Hyperparameters"), so the default stays 128 x 128."""
     learning_rate: float = 5e-4
