@@ -307,8 +307,8 @@ def _native_merge_env(n_avs: int = 5, n_hdvs: int = 5, rows: int = 8):
 
 
 def native_merge_steps_per_s(steps: int = 100, seed: int = 0) -> dict[str, Any]:
-    """highway-env's multi-agent pipeline on its merge road (5 AVs + 5 HDVs), random actions:
-    the pipeline behind the "~18 policy steps/s" of the reference notes (:func:`_native_merge_env`)."""
+    """highway-env's multi-agent pipeline on its merge road (5 AVs + 5 HDVs), random actions: the
+    pipeline behind the "~18 policy steps/s" of the reference notes (:func:`_native_merge_env`)."""
     return {"backend": "highway-env native merge (merge-v0 road, 5 AVs + 5 HDVs)", "batch": 1,
             "steps": steps, "steps_per_s": _time_env(_native_merge_env(), steps, seed)}
 
