@@ -235,7 +235,7 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
         if mean < threshold:
             who = "" if atk in (None, "first-straight") else f", trained vs {atk}"
             short.append(f"- K_target {kt:g}{who}, evaluated at K = {k:g}, {sc}: "
-                         f"{mean:.2f} ({len(g)} seeds)")
+                         f"{mean:.2f} ({len(g)} seed{'' if len(g) == 1 else 's'})")
     if not cells:
         return []
     head = [f"## CA-MAPPO against the {threshold:.2f} success bar", ""]
