@@ -85,6 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
                                   "random"],
                          help="whose observation the training attack of ad-mappo / ca-mappo "
                               "perturbs (the paper: first-straight)")
+    p_train.add_argument("--curriculum", dest="curriculum", action="append", default=[],
+                         metavar="FIELD=VALUE",
+                         help="ca-mappo's Algorithm 1: k0, k_step, test_every (updates), "
+                              "test_episodes, test_av_counts, test_policy=greedy|sample "
+                              "(repeatable)")
     p_train.add_argument("--hp", "--ppo", dest="hp_overrides", action="append", default=[],
                          metavar="FIELD=VALUE",
                          help="override a field of the learner's config: PPOConfig, or "
@@ -161,7 +166,7 @@ def _train(args) -> int:
     from camappo.util import scenario_from_overrides
 
     cfg = config_from_args(args.algo, args.k_target, args.seed, args.total_env_steps,
-                           args.hp_overrides, args.train_attack)
+                           args.hp_overrides, args.train_attack, args.curriculum)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "

@@ -147,6 +147,7 @@ def test_missing_and_corrupt_checkpoints_give_clear_errors(tmp_path, capsys):
     (dict(algo="dqn"), "algo"), (dict(algo="ad-mappo", k_target=None), "k_target"),
     (dict(algo="ca-mappo", k_target=-1.0), "k_target"), (dict(seed=-3), "seed"),
     (dict(test_every=0), "test_every"), (dict(train_attack="ramp"), "train_attack"),
+    (dict(test_policy="argmax"), "test_policy"),
 ])
 def test_train_config_is_validated(kw, field):
     with pytest.raises(ScenarioError, match=field):
@@ -172,3 +173,33 @@ def test_training_attack_targets_the_chosen_av():
     assert sc.attack_target == ATTACK_FIRST and float(sc.attack_k) == 2.0
     assert _training_scenario(cfg(train_attack="second-straight"), base, 2.0).attack_target == \
         ATTACK_SECOND
+
+
+def test_curriculum_tests_use_the_configured_action_choice(tmp_path):
+    """Same parameters, same test keys: greedy and sampled test episodes give different rewards,
+    and each choice is reproducible."""
+    rewards = {}
+    for policy in ("greedy", "sample"):
+        run = Run(cfg(test_policy=policy, test_episodes=4), str(tmp_path / policy), progress=False)
+        params = run._init(jax.random.key(0)).params
+        rewards[policy] = [run._test_reward(params, 1.0, 7) for _ in range(2)]
+    assert rewards["greedy"][0] == rewards["greedy"][1]
+    assert rewards["sample"][0] == rewards["sample"][1]
+    assert rewards["greedy"][0] != rewards["sample"][0]
+
+
+def test_curriculum_settings_from_the_command_line():
+    from camappo.experiments.train import config_from_args
+
+    c = config_from_args("ca-mappo", 5.0, curriculum=["k0=0", "k_step=0.5", "test_every=20",
+                                                       "test_policy=sample"])
+    assert (c.curriculum_config().k0, c.curriculum_config().k_step) == (0.0, 0.5)
+    assert c.curriculum_config().k_target == 5.0
+    assert (c.test_every, c.test_policy) == (20, "sample")
+    assert config_from_args("ca-mappo", 5.0).curriculum_config().k0 == 1.0
+    with pytest.raises(ScenarioError, match="k_stp"):
+        config_from_args("ca-mappo", 5.0, curriculum=["k_stp=1"])
+    with pytest.raises(ScenarioError, match="only ca-mappo"):
+        config_from_args("ad-mappo", 5.0, curriculum=["test_every=5"])
+    with pytest.raises(ScenarioError, match="k0"):
+        config_from_args("ca-mappo", 2.0, curriculum=["k0=3"])  # K0 above K_target

@@ -68,6 +68,9 @@ class TrainConfig:
     """Episodes per AV count in each curriculum test (c)."""
     test_av_counts: tuple[int, ...] = (4, 5, 6)
     """AV counts tested in each curriculum test."""
+    test_policy: str = "greedy"
+    """Action choice in the curriculum tests: "greedy" (the runs in results/) or "sample" (what
+    the evaluation uses; for policies whose greedy choice is much worse than sampling)."""
     checkpoint_every: int = 10
     """Updates between checkpoints."""
     train_attack: str = "first-straight"
@@ -89,6 +92,9 @@ class TrainConfig:
         if self.train_attack not in TRAIN_ATTACKS:
             raise ScenarioError(f"train_attack={self.train_attack!r} is invalid: allowed "
                                 f"{', '.join(TRAIN_ATTACKS)}")
+        if self.test_policy not in ("greedy", "sample"):
+            raise ScenarioError(f"test_policy={self.test_policy!r} is invalid: allowed greedy, "
+                                "sample")
         require_ints(self, ("seed",), minimum=0)
         require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
@@ -112,13 +118,36 @@ class TrainConfig:
         return out
 
 
+CURRICULUM_FIELDS = ("k0", "k_step", "test_every", "test_episodes", "test_av_counts",
+                     "test_policy")
+
+
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
-                     overrides=(), train_attack: str = "first-straight") -> TrainConfig:
+                     overrides=(), train_attack: str = "first-straight",
+                     curriculum=()) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
-    the learner's config (PPOConfig, or ACKTRConfig for maacktr)."""
+    the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
+    Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
+    the tests' action choice)."""
     from camappo.util import parse_overrides
 
-    base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack)
+    cur = parse_overrides(list(curriculum))
+    for name in cur:
+        if name not in CURRICULUM_FIELDS:
+            raise ScenarioError(f"{name}=...: unknown curriculum field; known: "
+                                f"{', '.join(CURRICULUM_FIELDS)}")
+    if cur and algo != "ca-mappo":
+        raise ScenarioError(f"curriculum settings are invalid for algo={algo!r}: only ca-mappo "
+                            "has a curriculum")
+    extra: dict[str, Any] = {n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur}
+    if "k0" in cur or "k_step" in cur:
+        if not isinstance(k_target, (int, float)):
+            raise ScenarioError(f"k_target={k_target!r} is invalid: ca-mappo needs a K_target")
+        extra["curriculum"] = CurriculumConfig(k0=cur.get("k0", min(1.0, k_target)),
+                                               k_step=cur.get("k_step", 1.0),
+                                               k_target=k_target)
+    base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
+                       **extra)
     learner = base.learner
     over = parse_overrides(list(overrides))
     known = {f.name for f in dataclasses.fields(learner)}
@@ -205,7 +234,7 @@ class Run:
     def _test_reward(self, params, k: float, index: int) -> float:
         if self._testers is None:
             self._testers = {
-                n: ev.make_evaluator(ppo.policy_fn(self.net, greedy=True),
+                n: ev.make_evaluator(ppo.policy_fn(self.net, self.cfg.test_policy == "greedy"),
                                      self.cfg.test_episodes, self.scenario.horizon)
                 for n in self.cfg.test_av_counts
             }
