@@ -28,7 +28,8 @@ bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json
 
 # What results/ holds: MAPPO, MAACKTR and CA-MAPPO (K_target 5), 3 seeds, evaluated at K = 5
-# (about an hour on 2 cores; rerun to resume). The run directories stay in runs/results.
+# and CA-MAPPO trained against the second straight (about 80 minutes on 2 cores; rerun to
+# resume). The run directories stay in runs/results.
 results: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset results --out runs/results
 	mkdir -p results
