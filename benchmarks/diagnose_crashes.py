@@ -1,12 +1,14 @@
 """Where and when a trained policy's episodes end in a collision (the tuning runs of the README).
 
-    python benchmarks/diagnose_crashes.py RUN_DIR [greedy]     # a trained run
-    python benchmarks/diagnose_crashes.py scripted             # SLOWER, ramp AVs merge at once
+    python benchmarks/diagnose_crashes.py RUN_DIR [greedy] [K TARGET]   # a trained run
+    python benchmarks/diagnose_crashes.py scripted                      # SLOWER, ramp AVs merge
 
-400 episodes with all default scenario settings on keys from jax.random.key(1) (not the training
-stream); prints the success rate, a histogram of the decision at which an AV collided, the
+400 episodes with the default scenario (or the attack TARGET, e.g. second-straight, at K) on keys
+from jax.random.key(1) (not the training stream); prints the success rate, a histogram of the
+decision at which an AV collided, how many crashed episodes involve the attacked AV, the
 collisions by (spawn lane, lane, x bin of 50 m, whether an HDV crashed too) and the action mix.
-This is the script behind the "success (sampled / greedy)" column of the README's tuning table.
+This is the script behind the "success (sampled / greedy)" column of the README's tuning table
+and its crash breakdown (`RUN_DIR sample 5 second-straight`).
 """
 import sys
 
@@ -18,6 +20,8 @@ from camappo.scenario import Scenario
 from camappo.experiments.train import load_policy
 from camappo.algos import ppo
 sc = Scenario()
+if len(sys.argv) > 4:
+    sc = sc.replace(attack_k=float(sys.argv[3]), attack_target=sys.argv[4])
 def run(act, params, n=400, seed=1):
     def ep(key):
         k0, k1 = jax.random.split(key)
@@ -49,6 +53,10 @@ def run(act, params, n=400, seed=1):
         for i in np.nonzero(rec["crashed"][e])[0]:
             c[(int(rec["spawn"][e][i]), int(rec["lane"][e][i]), int(rec["x"][e][i]//50*50), "hdvcr" if rec["hcr"][e].any() else "")] += 1
     print("crash t hist", np.histogram(ts, bins=10, range=(0,100))[0])
+    attacked = np.asarray(jax.vmap(lambda k: merge.reset(jax.random.split(k)[0], sc)[1].attacked)(
+        jax.random.split(jax.random.key(seed), n)))
+    hit = sum(bool((rec["crashed"][e] & attacked[e]).any()) for e in np.nonzero(crashed_eps)[0])
+    print(f"crashed episodes: {int(crashed_eps.sum())} of {n}, {hit} with the attacked AV crashed")
     for k, v in sorted(c.items(), key=lambda kv: -kv[1])[:25]: print(k, v)
     a, am = np.asarray(traj[0]), np.asarray(traj[1])
     print("action freq", np.bincount(a[am], minlength=5) / am.sum())
@@ -60,4 +68,5 @@ if __name__ == "__main__":
         run(act, None)
     else:
         net, params, conf = load_policy(sys.argv[1])
-        run(ppo.policy_fn(net, greedy=len(sys.argv) > 2), params)
+        greedy = len(sys.argv) > 2 and sys.argv[2] == "greedy"
+        run(ppo.policy_fn(net, greedy=greedy), params)

@@ -21,7 +21,7 @@ import argparse
 import os
 import sys
 
-from camappo.scenario import ScenarioError
+from camappo.scenario import TRAIN_ATTACK_TARGETS, ScenarioError
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
@@ -81,8 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help="training budget in environment decisions")
     p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p_train.add_argument("--train-attack", default="first-straight",
-                         choices=["first-straight", "second-straight", "either-straight",
-                                  "random"],
+                         choices=list(TRAIN_ATTACK_TARGETS),
                          help="whose observation the training attack of ad-mappo / ca-mappo "
                               "perturbs (the paper: first-straight)")
     p_train.add_argument("--curriculum", dest="curriculum", action="append", default=[],

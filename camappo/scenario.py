@@ -28,6 +28,9 @@ ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", 
                                    "either-straight")
 (ATTACK_NONE, ATTACK_FIRST, ATTACK_SECOND, ATTACK_RANDOM, ATTACK_ALL,
  ATTACK_EITHER) = range(len(ATTACK_TARGETS))
+# Whose observation Ad-/CA-MAPPO may be trained against (the paper: the first straight).
+TRAIN_ATTACK_TARGETS: tuple[str, ...] = ("first-straight", "second-straight", "either-straight",
+                                         "random")
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")

@@ -164,7 +164,7 @@ def test_evaluation_and_training_streams_differ():
 
 def test_training_attack_targets_the_chosen_av():
     from camappo.experiments.train import _training_scenario
-    from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, ATTACK_SECOND, Scenario
+    from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, ATTACK_SECOND, ATTACK_TARGETS, Scenario
 
     base = Scenario()
     assert _training_scenario(cfg(algo="mappo", k_target=None), base, 3.0).attack_target == \
@@ -173,6 +173,8 @@ def test_training_attack_targets_the_chosen_av():
     assert sc.attack_target == ATTACK_FIRST and float(sc.attack_k) == 2.0
     assert _training_scenario(cfg(train_attack="second-straight"), base, 2.0).attack_target == \
         ATTACK_SECOND
+    assert _training_scenario(cfg(train_attack="either-straight"), base, 2.0).attack_target == \
+        ATTACK_TARGETS.index("either-straight")
 
 
 def test_curriculum_tests_use_the_configured_action_choice(tmp_path):

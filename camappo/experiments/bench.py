@@ -295,7 +295,7 @@ def _native_merge_env(n_avs: int = 5, n_hdvs: int = 5, rows: int = 8):
             return float(np.mean([self._agent_reward(v) for v in self.controlled_vehicles]))
 
         def _rewards(self, action) -> dict[str, float]:
-            return {}
+            return {}  # MergeEnv's terms read the single ego vehicle (``_info`` calls this)
 
         def _is_terminated(self) -> bool:
             return any(v.crashed for v in self.controlled_vehicles)

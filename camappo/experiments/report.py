@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 
 from camappo.experiments.summary import (
-    ALGO_ORDER, FIELDS, SCENARIO_ORDER, cell, group, load_paper, rows_of, timing_table,
+    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, group, load_paper, rows_of,
+    timing_table, trained_against,
 )
 from camappo.util import atomic_write_text
 
@@ -62,20 +63,19 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any]) -> str:
     lines = ["| algorithm | scenario | seeds | " + " | ".join(NAMES[f] for f in FIELDS) + " |",
              "|---|---|---|" + "---|" * len(FIELDS)]
     attacks = sorted({key[2] for key in groups if key[2] is not None}, key=lambda a: (
-        a != "first-straight", a))
+        a != PAPER_TRAIN_ATTACK, a))
     for algo, kt in algos:
         for atk in ([None] if kt is None else attacks):
             for sc in SCENARIO_ORDER:
                 g = groups.get((algo, kt, atk, k, sc))
                 if not g:
                     continue
-                # the paper's cells are for the paper's training attack (first straight)
-                ref = paper_cells.get(algo, {}).get(sc, {}) if atk in (None, "first-straight") \
-                    else {}
+                variant = trained_against(atk)
+                ref = {} if variant else paper_cells.get(algo, {}).get(sc, {})
                 cells = [cell([r[f] for r in g], ref.get(f)) for f in FIELDS]
                 label = algo if kt is None else f"{algo} (K_target {kt:g})"
-                if atk not in (None, "first-straight"):
-                    label += f", trained vs {atk}"
+                if variant:
+                    label += f", trained{variant}"
                 lines.append(f"| {label} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -88,9 +88,8 @@ def curves(trials, metric: str):
             continue
         tr = t["conf"]["train"]
         label = tr["algo"]
-        if tr["k_target"] is not None and tr.get("train_attack", "first-straight") != \
-                "first-straight":
-            label += f" vs {tr['train_attack']}"
+        if tr["k_target"] is not None:
+            label += trained_against(tr.get("train_attack"))
         out[(label, tr["k_target"])].append(
             (np.array([m["env_steps"] for m in t["metrics"]]),
              np.array([m[metric] for m in t["metrics"]])))
@@ -233,7 +232,7 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
         cells += 1
         mean = sum(r["success_rate"] for r in g) / len(g)
         if mean < threshold:
-            who = "" if atk in (None, "first-straight") else f", trained vs {atk}"
+            who = f", trained{trained_against(atk)}" if trained_against(atk) else ""
             short.append(f"- K_target {kt:g}{who}, evaluated at K = {k:g}, {sc}: "
                          f"{mean:.2f} ({len(g)} seed{'' if len(g) == 1 else 's'})")
     if not cells:
@@ -243,9 +242,8 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
         return head + [f"All {cells} CA-MAPPO cells reach a mean success rate of at least "
                        f"{threshold:.2f}.", ""]
     return head + [f"{len(short)} of {cells} CA-MAPPO cells fall short (mean over seeds):", ""] \
-        + short + ["", "Why, as far as we can tell: README, \"Results\" (most failures are ramp "
-                   "AVs colliding with HDVs in the merge zone, attacked or not; the attack on "
-                   "the second straight adds crashes of the attacked AV itself).", ""]
+        + short + ["", "The README's \"Results\" section discusses why (for the runs of "
+                   "`results/`; `benchmarks/diagnose_crashes.py` shows where a run crashes).", ""]
 
 
 def report(out: str, progress: bool = True) -> str:

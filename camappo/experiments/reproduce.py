@@ -135,20 +135,17 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
 
     run_dir = os.path.join(root, "trials", trial.name)
     done_path = os.path.join(run_dir, "done.json")
-    if os.path.exists(done_path):
-        # Finished (perhaps by another preset sharing the trial): add any evaluation this
-        # preset needs that it lacks (evaluate_run is cached per K and episodes).
-        for k in preset.eval_ks:
-            evaluate_run(run_dir, k, preset.episodes)
-        with open(done_path) as f:
-            return json.load(f)
+    finished = os.path.exists(done_path)  # perhaps by another preset sharing the trial
     t0 = time.perf_counter()
-    if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
+    if not finished and not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
         resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
         sc = Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
         Run(train_config(trial, preset), run_dir, sc, resume=resume, progress=progress).train()
-    for k in preset.eval_ks:
+    for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
         evaluate_run(run_dir, k, preset.episodes)
+    if finished:
+        with open(done_path) as f:
+            return json.load(f)
     record = {"trial": dataclasses.asdict(trial), "name": trial.name,
               "wall_s": time.perf_counter() - t0}
     atomic_write_text(done_path, json.dumps(record, indent=2) + "\n")
@@ -177,8 +174,12 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
         raise ScenarioError("executor='ray' needs Ray Tune: pip install 'camappo[ray]' "
                             "(or pip install 'ray[tune]')") from None
     root = os.path.abspath(out)
-    todo = [t for t in trials
-            if not os.path.exists(os.path.join(root, "trials", t.name, "done.json"))]
+    todo = []
+    for t in trials:
+        if os.path.exists(os.path.join(root, "trials", t.name, "done.json")):
+            run_trial(t, root, preset, progress=False)  # only adds evaluations it lacks
+        else:
+            todo.append(t)
     if not todo:
         return {}
     if not ray.is_initialized():  # RAY_ADDRESS (if set) names a cluster; else a local Ray

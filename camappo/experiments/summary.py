@@ -85,7 +85,7 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for scenario, r in evaluation["results"].items():
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
-               "train_attack": (train.get("train_attack", "first-straight")
+               "train_attack": (train.get("train_attack", PAPER_TRAIN_ATTACK)
                                 if train["k_target"] is not None else None),
                "scenario": scenario, "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
@@ -119,6 +119,15 @@ def cell(values, ref: float | None = None) -> str:
     return out if ref is None else out + f" ({ref:g})"
 
 
+PAPER_TRAIN_ATTACK = "first-straight"
+
+
+def trained_against(attack: str | None) -> str:
+    """Label suffix of a training-attack variant: "" for the paper's (or no attack), else
+    " vs <attack>". The paper's numbers apply only where this is ""."""
+    return "" if attack in (None, PAPER_TRAIN_ATTACK) else f" vs {attack}"
+
+
 def group(rows: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
@@ -140,9 +149,10 @@ def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
     for key in sorted(groups, key=order):
         algo, kt, atk, k, sc = key
         g = groups[key]
-        ref = {} if atk not in (None, "first-straight") else paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
+        ref = {} if trained_against(atk) else \
+            paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
         cells = [cell([r[name] for r in g], ref.get(name)) for name in FIELDS]
-        kt_s = "-" if kt is None else f"{kt:g}" + ("" if atk == "first-straight" else f" vs {atk}")
+        kt_s = "-" if kt is None else f"{kt:g}{trained_against(atk)}"
         lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Mean over seeds ± 95% interval across seeds; the paper's number in brackets "

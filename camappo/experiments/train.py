@@ -33,15 +33,13 @@ from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.experiments import evaluate as ev
 from camappo.scenario import (
-    ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario, ScenarioError,
-    require_ints,
+    ATTACK_NONE, ATTACK_TARGETS, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError, require_ints,
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
 
 ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
-TRAIN_ATTACKS = {"first-straight": ATTACK_FIRST, "second-straight": ATTACK_SECOND,
-                 "either-straight": ATTACK_EITHER, "random": ATTACK_RANDOM}
+TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
 
 class CheckpointError(RuntimeError):
@@ -139,15 +137,12 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     if cur and algo != "ca-mappo":
         raise ScenarioError(f"curriculum settings are invalid for algo={algo!r}: only ca-mappo "
                             "has a curriculum")
-    extra: dict[str, Any] = {n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur}
-    if "k0" in cur or "k_step" in cur:
-        if not isinstance(k_target, (int, float)):
-            raise ScenarioError(f"k_target={k_target!r} is invalid: ca-mappo needs a K_target")
-        extra["curriculum"] = CurriculumConfig(k0=cur.get("k0", min(1.0, k_target)),
-                                               k_step=cur.get("k_step", 1.0),
-                                               k_target=k_target)
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
-                       **extra)
+                       **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
+    steps = {n: cur[n] for n in ("k0", "k_step") if n in cur}
+    if steps:  # on top of the default K0 / dK (curriculum_config)
+        base = dataclasses.replace(
+            base, curriculum=dataclasses.replace(base.curriculum_config(), **steps))
     learner = base.learner
     over = parse_overrides(list(overrides))
     known = {f.name for f in dataclasses.fields(learner)}
