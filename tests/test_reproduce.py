@@ -135,3 +135,22 @@ def test_report_lists_the_ca_mappo_cells_below_the_bar():
     assert "1 of 2 CA-MAPPO cells fall short (mean over seeds):" in lines
     assert "All 1 CA-MAPPO cells" in robustness_check(rows[:3])[2]
     assert robustness_check(rows[-1:]) == []
+
+
+def test_report_says_when_each_curriculum_reached_k_target():
+    from camappo.experiments.report import curriculum_lines
+
+    def trial(k_target, ks, algo="ca-mappo"):
+        metrics = [{"env_steps": 100 * (i + 1), "k": k} for i, k in enumerate(ks)]
+        return {"conf": {"train": {"algo": algo, "k_target": k_target,
+                                   "train_attack": "first-straight"}},
+                "metrics": metrics, "obs_vehicles": 8}
+
+    trials = [trial(5.0, [1, 1, 3, 5, 5]), trial(5.0, [1, 2, 3, 4, 4]), trial(1.0, [1, 1]),
+              trial(5.0, [5, 5], algo="ad-mappo")]
+    lines = curriculum_lines(trials)
+    five = next(l for l in lines if l.startswith("| 5 "))
+    assert "| 2 | 1 | 400, not reached (of 500) |" in five and "Ad-MAPPO" not in five
+    one = next(l for l in lines if l.startswith("| 1 "))
+    assert "100 (of 200)" in one and "exactly as Ad-MAPPO's" in one
+    assert curriculum_lines(trials[-1:]) == []

@@ -10,6 +10,7 @@ the report can be rebuilt at any time, also from a partly finished grid:
 - Fig. 5: the speed of each AV over one episode, ideal and attacked, same initial state;
 - Figs. 6 and 7: training reward and average speed against env steps, mean and band over seeds,
   one panel per K_target;
+- the CA-MAPPO cells below a 0.70 success rate, and when each curriculum reached K_target;
 - the wall time and env steps/s of the reproduction and of each trial;
 - ``curves.json``: every run's learning curve (env steps, wall time, episode reward, speed,
   success, K per update).
@@ -246,6 +247,35 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
                    "`results/`; `benchmarks/diagnose_crashes.py` shows where a run crashes).", ""]
 
 
+def curriculum_lines(trials) -> list[str]:
+    """Markdown lines: when each CA-MAPPO run's curriculum reached K_target (from the K that
+    metrics.jsonl logs per update), and where it could not move at all (K0 = K_target: the run
+    trains exactly as Ad-MAPPO does, same keys, so its rows equal Ad-MAPPO's)."""
+    groups = defaultdict(list)
+    for t in trials:
+        c = t["conf"]["train"]
+        if c["algo"] != "ca-mappo" or not t["metrics"] or t["obs_vehicles"] != 8:
+            continue
+        ks = [m["k"] for m in t["metrics"]]
+        reached = next((m["env_steps"] for m in t["metrics"] if m["k"] >= c["k_target"]), None)
+        groups[(c["k_target"], c.get("train_attack", PAPER_TRAIN_ATTACK))].append(
+            (ks[0], reached, t["metrics"][-1]["env_steps"]))
+    if not groups:
+        return []
+    lines = ["## CA-MAPPO's curriculum", "",
+             "| K_target | seeds | K at the start | env steps until K = K_target (per seed) | note |",
+             "|---|---|---|---|---|"]
+    for (kt, atk), runs in sorted(groups.items(), key=lambda kv: str(kv[0])):
+        label = f"{kt:g}{', trained' + trained_against(atk) if trained_against(atk) else ''}"
+        steps = ", ".join("not reached" if r is None else f"{r:,}" for _, r, _ in runs)
+        start = sorted({k0 for k0, _, _ in runs})
+        note = ("K0 = K_target: the curriculum cannot move; each run trains exactly as "
+                "Ad-MAPPO's of the same seed" if all(k0 >= kt for k0, _, _ in runs) else "")
+        lines.append(f"| {label} | {len(runs)} | {', '.join(f'{k:g}' for k in start)} | "
+                     f"{steps} (of {runs[0][2]:,}) | {note} |")
+    return lines + [""]
+
+
 def report(out: str, progress: bool = True) -> str:
     trials = load_trials(out)
     paper = load_paper()
@@ -286,6 +316,7 @@ def report(out: str, progress: bool = True) -> str:
                 {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
             lines += [f"## K = {k:g}", "", table(rows, k, algos, {}), ""]
     lines += robustness_check(rows)
+    lines += curriculum_lines(trials)
     figures = []
     if plot_curves(trials, "episode_return", "training episode reward",
                    os.path.join(out, "fig6_reward.png"), None):
