@@ -205,3 +205,15 @@ def test_curriculum_settings_from_the_command_line():
         config_from_args("ad-mappo", 5.0, curriculum=["test_every=5"])
     with pytest.raises(ScenarioError, match="k0"):
         config_from_args("ca-mappo", 2.0, curriculum=["k0=3"])  # K0 above K_target
+
+
+def test_config_json_records_the_curriculum_in_force():
+    from camappo.experiments.train import config_from_args
+
+    # the defaults are written out resolved, so a later change of defaults cannot reinterpret
+    # an old run; an override shows up as given; other algorithms record none
+    assert TrainConfig(algo="ca-mappo", k_target=5.0).to_dict()["curriculum"] == {
+        "k0": 1.0, "k_step": 1.0, "k_target": 5.0}
+    c = config_from_args("ca-mappo", 3.0, curriculum=["k0=0.5", "k_step=0.5"])
+    assert c.to_dict()["curriculum"] == {"k0": 0.5, "k_step": 0.5, "k_target": 3.0}
+    assert TrainConfig(algo="ad-mappo", k_target=3.0).to_dict()["curriculum"] is None

@@ -113,6 +113,8 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         out.pop("ppo" if self.algo == "maacktr" else "acktr")  # only the learner that runs
+        if self.algo == "ca-mappo":  # the K0 / dK in force, not "defaults" that may change
+            out["curriculum"] = dataclasses.asdict(self.curriculum_config())
         return out
 
 
