@@ -32,6 +32,8 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     finished = sorted(os.listdir(os.path.join(out, "trials")))
     assert finished == sorted(trained) and len(trained) == 2
     stamps = {n: os.path.getmtime(os.path.join(out, "trials", n, "done.json")) for n in finished}
+    killed = json.load(open(os.path.join(out, "timing.json")))["sessions"]
+    assert len(killed) == 1 and killed[0]["wall_s"] > 0  # the killed session's time is kept
 
     monkeypatch.setattr(rp, "run_trial", real)
     result = rp.reproduce("tiny", out, progress=False)
@@ -41,7 +43,10 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     rows = json.load(open(os.path.join(out, "summary.json")))
     assert len(rows) == 4 * 3 and {r["algo"] for r in rows} == {"mappo", "maacktr", "ad-mappo",
                                                                  "ca-mappo"}
+    sessions = json.load(open(os.path.join(out, "timing.json")))["sessions"]
+    assert len(sessions) == 2 and sessions[0]["wall_s"] == killed[0]["wall_s"]
     report = open(os.path.join(out, "REPORT.md")).read()
+    assert "over 2 session(s)" in report
     assert "## Table 2" in report and "## Table 3" in report and "(0.72)" in report
     assert "## CA-MAPPO against the 0.70 success bar" in report and "finished trials" in report
     curves = json.load(open(os.path.join(out, "curves.json")))

@@ -24,6 +24,7 @@ cluster, DIR must be a shared filesystem), so skipping, resuming and the report 
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import json
 import os
 import time
@@ -201,6 +202,28 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
     return failures
 
 
+class _Session:
+    """This reproduction's entry in ``DIR/timing.json``, rewritten (atomically) after every
+    trial, so that a session that is killed keeps the time it ran."""
+
+    def __init__(self, out: str, trials: int) -> None:
+        self.path, self.t0 = os.path.join(out, "timing.json"), time.perf_counter()
+        self.entry = {"started": datetime.datetime.now().isoformat(timespec="microseconds"),
+                      "wall_s": 0.0,
+                      "trials": trials, "failed": 0}
+        self.record(0)
+
+    def record(self, failed: int) -> None:
+        timing = {"sessions": []}
+        if os.path.exists(self.path):
+            with open(self.path) as f:
+                timing = json.load(f)
+        sessions = [s for s in timing["sessions"] if s.get("started") != self.entry["started"]]
+        self.entry.update(wall_s=time.perf_counter() - self.t0, failed=failed)
+        timing["sessions"] = sessions + [self.entry]
+        atomic_write_text(self.path, json.dumps(timing, indent=2) + "\n")
+
+
 def reproduce(preset_name: str, out: str, executor: str = "local",
               progress: bool = True, cpus_per_trial: int | None = None) -> dict[str, Any]:
     if preset_name not in PRESETS:
@@ -214,6 +237,7 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
     trials = grid(preset)
     t0 = time.perf_counter()
     failures: dict[str, str] = {}
+    session = _Session(out, len(trials))
     if executor == "ray":
         failures = _run_with_ray(trials, out, preset, progress, cpus_per_trial)
     for i, trial in enumerate(trials if executor == "local" else ()):
@@ -226,15 +250,9 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
             if progress:
                 print(f"  failed: {failures[trial.name]}", flush=True)
                 traceback.print_exc()
+        session.record(len(failures))
     atomic_write_text(os.path.join(out, "failures.json"), json.dumps(failures, indent=2) + "\n")
-    timing_path = os.path.join(out, "timing.json")
-    timing = {"sessions": []}
-    if os.path.exists(timing_path):
-        with open(timing_path) as f:
-            timing = json.load(f)
-    timing["sessions"].append({"wall_s": time.perf_counter() - t0, "trials": len(trials),
-                               "failed": len(failures)})
-    atomic_write_text(timing_path, json.dumps(timing, indent=2) + "\n")
+    session.record(len(failures))
     from camappo.experiments.report import report
 
     report(out, progress=progress)
