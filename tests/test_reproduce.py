@@ -61,13 +61,18 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
 
 def test_paper_grid_runs_the_hardest_level_first():
     trials = rp.grid(rp.PRESETS["paper"])
-    assert len(trials) == 3 * (2 + 2 * 3) + 6  # 24 grid points + the N != 8 sweep runs
+    # 24 grid points + the sweep over N = 4..10 (with its own budget, so N = 8 included)
+    assert len(trials) == 3 * (2 + 2 * 3) + 7
     assert len({t.name for t in trials}) == len(trials)
     first = trials[:12]  # every seed's mappo, maacktr, ad-mappo K5, ca-mappo K5: Table 5
     assert {(t.algo, t.k_target) for t in first} == {
         ("mappo", None), ("maacktr", None), ("ad-mappo", 5.0), ("ca-mappo", 5.0)}
     assert [t.k_target for t in trials[12:24]] == [3.0] * 6 + [1.0] * 6
-    assert all(t.obs_vehicles != 8 for t in trials[24:])
+    assert all(t.sweep for t in trials[24:]) and not any(t.sweep for t in trials[:24])
+    assert [t.name for t in trials[24:]][:5] == [f"mappo_n{n}_s0" for n in range(4, 9)]
+    assert [t.obs_vehicles for t in trials[24:]] == list(range(4, 11))
+    same = rp.dataclasses.replace(rp.PRESETS["paper"], sweep_steps=rp.PRESETS["paper"].ppo_steps)
+    assert [t.obs_vehicles for t in rp.grid(same) if t.sweep] == [4, 5, 6, 7, 9, 10]
     # the results preset's trials are the paper's (shared run directories are reused)
     shared = {t.name for t in rp.grid(rp.PRESETS["results"]) if t.train_attack == "first-straight"}
     assert len(shared) == 9 and shared <= {t.name for t in first}
@@ -136,8 +141,14 @@ def test_report_lists_the_ca_mappo_cells_below_the_bar():
     rows += [row("mappo", "attack-first", 0.1, 0, kt=None)]  # not CA-MAPPO: never listed
     lines = robustness_check(rows)
     short = [l for l in lines if l.startswith("- ")]
-    assert short == ["- K_target 5, evaluated at K = 5, attack-second: 0.66 (3 seeds)"]
-    assert "1 of 2 CA-MAPPO cells fall short (mean over seeds):" in lines
+    assert short == ["- K_target 5, evaluated at K = 5, attack-second: 0.66 (3 seeds) (a cell "
+                     "of the paper's tables)"]
+    assert "1 of 2 CA-MAPPO cells fall short (1 of the 2 that the paper's tables hold, " \
+        "K_target = the evaluated K) (mean over seeds):" in lines
+    # a K_target tested at another K is listed, but not counted as a cell of the tables
+    off = robustness_check(rows[:3] + [row("ca-mappo", "ideal", 0.5, 0, kt=1.0)])
+    assert "- K_target 1, evaluated at K = 5, ideal: 0.50 (1 seed)" in off
+    assert "1 of 2 CA-MAPPO cells fall short (0 of the 1 that" in off[2]
     assert "All 1 CA-MAPPO cells" in robustness_check(rows[:3])[2]
     assert robustness_check(rows[-1:]) == []
 
@@ -149,7 +160,7 @@ def test_report_says_when_each_curriculum_reached_k_target():
         metrics = [{"env_steps": 100 * (i + 1), "k": k} for i, k in enumerate(ks)]
         return {"conf": {"train": {"algo": algo, "k_target": k_target,
                                    "train_attack": "first-straight"}},
-                "metrics": metrics, "obs_vehicles": 8}
+                "metrics": metrics, "obs_vehicles": 8, "sweep": False}
 
     trials = [trial(5.0, [1, 1, 3, 5, 5]), trial(5.0, [1, 2, 3, 4, 4]), trial(1.0, [1, 1]),
               trial(5.0, [5, 5], algo="ad-mappo")]
@@ -159,3 +170,21 @@ def test_report_says_when_each_curriculum_reached_k_target():
     one = next(l for l in lines if l.startswith("| 1 "))
     assert "100 (of 200)" in one and "exactly as Ad-MAPPO's" in one
     assert curriculum_lines(trials[-1:]) == []
+
+
+def test_obs_sweep_trains_every_n_with_its_budget_and_stays_out_of_the_tables(tmp_path,
+                                                                              monkeypatch):
+    sweep = rp.Preset("sweep", seeds=(0,), algos=("mappo",), k_targets=(1.0,), eval_ks=(1.0,),
+                      episodes=2, ppo_steps=4 * 16 * 2, obs_sweep=(4, 8),
+                      sweep_steps=4 * 16, num_envs=4, num_steps=16)
+    monkeypatch.setitem(rp.PRESETS, "sweep", sweep)
+    out = str(tmp_path / "sweep")
+    assert rp.reproduce("sweep", out, progress=False)["failures"] == {}
+    assert sorted(os.listdir(os.path.join(out, "trials"))) == [
+        "mappo_n4_s0", "mappo_n8_s0", "mappo_s0"]
+    steps = {n: json.load(open(os.path.join(out, "trials", n, "config.json")))["train"]["ppo"][
+        "total_env_steps"] for n in ("mappo_n8_s0", "mappo_s0")}
+    assert steps == {"mappo_n8_s0": 4 * 16, "mappo_s0": 4 * 16 * 2}
+    rows = json.load(open(os.path.join(out, "summary.json")))
+    assert len(rows) == 3 and {r["seed"] for r in rows} == {0}  # the main run only
+    assert os.path.getsize(os.path.join(out, "fig3_obs_sweep.png")) > 1000

@@ -21,7 +21,8 @@ from __future__ import annotations
 import glob
 import json
 import os
-from collections import defaultdict
+import re
+from collections import Counter, defaultdict
 from typing import Any
 
 import numpy as np
@@ -54,8 +55,11 @@ def load_trials(out: str) -> list[dict[str, Any]]:
         for e in sorted(glob.glob(os.path.join(run_dir, "eval_k*_sample.json"))):
             with open(e) as f:
                 evals.append(json.load(f))
+        # Fig. 3's sweep runs are named ..._n<N>_s<seed> (reproduce.Trial.name): their budget is
+        # the sweep's, so they stay out of the tables and curves of the main grid
         trials.append({"dir": run_dir, "conf": conf, "metrics": metrics, "evals": evals,
-                       "obs_vehicles": conf["scenario"]["obs_vehicles"]})
+                       "obs_vehicles": conf["scenario"]["obs_vehicles"],
+                       "sweep": re.search(r"_n\d+_s\d+$", os.path.basename(run_dir)) is not None})
     return trials
 
 
@@ -82,10 +86,10 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any]) -> str:
 
 
 def curves(trials, metric: str):
-    """{(algo, k_target): (env_steps, [seeds x points])} of the main grid (N = 8)."""
+    """{(algo, k_target): (env_steps, [seeds x points])} of the main grid (not the sweep)."""
     out: dict[tuple, list] = defaultdict(list)
     for t in trials:
-        if t["obs_vehicles"] != 8 or not t["metrics"]:
+        if t["sweep"] or not t["metrics"]:
             continue
         tr = t["conf"]["train"]
         label = tr["algo"]
@@ -147,13 +151,15 @@ def plot_obs_sweep(trials, path: str) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    points = {}
-    for t in trials:
+    points, steps = {}, {}
+    # sweep runs first; a main-grid MAPPO run stands in for an N the sweep lacks (older grids
+    # without a sweep run at N = 8), and the title then says its budget differs
+    for t in sorted(trials, key=lambda t: not t["sweep"]):
         tr = t["conf"]["train"]
-        if tr["algo"] != "mappo" or not t["evals"]:
+        if tr["algo"] != "mappo" or not t["evals"] or t["obs_vehicles"] in points:
             continue
-        ev = min(t["evals"], key=lambda e: e["k"])["results"]["ideal"]
-        points.setdefault(t["obs_vehicles"], ev)
+        points[t["obs_vehicles"]] = min(t["evals"], key=lambda e: e["k"])["results"]["ideal"]
+        steps[t["obs_vehicles"]] = tr["ppo"]["total_env_steps"]
     if len(points) < 2:
         return False
     ns = sorted(points)
@@ -166,7 +172,10 @@ def plot_obs_sweep(trials, path: str) -> bool:
         ax.set_xlabel("N (observed vehicles)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    fig.suptitle("MAPPO, ideal scenario (Fig. 3)")
+    common = Counter(steps.values()).most_common(1)[0][0]
+    odd = "".join(f"; N = {n}: {steps[n]:,} env steps" for n in ns if steps[n] != common)
+    fig.suptitle(f"MAPPO, ideal scenario (Fig. 3)" +
+                 (f" — budgets differ: {common:,} env steps{odd}" if odd else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -186,7 +195,7 @@ def plot_speed_trajectories(trials, path: str, k: float) -> bool:
     from camappo.experiments.train import load_policy
 
     runs = [t for t in trials if t["conf"]["train"]["algo"] in ("mappo", "ca-mappo")
-            and t["obs_vehicles"] == 8
+            and not t["sweep"]
             and os.path.exists(os.path.join(t["dir"], "policy.msgpack"))]
     runs.sort(key=lambda t: (t["conf"]["train"]["algo"] != "mappo", t["conf"]["train"]["seed"]))
     if not runs:
@@ -226,23 +235,30 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
     """Markdown lines: every CA-MAPPO cell (K_target, training attack, evaluation K, scenario)
     whose mean success rate over seeds is below ``threshold``, or a line saying none is."""
     groups = group(rows)
-    short, cells = [], 0
+    short, cells, table_cells, table_short = [], 0, 0, 0
     for (algo, kt, atk, k, sc), g in sorted(groups.items(), key=lambda kv: str(kv[0])):
         if algo != "ca-mappo":
             continue
         cells += 1
+        in_table = kt == k  # Tables 3-5 test each K_target at its own K
+        table_cells += in_table
         mean = sum(r["success_rate"] for r in g) / len(g)
         if mean < threshold:
+            table_short += in_table
             who = f", trained{trained_against(atk)}" if trained_against(atk) else ""
+            where = " (a cell of the paper's tables)" if in_table else ""
             short.append(f"- K_target {kt:g}{who}, evaluated at K = {k:g}, {sc}: "
-                         f"{mean:.2f} ({len(g)} seed{'' if len(g) == 1 else 's'})")
+                         f"{mean:.2f} ({len(g)} seed{'' if len(g) == 1 else 's'}){where}")
     if not cells:
         return []
     head = [f"## CA-MAPPO against the {threshold:.2f} success bar", ""]
     if not short:
         return head + [f"All {cells} CA-MAPPO cells reach a mean success rate of at least "
                        f"{threshold:.2f}.", ""]
-    return head + [f"{len(short)} of {cells} CA-MAPPO cells fall short (mean over seeds):", ""] \
+    tables = (f" ({table_short} of the {table_cells} that the paper's tables hold, K_target = "
+              "the evaluated K)" if table_cells else "")
+    return head + [f"{len(short)} of {cells} CA-MAPPO cells fall short{tables} (mean over "
+                   "seeds):", ""] \
         + short + ["", "The README's \"Results\" section discusses why (for the runs of "
                    "`results/`; `benchmarks/diagnose_crashes.py` shows where a run crashes).", ""]
 
@@ -254,7 +270,7 @@ def curriculum_lines(trials) -> list[str]:
     groups = defaultdict(list)
     for t in trials:
         c = t["conf"]["train"]
-        if c["algo"] != "ca-mappo" or not t["metrics"] or t["obs_vehicles"] != 8:
+        if c["algo"] != "ca-mappo" or not t["metrics"] or t["sweep"]:
             continue
         ks = [m["k"] for m in t["metrics"]]
         reached = next((m["env_steps"] for m in t["metrics"] if m["k"] >= c["k_target"]), None)
@@ -281,7 +297,7 @@ def report(out: str, progress: bool = True) -> str:
     paper = load_paper()
     rows = []
     for t in trials:
-        if t["obs_vehicles"] != 8:
+        if t["sweep"]:
             continue
         for e in t["evals"]:
             rows.extend(rows_of(t["dir"], e))
@@ -338,6 +354,8 @@ def report(out: str, progress: bool = True) -> str:
         total = sum(s["wall_s"] for s in sessions)
         lines += [f"Reproduction wall time: {total:,.0f} s over {len(sessions)} session(s) "
                   "(a resumed session counts only its own time).", ""]
+        lines += [f"- session {i + 1}: {s['note']}" for i, s in enumerate(sessions)
+                  if s.get("note")] + ([""] if any(s.get("note") for s in sessions) else [])
     done = []
     for t in trials:
         path = os.path.join(t["dir"], "done.json")

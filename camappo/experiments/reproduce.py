@@ -84,11 +84,13 @@ class Trial:
     seed: int
     obs_vehicles: int = 8
     train_attack: str = "first-straight"
+    sweep: bool = False
+    """A run of Fig. 3's sweep over N (the sweep's budget; named ..._n<N>_s<seed>)."""
 
     @property
     def name(self) -> str:
         k = "" if self.k_target is None else f"_k{self.k_target:g}"
-        n = "" if self.obs_vehicles == 8 else f"_n{self.obs_vehicles}"
+        n = f"_n{self.obs_vehicles}" if self.sweep else ""
         a = "" if self.train_attack == "first-straight" else f"_vs-{self.train_attack}"
         return f"{self.algo}{k}{a}{n}_s{self.seed}"
 
@@ -108,8 +110,10 @@ def grid(preset: Preset) -> list[Trial]:
                     trials.extend(Trial(algo, k, seed, train_attack=a)
                                   for a in preset.train_attacks)
     for n in preset.obs_sweep:
-        if n != 8:
-            trials.append(Trial("mappo", None, preset.seeds[0], n))
+        # N = 8 is the main grid's MAPPO run, unless the sweep's budget differs from it: every
+        # point of Fig. 3 is then trained with the sweep's budget
+        if n != 8 or preset.sweep_steps != preset.ppo_steps:
+            trials.append(Trial("mappo", None, preset.seeds[0], n, sweep=True))
     return trials
 
 
@@ -117,7 +121,7 @@ def train_config(trial: Trial, preset: Preset):
     from camappo.experiments.train import config_from_args
 
     steps = preset.acktr_steps if trial.algo == "maacktr" else preset.ppo_steps
-    if trial.obs_vehicles != 8:
+    if trial.sweep:
         steps = preset.sweep_steps
     over = []
     if preset.num_envs:
