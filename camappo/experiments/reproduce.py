@@ -213,8 +213,7 @@ class _Session:
     def __init__(self, out: str, trials: int) -> None:
         self.path, self.t0 = os.path.join(out, "timing.json"), time.perf_counter()
         self.entry = {"started": datetime.datetime.now().isoformat(timespec="microseconds"),
-                      "wall_s": 0.0,
-                      "trials": trials, "failed": 0}
+                      "wall_s": 0.0, "trials": trials, "failed": 0}
         self.record(0)
 
     def record(self, failed: int) -> None:
@@ -239,7 +238,6 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
     atomic_write_text(os.path.join(out, "preset.json"),
                       json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
     trials = grid(preset)
-    t0 = time.perf_counter()
     failures: dict[str, str] = {}
     session = _Session(out, len(trials))
     if executor == "ray":
