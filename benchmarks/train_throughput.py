@@ -5,7 +5,7 @@
 
 Times UPDATES (default 5) jitted rollout-and-update steps, after one for compilation, of:
 - the PPOConfig defaults (one seed), split into the rollout alone and the whole update;
-- the same with hidden layers of 128 (the previous default) and 64 units;
+- the same with hidden layers of 64 units;
 - three seeds of the default in one vmapped program (jax.vmap over the runner and the scenario),
   the "several seeds in one program" of issue 4.
 With configurations given (each a ';'-separated list of PPOConfig overrides, e.g.

@@ -21,7 +21,7 @@ import argparse
 import os
 import sys
 
-from camappo.scenario import TRAIN_ATTACK_TARGETS, ScenarioError
+from camappo.scenario import PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, ScenarioError
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
                          help="training budget in environment decisions")
     p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    p_train.add_argument("--train-attack", default="first-straight",
+    p_train.add_argument("--train-attack", default=PAPER_TRAIN_ATTACK,
                          choices=list(TRAIN_ATTACK_TARGETS),
                          help="whose observation the training attack of ad-mappo / ca-mappo "
                               "perturbs (the paper: first-straight)")

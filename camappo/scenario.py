@@ -31,6 +31,7 @@ ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", 
 # Whose observation Ad-/CA-MAPPO may be trained against (the paper: the first straight).
 TRAIN_ATTACK_TARGETS: tuple[str, ...] = ("first-straight", "second-straight", "either-straight",
                                          "random")
+PAPER_TRAIN_ATTACK = TRAIN_ATTACK_TARGETS[0]  # the paper's numbers are for this one only
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")

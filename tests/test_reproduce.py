@@ -170,6 +170,12 @@ def test_report_says_when_each_curriculum_reached_k_target():
     one = next(l for l in lines if l.startswith("| 1 "))
     assert "100 (of 200)" in one and "exactly as Ad-MAPPO's" in one
     assert curriculum_lines(trials[-1:]) == []
+    # K0 comes from config.json where recorded (a test after the first update may already
+    # have raised K by then)
+    recorded = trial(3.0, [1, 2, 3])
+    recorded["conf"]["train"]["curriculum"] = {"k0": 0.0, "k_step": 1.0, "k_target": 3.0}
+    three = next(l for l in curriculum_lines([recorded]) if l.startswith("| 3 "))
+    assert three.startswith("| 3 | 1 | 0 | 300 (of 300) |")
 
 
 def test_obs_sweep_trains_every_n_with_its_budget_and_stays_out_of_the_tables(tmp_path,

@@ -272,10 +272,12 @@ def curriculum_lines(trials) -> list[str]:
         c = t["conf"]["train"]
         if c["algo"] != "ca-mappo" or not t["metrics"] or t["sweep"]:
             continue
-        ks = [m["k"] for m in t["metrics"]]
+        # K0 as config.json records it (older runs wrote null for the defaults: then the K of
+        # the first update, which precedes the first test)
+        k0 = (c.get("curriculum") or {}).get("k0", t["metrics"][0]["k"])
         reached = next((m["env_steps"] for m in t["metrics"] if m["k"] >= c["k_target"]), None)
         groups[(c["k_target"], c.get("train_attack", PAPER_TRAIN_ATTACK))].append(
-            (ks[0], reached, t["metrics"][-1]["env_steps"]))
+            (k0, reached, t["metrics"][-1]["env_steps"]))
     if not groups:
         return []
     lines = ["## CA-MAPPO's curriculum", "",

@@ -31,7 +31,7 @@ import time
 import traceback
 from typing import Any
 
-from camappo.scenario import ScenarioError
+from camappo.scenario import PAPER_TRAIN_ATTACK, ScenarioError
 from camappo.util import atomic_write_text
 
 EXECUTORS = ("local", "ray")
@@ -44,7 +44,7 @@ class Preset:
     """Training seeds of every grid point."""
     algos: tuple[str, ...] = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
     """Algorithms of the grid (Ad-/CA-MAPPO once per K_target and training attack)."""
-    train_attacks: tuple[str, ...] = ("first-straight",)
+    train_attacks: tuple[str, ...] = (PAPER_TRAIN_ATTACK,)
     """Whose observation Ad-/CA-MAPPO train against (the paper: the first straight)."""
     k_targets: tuple[float, ...] = (1.0, 3.0, 5.0)
     """K_target of Ad-MAPPO and CA-MAPPO."""
@@ -70,7 +70,7 @@ PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
     # What results/ holds (issues 4 and 5): the hardest level only.
     "results": Preset("results", seeds=(0, 1, 2), algos=("mappo", "maacktr", "ca-mappo"),
-                      train_attacks=("first-straight", "second-straight"),
+                      train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=()),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64),
@@ -83,7 +83,7 @@ class Trial:
     k_target: float | None
     seed: int
     obs_vehicles: int = 8
-    train_attack: str = "first-straight"
+    train_attack: str = PAPER_TRAIN_ATTACK
     sweep: bool = False
     """A run of Fig. 3's sweep over N (the sweep's budget; named ..._n<N>_s<seed>)."""
 
@@ -91,7 +91,7 @@ class Trial:
     def name(self) -> str:
         k = "" if self.k_target is None else f"_k{self.k_target:g}"
         n = f"_n{self.obs_vehicles}" if self.sweep else ""
-        a = "" if self.train_attack == "first-straight" else f"_vs-{self.train_attack}"
+        a = "" if self.train_attack == PAPER_TRAIN_ATTACK else f"_vs-{self.train_attack}"
         return f"{self.algo}{k}{a}{n}_s{self.seed}"
 
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from camappo.scenario import PAPER_TRAIN_ATTACK
 from camappo.util import atomic_write_text
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
@@ -117,9 +118,6 @@ def cell(values, ref: float | None = None) -> str:
     mean, half = mean_ci(values)
     out = f"{mean:.2f} ± {half:.2f}"
     return out if ref is None else out + f" ({ref:g})"
-
-
-PAPER_TRAIN_ATTACK = "first-straight"
 
 
 def trained_against(attack: str | None) -> str:

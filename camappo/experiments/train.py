@@ -33,7 +33,8 @@ from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.experiments import evaluate as ev
 from camappo.scenario import (
-    ATTACK_NONE, ATTACK_TARGETS, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError, require_ints,
+    ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
+    require_ints,
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
 
@@ -71,7 +72,7 @@ class TrainConfig:
     the evaluation uses; for policies whose greedy choice is much worse than sampling)."""
     checkpoint_every: int = 10
     """Updates between checkpoints."""
-    train_attack: str = "first-straight"
+    train_attack: str = PAPER_TRAIN_ATTACK
     """Whose observation Ad-/CA-MAPPO's training attack perturbs: the paper trains against the
     attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight",
     "either-straight" (AV 0 or AV 1, 1/2 each per episode) and "random" (one present AV drawn
@@ -123,7 +124,7 @@ CURRICULUM_FIELDS = ("k0", "k_step", "test_every", "test_episodes", "test_av_cou
 
 
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
-                     overrides=(), train_attack: str = "first-straight",
+                     overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
                      curriculum=()) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
