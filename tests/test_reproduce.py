@@ -3,6 +3,9 @@ finished trials, and its report has the paper's tables and the figures."""
 
 import json
 import os
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -59,6 +62,69 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     assert cli.main(["report", out]) == 0 and os.path.exists(os.path.join(out, "REPORT.md"))
 
 
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\tZ" not in next(l for l in f if l.startswith("State:"))
+    except (FileNotFoundError, StopIteration):
+        return False
+
+
+def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, monkeypatch):
+    # a sweep point with N = 0 observed vehicles fails inside its worker; the others go on
+    tiny2 = rp.dataclasses.replace(TINY, name="tiny2", algos=("mappo", "ad-mappo"),
+                                   obs_sweep=(0,))
+    monkeypatch.setitem(rp.PRESETS, "tiny2", tiny2)
+    out = str(tmp_path / "repro")
+    if sys.platform.startswith("linux"):  # killed while both workers train: they end with it
+        code = ("from camappo.experiments import reproduce as rp\n"
+                f"rp.PRESETS['tiny2'] = rp.preset_from_dict({rp.dataclasses.asdict(tiny2)!r})\n"
+                f"rp.reproduce('tiny2', {out!r}, jobs=2)\n")
+        proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        pids = []
+        for line in proc.stdout:
+            if "started" in line:
+                pids.append(int(line.rsplit("pid ", 1)[1].rstrip(")\n")))
+                if len(pids) == 2:
+                    break
+        proc.kill()
+        proc.wait()
+        deadline = time.time() + 20
+        while any(map(_alive, pids)) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not any(map(_alive, pids))
+    result = rp.reproduce("tiny2", out, progress=False, jobs=2)
+    assert result["trials"] == 3 and list(result["failures"]) == ["mappo_n0_s0"]
+    assert "obs_vehicles=0" in result["failures"]["mappo_n0_s0"]
+    done = sorted(os.listdir(os.path.join(out, "trials")))
+    records = [json.load(open(os.path.join(out, "trials", n, "done.json")))
+               for n in done if n != "mappo_n0_s0"]
+    assert len(records) == 2
+    groups = rp.cpu_groups(2)
+    if groups is not None:  # each trial ran on one worker's half of the cores
+        assert all(r["cpus"] in groups for r in records)
+    rows = json.load(open(os.path.join(out, "summary.json")))
+    assert len(rows) == 2 * 3
+    assert json.load(open(os.path.join(out, "failures.json"))) == result["failures"]
+    assert json.load(open(os.path.join(out, "timing.json")))["sessions"][-1]["jobs"] == 2
+    assert "Trials at a time per session: 2, 2" in open(os.path.join(out, "REPORT.md")).read()
+    # rerun: nothing left but the failing trial, which fails again; finished ones are kept
+    stamps = [os.path.getmtime(os.path.join(out, "trials", r["name"], "done.json"))
+              for r in records]
+    assert list(rp.reproduce("tiny2", out, progress=False, jobs=2)["failures"]) == ["mappo_n0_s0"]
+    assert stamps == [os.path.getmtime(os.path.join(out, "trials", r["name"], "done.json"))
+                      for r in records]
+
+
+def test_cpu_groups_split_the_cores_evenly(monkeypatch):
+    monkeypatch.setattr(rp.os, "sched_getaffinity", lambda pid: {4, 0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(rp.os, "sched_setaffinity", lambda pid, cpus: None, raising=False)
+    assert rp.cpu_groups(1) == [[0, 1, 2, 3, 4]]
+    assert rp.cpu_groups(2) == [[0, 1, 2], [3, 4]]
+    assert rp.cpu_groups(5) == [[0], [1], [2], [3], [4]]
+    assert rp.cpu_groups(6) is None  # more jobs than cores: not pinned
+
+
 def test_paper_grid_runs_the_hardest_level_first():
     trials = rp.grid(rp.PRESETS["paper"])
     # 24 grid points + the sweep over N = 4..10 (with its own budget, so N = 8 included)
@@ -100,6 +166,14 @@ def test_bad_preset_and_executor_are_named(tmp_path):
         rp.reproduce("huge", str(tmp_path))
     with pytest.raises(ScenarioError, match="executor"):
         rp.reproduce("quick", str(tmp_path), executor="slurm")
+    for jobs in (0, -1, 1.5):
+        with pytest.raises(ScenarioError, match=f"jobs={jobs!r} is invalid"):
+            rp.reproduce("quick", str(tmp_path), jobs=jobs)
+    with pytest.raises(ScenarioError, match="jobs=2 is invalid with executor='ray'"):
+        rp.reproduce("quick", str(tmp_path), executor="ray", jobs=2)
+    with pytest.raises(SystemExit) as exit_:  # argparse: "argument --jobs: 0 is invalid"
+        cli.main(["reproduce", "--jobs", "0", "--out", str(tmp_path / "x")])
+    assert exit_.value.code == 2
     assert cli.main(["report", str(tmp_path / "nothing")]) == 2
 
 

@@ -354,8 +354,13 @@ def report(out: str, progress: bool = True) -> str:
         with open(timing_path) as f:
             sessions = json.load(f)["sessions"]
         total = sum(s["wall_s"] for s in sessions)
+        parallel = [s for s in sessions if s.get("jobs", 1) > 1]
         lines += [f"Reproduction wall time: {total:,.0f} s over {len(sessions)} session(s) "
-                  "(a resumed session counts only its own time).", ""]
+                  "(a resumed session counts only its own time)."
+                  + (" Trials at a time per session: "
+                     f"{', '.join(str(s.get('jobs', 1)) for s in sessions)} (each pinned to "
+                     "its share of the cores), so the trials' own times below overlap."
+                     if parallel else ""), ""]
         lines += [f"- session {i + 1}: {s['note']}" for i, s in enumerate(sessions)
                   if s.get("note")] + ([""] if any(s.get("note") for s in sessions) else [])
     done = []

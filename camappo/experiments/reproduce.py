@@ -13,9 +13,15 @@ The grid (``paper``): MAPPO and MAACKTR without noise, Ad-MAPPO and CA-MAPPO at 
 (MAPPO, N in 4..10, one seed); Fig. 5 from the MAPPO and CA-MAPPO runs. ``quick`` is the same
 pipeline with small budgets, one seed and fewer episodes (``make run``).
 
-Executors: ``local`` (default, no server) runs the trials one after another in this process: XLA
-already spreads one training over all cores, so a process pool would only make trials compete
-for them. ``ray`` runs the same trial function under Ray Tune (``tune.Tuner``, one trial per grid
+Executors: ``local`` (default, no server) runs the trials on this machine: with ``jobs=1`` one
+after another in this process (XLA spreads one training over all cores), with ``jobs=J`` in J
+worker processes at a time, each pinned to its own 1/J of the cores. One training does not fill
+two cores (XLA parallelises the large matrix products, not the environment steps nor the many
+small operations of an update: pinned to one core it runs at ~75-80 % of its two-core speed), so
+two pinned trials at once finish a grid ~1.4 times sooner on 2 cores (BENCHMARKS.md). A trial's
+numbers depend on the cores XLA sees (the order of floating-point sums in its matrix products),
+so the same seed is bit-identical between runs with the same cores per trial, not between
+``jobs=1`` and ``jobs=2``. ``ray`` runs the same trial function under Ray Tune (``tune.Tuner``, one trial per grid
 point, ``cpus_per_trial`` CPUs each, results under ``DIR/ray``), on a local Ray started on demand
 or on the cluster named by ``RAY_ADDRESS``; every trial still writes into ``DIR/trials`` (on a
 cluster, DIR must be a shared filesystem), so skipping, resuming and the report are the same.
@@ -23,10 +29,14 @@ cluster, DIR must be a shared filesystem), so skipping, resuming and the report 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import datetime
 import json
+import multiprocessing
 import os
+import signal
+import sys
 import time
 import traceback
 from typing import Any
@@ -152,9 +162,101 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
         with open(done_path) as f:
             return json.load(f)
     record = {"trial": dataclasses.asdict(trial), "name": trial.name,
-              "wall_s": time.perf_counter() - t0}
+              "wall_s": time.perf_counter() - t0, "cpus": _cpus()}
     atomic_write_text(done_path, json.dumps(record, indent=2) + "\n")
     return record
+
+
+def _unfinished(trials: list[Trial], root: str, preset: Preset) -> list[Trial]:
+    """The trials without done.json; the finished ones get only the evaluations they lack, here."""
+    todo = []
+    for t in trials:
+        if os.path.exists(os.path.join(root, "trials", t.name, "done.json")):
+            run_trial(t, root, preset, progress=False)
+        else:
+            todo.append(t)
+    return todo
+
+
+def _cpus() -> list[int] | None:
+    """The cores this process may run on (None where the OS does not say)."""
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+
+
+def cpu_groups(jobs: int) -> list[list[int]] | None:
+    """This process's cores split into ``jobs`` contiguous groups (as even as possible), one per
+    worker; None where the OS cannot pin processes or there are fewer cores than jobs."""
+    cpus = _cpus()
+    if cpus is None or not hasattr(os, "sched_setaffinity") or len(cpus) < jobs:
+        return None
+    size, extra = divmod(len(cpus), jobs)
+    groups, start = [], 0
+    for j in range(jobs):
+        end = start + size + (j < extra)
+        groups.append(cpus[start:end])
+        start = end
+    return groups
+
+
+def _pin_worker(groups, counter) -> None:
+    """Pool initializer: pin this worker to the next group of cores, before JAX starts (XLA sizes
+    its thread pool by the cores it may use); on Linux, also end it with its parent, so that a
+    killed reproduction leaves no trial running (the checkpoint lets the rerun resume it)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    with counter.get_lock():
+        index = counter.value
+        counter.value += 1
+    if groups:
+        os.sched_setaffinity(0, groups[index % len(groups)])
+
+
+def _pool_trial(trial: dict[str, Any], root: str, preset: dict[str, Any]) -> dict[str, Any]:
+    """A worker's trial (dicts in and out: what crosses the process boundary is plain data)."""
+    t = Trial(**trial)
+    print(f"  started {t.name} on cores {_cpus()} (pid {os.getpid()})", flush=True)
+    return run_trial(t, root, preset_from_dict(preset), progress=False)
+
+
+TRIAL_ERRORS = (ScenarioError, RuntimeError, ValueError, FloatingPointError)
+"""What a failing trial raises: recorded in failures.json, and the other trials go on."""
+
+
+def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, progress: bool,
+                    session: "_Session") -> dict[str, str]:
+    """The local executor with ``jobs`` pinned worker processes (spawned: JAX must not fork)."""
+    ctx = multiprocessing.get_context("spawn")
+    groups = cpu_groups(jobs)
+    if groups is None and progress:
+        print(f"  note: {jobs} jobs share the cores unpinned (fewer cores than jobs, or an OS "
+              "without process affinity)", flush=True)
+    failures: dict[str, str] = {}
+    pool = concurrent.futures.ProcessPoolExecutor(
+        max_workers=jobs, mp_context=ctx, initializer=_pin_worker,
+        initargs=(groups, ctx.Value("i", 0)))
+    root, pdict = os.path.abspath(out), dataclasses.asdict(preset)
+    try:
+        futures = {pool.submit(_pool_trial, dataclasses.asdict(t), root, pdict): t
+                   for t in trials}  # submitted in grid order: hardest level first
+        for n, future in enumerate(concurrent.futures.as_completed(futures), 1):
+            trial = futures[future]
+            try:
+                record = future.result()
+                if progress:
+                    print(f"[{n}/{len(trials)}] {trial.name} finished "
+                          f"({record['wall_s']:.0f} s)", flush=True)
+            except (*TRIAL_ERRORS, concurrent.futures.process.BrokenProcessPool) as err:
+                failures[trial.name] = f"{type(err).__name__}: {err}"
+                if progress:
+                    print(f"[{n}/{len(trials)}] {trial.name} failed: {failures[trial.name]}",
+                          flush=True)
+            session.record(len(failures))
+    finally:  # on an interrupt, don't wait for queued trials (the running ones resume later)
+        pool.shutdown(wait=True, cancel_futures=True)
+    return failures
 
 
 def preset_from_dict(d: dict[str, Any]) -> Preset:
@@ -179,12 +281,7 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
         raise ScenarioError("executor='ray' needs Ray Tune: pip install 'camappo[ray]' "
                             "(or pip install 'ray[tune]')") from None
     root = os.path.abspath(out)
-    todo = []
-    for t in trials:
-        if os.path.exists(os.path.join(root, "trials", t.name, "done.json")):
-            run_trial(t, root, preset, progress=False)  # only adds evaluations it lacks
-        else:
-            todo.append(t)
+    todo = _unfinished(trials, root, preset)
     if not todo:
         return {}
     if not ray.is_initialized():  # RAY_ADDRESS (if set) names a cluster; else a local Ray
@@ -210,10 +307,10 @@ class _Session:
     """This reproduction's entry in ``DIR/timing.json``, rewritten (atomically) after every
     trial, so that a session that is killed keeps the time it ran."""
 
-    def __init__(self, out: str, trials: int) -> None:
+    def __init__(self, out: str, trials: int, jobs: int = 1) -> None:
         self.path, self.t0 = os.path.join(out, "timing.json"), time.perf_counter()
         self.entry = {"started": datetime.datetime.now().isoformat(timespec="microseconds"),
-                      "wall_s": 0.0, "trials": trials, "failed": 0}
+                      "wall_s": 0.0, "trials": trials, "failed": 0, "jobs": jobs}
         self.record(0)
 
     def record(self, failed: int) -> None:
@@ -228,26 +325,37 @@ class _Session:
 
 
 def reproduce(preset_name: str, out: str, executor: str = "local",
-              progress: bool = True, cpus_per_trial: int | None = None) -> dict[str, Any]:
+              progress: bool = True, cpus_per_trial: int | None = None,
+              jobs: int = 1) -> dict[str, Any]:
+    """Run (or resume) the preset's grid into ``out`` and write its report; ``jobs`` trials at a
+    time with the local executor, each pinned to its share of the cores."""
     if preset_name not in PRESETS:
         raise ScenarioError(f"preset={preset_name!r} is invalid: allowed {', '.join(PRESETS)}")
     if executor not in EXECUTORS:
         raise ScenarioError(f"executor={executor!r} is invalid: allowed {', '.join(EXECUTORS)}")
+    if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
+        raise ScenarioError(f"jobs={jobs!r} is invalid: must be an integer >= 1")
+    if jobs > 1 and executor != "local":
+        raise ScenarioError(f"jobs={jobs} is invalid with executor={executor!r}: the ray "
+                            "executor sizes its trials with cpus_per_trial")
     preset = PRESETS[preset_name]
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "preset.json"),
                       json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
     trials = grid(preset)
     failures: dict[str, str] = {}
-    session = _Session(out, len(trials))
+    session = _Session(out, len(trials), jobs)
     if executor == "ray":
         failures = _run_with_ray(trials, out, preset, progress, cpus_per_trial)
-    for i, trial in enumerate(trials if executor == "local" else ()):
+    elif jobs > 1:
+        todo = _unfinished(trials, out, preset)
+        failures = _run_local_pool(todo, out, preset, jobs, progress, session)
+    for i, trial in enumerate(trials if executor == "local" and jobs == 1 else ()):
         if progress:
             print(f"[{i + 1}/{len(trials)}] {trial.name}", flush=True)
         try:
             run_trial(trial, out, preset, progress)
-        except (ScenarioError, RuntimeError, ValueError, FloatingPointError) as err:
+        except TRIAL_ERRORS as err:
             failures[trial.name] = f"{type(err).__name__}: {err}"
             if progress:
                 print(f"  failed: {failures[trial.name]}", flush=True)
