@@ -72,7 +72,7 @@ def _alive(pid: int) -> bool:
 
 def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, monkeypatch):
     # a sweep point with N = 0 observed vehicles fails inside its worker; the others go on
-    tiny2 = rp.dataclasses.replace(TINY, name="tiny2", algos=("mappo", "ad-mappo"),
+    tiny2 = rp.dataclasses.replace(TINY, name="tiny2", algos=("mappo", "ad-mappo", "ca-mappo"),
                                    obs_sweep=(0,))
     monkeypatch.setitem(rp.PRESETS, "tiny2", tiny2)
     out = str(tmp_path / "repro")
@@ -94,17 +94,19 @@ def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, m
             time.sleep(0.2)
         assert not any(map(_alive, pids))
     result = rp.reproduce("tiny2", out, progress=False, jobs=2)
-    assert result["trials"] == 3 and list(result["failures"]) == ["mappo_n0_s0"]
+    assert result["trials"] == 4 and list(result["failures"]) == ["mappo_n0_s0"]
     assert "obs_vehicles=0" in result["failures"]["mappo_n0_s0"]
     done = sorted(os.listdir(os.path.join(out, "trials")))
     records = [json.load(open(os.path.join(out, "trials", n, "done.json")))
                for n in done if n != "mappo_n0_s0"]
-    assert len(records) == 2
+    assert len(records) == 3
+    copy = json.load(open(os.path.join(out, "trials", "ca-mappo_k1_s0", "config.json")))
+    assert copy["same_as"] == "ad-mappo_k1_s0"  # waited for its twin, then copied it
     groups = rp.cpu_groups(2)
     if groups is not None:  # each trial ran on one worker's half of the cores
         assert all(r["cpus"] in groups for r in records)
     rows = json.load(open(os.path.join(out, "summary.json")))
-    assert len(rows) == 2 * 3
+    assert len(rows) == 3 * 3
     assert json.load(open(os.path.join(out, "failures.json"))) == result["failures"]
     assert json.load(open(os.path.join(out, "timing.json")))["sessions"][-1]["jobs"] == 2
     assert "Trials at a time per session: 2, 2" in open(os.path.join(out, "REPORT.md")).read()
@@ -114,6 +116,39 @@ def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, m
     assert list(rp.reproduce("tiny2", out, progress=False, jobs=2)["failures"]) == ["mappo_n0_s0"]
     assert stamps == [os.path.getmtime(os.path.join(out, "trials", r["name"], "done.json"))
                       for r in records]
+
+
+def test_ca_mappo_with_k0_at_k_target_is_a_copy_of_its_identical_ad_mappo_twin(tmp_path):
+    from camappo.experiments.summary import rows_of, timing_table
+    from camappo.experiments.train import Run
+
+    pair = rp.dataclasses.replace(TINY, algos=("ad-mappo", "ca-mappo"))
+    ca = rp.Trial("ca-mappo", 1.0, 0)
+    assert rp.ad_twin(ca, pair) == rp.Trial("ad-mappo", 1.0, 0)
+    assert rp.ad_twin(rp.Trial("ca-mappo", 3.0, 0), pair) is None  # K0 = 1 < 3: a curriculum
+    assert rp.ad_twin(rp.Trial("ad-mappo", 1.0, 0), pair) is None
+    assert rp.ad_twin(ca, rp.PRESETS["results"]) is None  # no Ad-MAPPO in that grid
+    root = str(tmp_path / "grid")
+    rp.run_trial(ca, root, pair, progress=False)  # trains the twin first, then copies it
+    run = os.path.join(root, "trials", ca.name)
+    twin = os.path.join(root, "trials", "ad-mappo_k1_s0")
+    assert os.path.exists(os.path.join(twin, "done.json"))
+    cfg = json.load(open(os.path.join(run, "config.json")))
+    assert cfg["same_as"] == "ad-mappo_k1_s0" and cfg["train"]["algo"] == "ca-mappo"
+    assert cfg["train"]["curriculum"]["k0"] == cfg["train"]["curriculum"]["k_target"] == 1.0
+    # the claim behind the copy: training CA-MAPPO for real gives the same policy, bit for bit
+    real = str(tmp_path / "real")
+    Run(rp.train_config(ca, pair), real, progress=False).train()
+    policy = open(os.path.join(run, "policy.msgpack"), "rb").read()
+    assert open(os.path.join(real, "policy.msgpack"), "rb").read() == policy
+    drop = ("wall_s", "steps_per_s", "test_reward")
+    lines = [[{k: v for k, v in json.loads(l).items() if k not in drop} for l in open(p)]
+             for p in (os.path.join(run, "metrics.jsonl"), os.path.join(real, "metrics.jsonl"))]
+    assert lines[0] == lines[1]
+    ev = json.load(open(os.path.join(run, "eval_k1_sample.json")))
+    rows = rows_of(run, ev)
+    assert {r["algo"] for r in rows} == {"ca-mappo"} and rows[0]["train_wall_s"] is None
+    assert "not trained: a copy of ad-mappo_k1_s0" in timing_table(rows)
 
 
 def test_cpu_groups_split_the_cores_evenly(monkeypatch):

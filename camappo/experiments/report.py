@@ -288,7 +288,8 @@ def curriculum_lines(trials) -> list[str]:
         steps = ", ".join("not reached" if r is None else f"{r:,}" for _, r, _ in runs)
         start = sorted({k0 for k0, _, _ in runs})
         note = ("K0 = K_target: the curriculum cannot move; each run trains exactly as "
-                "Ad-MAPPO's of the same seed" if all(k0 >= kt for k0, _, _ in runs) else "")
+                "Ad-MAPPO's of the same seed (a grid with that Ad-MAPPO run copies it instead "
+                "of training it again)" if all(k0 >= kt for k0, _, _ in runs) else "")
         lines.append(f"| {label} | {len(runs)} | {', '.join(f'{k:g}' for k in start)} | "
                      f"{steps} (of {runs[0][2]:,}) | {note} |")
     return lines + [""]

@@ -42,7 +42,7 @@ import traceback
 from typing import Any
 
 from camappo.scenario import PAPER_TRAIN_ATTACK, ScenarioError
-from camappo.util import atomic_write_text
+from camappo.util import atomic_write_bytes, atomic_write_text
 
 EXECUTORS = ("local", "ray")
 
@@ -142,6 +142,40 @@ def train_config(trial: Trial, preset: Preset):
                             trial.train_attack)
 
 
+def ad_twin(trial: Trial, preset: Preset) -> Trial | None:
+    """The Ad-MAPPO trial of the grid that this CA-MAPPO trial is identical to, if any.
+
+    With K0 = K_target (the default K0 is min(1, K_target), so at K_target 1) Algorithm 1 cannot
+    move K, and CA-MAPPO trains exactly as Ad-MAPPO of the same seed: the same training stream
+    at K_target throughout (its curriculum tests draw from their own keys and change nothing).
+    The grid then copies the Ad-MAPPO run instead of training it again (tested: the copy's
+    policy is bit-identical to a trained one)."""
+    if trial.algo != "ca-mappo" or trial.sweep or "ad-mappo" not in preset.algos:
+        return None
+    cur = train_config(trial, preset).curriculum_config()
+    if cur.k0 < cur.k_target:
+        return None
+    return dataclasses.replace(trial, algo="ad-mappo")
+
+
+def _copy_twin(trial: Trial, twin: Trial, root: str, preset: Preset, progress: bool) -> None:
+    """Make ``trial``'s run directory from its finished Ad-MAPPO twin's (see ``ad_twin``)."""
+    twin_dir = os.path.join(root, "trials", twin.name)
+    if not os.path.exists(os.path.join(twin_dir, "done.json")):
+        run_trial(twin, root, preset, progress)  # one after another: train the twin first
+    run_dir = os.path.join(root, "trials", trial.name)
+    with open(os.path.join(twin_dir, "config.json")) as f:
+        scenario = json.load(f)["scenario"]
+    config = {"train": train_config(trial, preset).to_dict(), "scenario": scenario,
+              "same_as": twin.name}
+    atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(config, indent=2) + "\n")
+    for name in ("metrics.jsonl", "policy.msgpack"):  # the policy last: it marks "trained"
+        with open(os.path.join(twin_dir, name), "rb") as f:
+            atomic_write_bytes(os.path.join(run_dir, name), f.read())
+    if progress:
+        print(f"  {trial.name}: K0 = K_target, identical to {twin.name}: copied", flush=True)
+
+
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and evaluate one trial; returns its done.json record."""
     from camappo.experiments.summary import evaluate_run
@@ -152,10 +186,15 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     done_path = os.path.join(run_dir, "done.json")
     finished = os.path.exists(done_path)  # perhaps by another preset sharing the trial
     t0 = time.perf_counter()
+    twin = ad_twin(trial, preset)
     if not finished and not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
-        resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
-        sc = Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
-        Run(train_config(trial, preset), run_dir, sc, resume=resume, progress=progress).train()
+        if twin is not None:
+            _copy_twin(trial, twin, root, preset, progress)
+        else:
+            resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
+            sc = Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
+            Run(train_config(trial, preset), run_dir, sc, resume=resume,
+                progress=progress).train()
     for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
         evaluate_run(run_dir, k, preset.episodes)
     if finished:
@@ -238,22 +277,42 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
         max_workers=jobs, mp_context=ctx, initializer=_pin_worker,
         initargs=(groups, ctx.Value("i", 0)))
     root, pdict = os.path.abspath(out), dataclasses.asdict(preset)
+    futures: dict[concurrent.futures.Future, Trial] = {}
+
+    def submit(t: Trial) -> None:
+        futures[pool.submit(_pool_trial, dataclasses.asdict(t), root, pdict)] = t
+
+    names, waiting = {t.name for t in trials}, {}
     try:
-        futures = {pool.submit(_pool_trial, dataclasses.asdict(t), root, pdict): t
-                   for t in trials}  # submitted in grid order: hardest level first
-        for n, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            trial = futures[future]
-            try:
-                record = future.result()
-                if progress:
-                    print(f"[{n}/{len(trials)}] {trial.name} finished "
-                          f"({record['wall_s']:.0f} s)", flush=True)
-            except (*TRIAL_ERRORS, concurrent.futures.process.BrokenProcessPool) as err:
-                failures[trial.name] = f"{type(err).__name__}: {err}"
-                if progress:
-                    print(f"[{n}/{len(trials)}] {trial.name} failed: {failures[trial.name]}",
-                          flush=True)
-            session.record(len(failures))
+        for t in trials:  # in grid order (hardest level first); copies wait for their twin
+            twin = ad_twin(t, preset)
+            if twin is not None and twin.name in names:
+                waiting.setdefault(twin.name, []).append(t)
+            else:
+                submit(t)
+        n = 0
+        while futures:
+            finished, _ = concurrent.futures.wait(
+                futures, return_when=concurrent.futures.FIRST_COMPLETED)
+            for future in finished:
+                trial, n = futures.pop(future), n + 1
+                try:
+                    record = future.result()
+                    if progress:
+                        print(f"[{n}/{len(trials)}] {trial.name} finished "
+                              f"({record['wall_s']:.0f} s)", flush=True)
+                except (*TRIAL_ERRORS, concurrent.futures.process.BrokenProcessPool) as err:
+                    failures[trial.name] = f"{type(err).__name__}: {err}"
+                    if progress:
+                        print(f"[{n}/{len(trials)}] {trial.name} failed: "
+                              f"{failures[trial.name]}", flush=True)
+                for copy in waiting.pop(trial.name, []):
+                    if trial.name in failures:
+                        failures[copy.name] = f"RuntimeError: its Ad-MAPPO twin {trial.name} failed"
+                        n += 1
+                    else:
+                        submit(copy)
+                session.record(len(failures))
     finally:  # on an interrupt, don't wait for queued trials (the running ones resume later)
         pool.shutdown(wait=True, cancel_futures=True)
     return failures

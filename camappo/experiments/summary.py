@@ -81,8 +81,11 @@ def training_time(run_dir: str) -> dict[str, float]:
 
 def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
     with open(os.path.join(run_dir, "config.json")) as f:
-        train = json.load(f)["train"]
+        config = json.load(f)
+    train = config["train"]
     timing = training_time(run_dir)
+    if config.get("same_as"):  # a copy of an identical run (reproduce.ad_twin): not trained
+        timing.update(train_wall_s=None, train_steps_per_s=None, same_as=config["same_as"])
     rows = []
     for scenario, r in evaluation["results"].items():
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
@@ -163,9 +166,15 @@ def timing_table(rows: list[dict[str, Any]]) -> str:
     lines = ["| run | env steps | training wall time [s] | env steps/s |", "|---|---|---|---|"]
     seen = set()
     for r in rows:
-        if r["run"] in seen or r.get("train_wall_s") is None:
+        if r["run"] in seen:
             continue
         seen.add(r["run"])
+        if r.get("same_as"):
+            lines.append(f"| {r['run']} | {r['train_env_steps']:,} | not trained: a copy of "
+                         f"{r['same_as']} (identical) | – |")
+            continue
+        if r.get("train_wall_s") is None:
+            continue
         lines.append(f"| {r['run']} | {r['train_env_steps']:,} | {r['train_wall_s']:.0f} | "
                      f"{r['train_steps_per_s']:,.0f} |")
     return "\n".join(lines)
