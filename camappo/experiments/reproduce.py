@@ -6,7 +6,8 @@ the three test scenarios at every evaluation K (cached next to the run) and, wit
 written atomically, is marked finished by ``DIR/trials/<name>/done.json``. Rerunning the same
 command skips finished trials and resumes the interrupted one; a trial that fails is recorded in
 ``DIR/failures.json`` and the others go on. At the end ``report`` rebuilds ``DIR/summary.json``,
-``DIR/REPORT.md`` and the figures from the run directories alone.
+``DIR/REPORT.md`` and the figures from the run directories alone. A CA-MAPPO trial whose
+curriculum cannot move (K0 = K_target) is a copy of its Ad-MAPPO twin's run (``ad_twin``).
 
 The grid (``paper``): MAPPO and MAACKTR without noise, Ad-MAPPO and CA-MAPPO at K_target in
 {1, 3, 5}, three seeds; evaluations at K in {1, 3, 5}; the observation-size sweep of Fig. 3
@@ -253,10 +254,17 @@ def _pin_worker(groups, counter) -> None:
         os.sched_setaffinity(0, groups[index % len(groups)])
 
 
+def _say(line: str) -> None:
+    """One write per line: the workers and the parent share stdout, and ``print`` writes the
+    text and its newline separately, which interleaves them."""
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
 def _pool_trial(trial: dict[str, Any], root: str, preset: dict[str, Any]) -> dict[str, Any]:
     """A worker's trial (dicts in and out: what crosses the process boundary is plain data)."""
     t = Trial(**trial)
-    print(f"  started {t.name} on cores {_cpus()} (pid {os.getpid()})", flush=True)
+    _say(f"  started {t.name} on cores {_cpus()} (pid {os.getpid()})")
     return run_trial(t, root, preset_from_dict(preset), progress=False)
 
 
@@ -299,13 +307,12 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
                 try:
                     record = future.result()
                     if progress:
-                        print(f"[{n}/{len(trials)}] {trial.name} finished "
-                              f"({record['wall_s']:.0f} s)", flush=True)
+                        _say(f"[{n}/{len(trials)}] {trial.name} finished "
+                             f"({record['wall_s']:.0f} s)")
                 except (*TRIAL_ERRORS, concurrent.futures.process.BrokenProcessPool) as err:
                     failures[trial.name] = f"{type(err).__name__}: {err}"
                     if progress:
-                        print(f"[{n}/{len(trials)}] {trial.name} failed: "
-                              f"{failures[trial.name]}", flush=True)
+                        _say(f"[{n}/{len(trials)}] {trial.name} failed: {failures[trial.name]}")
                 for copy in waiting.pop(trial.name, []):
                     if trial.name in failures:
                         failures[copy.name] = f"RuntimeError: its Ad-MAPPO twin {trial.name} failed"
