@@ -293,8 +293,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "run":
+            from camappo.experiments.reproduce import cpu_groups
+
+            args.jobs = 2 if cpu_groups(2) else 1  # 2 pinned trials at a time: ~1.3x sooner
             print("camappo main job: the quick reproduction of the paper's study (small "
-                  "budgets; `camappo reproduce --preset paper` is the full one) into runs/quick")
+                  "budgets; `camappo reproduce --preset paper` is the full one) into runs/quick, "
+                  f"{args.jobs} trial(s) at a time")
             args.preset, args.out, args.executor = "quick", "runs/quick", "local"
             return _reproduce(args)
         if args.command == "simulate":
