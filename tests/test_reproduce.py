@@ -215,9 +215,10 @@ def test_bad_preset_and_executor_are_named(tmp_path):
 @pytest.mark.slow
 def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
     pytest.importorskip("ray")
-    small = rp.Preset("two", seeds=(0,), k_targets=(), eval_ks=(1.0,), episodes=2,
-                      ppo_steps=4 * 16, acktr_steps=4 * 16, obs_sweep=(), num_envs=4,
-                      num_steps=16)
+    # CA-MAPPO at K_target 1 is a copy of Ad-MAPPO's run: under Ray it must wait for its twin
+    small = rp.Preset("two", seeds=(0,), algos=("mappo", "ad-mappo", "ca-mappo"),
+                      k_targets=(1.0,), eval_ks=(1.0,), episodes=2, ppo_steps=4 * 16,
+                      acktr_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16)
     monkeypatch.setitem(rp.PRESETS, "two", small)
     results = {}
     for executor in ("local", "ray"):
@@ -226,9 +227,11 @@ def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
         rows = json.load(open(os.path.join(out, "summary.json")))
         table = [l for l in open(os.path.join(out, "REPORT.md")) if l.startswith("|")]
         results[executor] = (rows, table)
+        copy = json.load(open(os.path.join(out, "trials", "ca-mappo_k1_s0", "config.json")))
+        assert copy["same_as"] == "ad-mappo_k1_s0"
     (lrows, ltab), (rrows, rtab) = results["local"], results["ray"]
     key = lambda r: (r["algo"], r["scenario"])  # noqa: E731
-    assert sorted(map(key, lrows)) == sorted(map(key, rrows)) and len(lrows) == 2 * 3
+    assert sorted(map(key, lrows)) == sorted(map(key, rrows)) and len(lrows) == 3 * 3
     assert [set(r) for r in sorted(lrows, key=key)] == [set(r) for r in sorted(rrows, key=key)]
     # same table layout (headers and row labels); the same seeds give the same numbers
     assert [l.split("|")[1:4] for l in ltab if "---" not in l][:7] == \

@@ -19,7 +19,7 @@ after another in this process (XLA spreads one training over all cores), with ``
 worker processes at a time, each pinned to its own 1/J of the cores. One training does not fill
 two cores (XLA parallelises the large matrix products, not the environment steps nor the many
 small operations of an update: pinned to one core it runs at ~75-80 % of its two-core speed), so
-two pinned trials at once finish a grid ~1.4 times sooner on 2 cores (BENCHMARKS.md). A trial's
+two pinned trials at once finish a grid ~1.3 times sooner on 2 cores (BENCHMARKS.md). A trial's
 numbers depend on the cores XLA sees (the order of floating-point sums in its matrix products),
 so the same seed is bit-identical between runs with the same cores per trial, not between
 ``jobs=1`` and ``jobs=2``. ``ray`` runs the same trial function under Ray Tune (``tune.Tuner``, one trial per grid
@@ -218,6 +218,20 @@ def _unfinished(trials: list[Trial], root: str, preset: Preset) -> list[Trial]:
     return todo
 
 
+def _split_copies(trials: list[Trial], preset: Preset) -> tuple[list[Trial], dict[str, list]]:
+    """(trials that can start now, {twin name: copies that must wait for that twin}): a copy
+    (``ad_twin``) whose twin is among ``trials`` must not start before the twin has finished,
+    or two workers would train the twin into the same directory."""
+    names, first, waiting = {t.name for t in trials}, [], {}
+    for t in trials:
+        twin = ad_twin(t, preset)
+        if twin is not None and twin.name in names:
+            waiting.setdefault(twin.name, []).append(t)
+        else:
+            first.append(t)
+    return first, waiting
+
+
 def _cpus() -> list[int] | None:
     """The cores this process may run on (None where the OS does not say)."""
     return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
@@ -290,14 +304,10 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
     def submit(t: Trial) -> None:
         futures[pool.submit(_pool_trial, dataclasses.asdict(t), root, pdict)] = t
 
-    names, waiting = {t.name for t in trials}, {}
+    first, waiting = _split_copies(trials, preset)
     try:
-        for t in trials:  # in grid order (hardest level first); copies wait for their twin
-            twin = ad_twin(t, preset)
-            if twin is not None and twin.name in names:
-                waiting.setdefault(twin.name, []).append(t)
-            else:
-                submit(t)
+        for t in first:  # in grid order (hardest level first); copies wait for their twin
+            submit(t)
         n = 0
         while futures:
             finished, _ = concurrent.futures.wait(
@@ -347,7 +357,7 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
         raise ScenarioError("executor='ray' needs Ray Tune: pip install 'camappo[ray]' "
                             "(or pip install 'ray[tune]')") from None
     root = os.path.abspath(out)
-    todo = _unfinished(trials, root, preset)
+    todo, waiting = _split_copies(_unfinished(trials, root, preset), preset)
     if not todo:
         return {}
     if not ray.is_initialized():  # RAY_ADDRESS (if set) names a cluster; else a local Ray
@@ -366,6 +376,14 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
         if result.error is not None:
             name = Trial(**result.config["trial"]).name
             failures[name] = f"{type(result.error).__name__}: {result.error}"
+    for twin, copies in waiting.items():  # after their twins: copies take seconds, done here
+        for copy in copies:
+            try:
+                if twin in failures:
+                    raise RuntimeError(f"its Ad-MAPPO twin {twin} failed")
+                run_trial(copy, root, preset, progress=False)
+            except TRIAL_ERRORS as err:
+                failures[copy.name] = f"{type(err).__name__}: {err}"
     return failures
 
 
