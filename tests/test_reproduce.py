@@ -151,6 +151,17 @@ def test_ca_mappo_with_k0_at_k_target_is_a_copy_of_its_identical_ad_mappo_twin(t
     assert "not trained: a copy of ad-mappo_k1_s0" in timing_table(rows)
 
 
+def test_session_time_is_kept_between_trials_too(tmp_path):
+    session = rp._Session(str(tmp_path), trials=3, jobs=2, heartbeat_s=0.05)
+    time.sleep(0.5)  # a long trial, with no trial finishing
+    entry = json.load(open(tmp_path / "timing.json"))["sessions"][0]
+    assert entry["wall_s"] >= 0.3 and entry["jobs"] == 2  # written by the heartbeat
+    session.close(failed=1)
+    assert not session._beat.is_alive()
+    entry = json.load(open(tmp_path / "timing.json"))["sessions"][0]
+    assert entry["failed"] == 1 and entry["wall_s"] >= 0.5
+
+
 def test_cpu_groups_split_the_cores_evenly(monkeypatch):
     monkeypatch.setattr(rp.os, "sched_getaffinity", lambda pid: {4, 0, 1, 2, 3}, raising=False)
     monkeypatch.setattr(rp.os, "sched_setaffinity", lambda pid, cpus: None, raising=False)

@@ -38,6 +38,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 import traceback
 from typing import Any
@@ -389,23 +390,42 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
 
 class _Session:
     """This reproduction's entry in ``DIR/timing.json``, rewritten (atomically) after every
-    trial, so that a session that is killed keeps the time it ran."""
+    trial and every ``heartbeat_s`` seconds in between (a daemon thread), so that a session
+    that is killed keeps the time it ran, to within a heartbeat."""
 
-    def __init__(self, out: str, trials: int, jobs: int = 1) -> None:
+    def __init__(self, out: str, trials: int, jobs: int = 1, heartbeat_s: float = 30.0) -> None:
         self.path, self.t0 = os.path.join(out, "timing.json"), time.perf_counter()
         self.entry = {"started": datetime.datetime.now().isoformat(timespec="microseconds"),
                       "wall_s": 0.0, "trials": trials, "failed": 0, "jobs": jobs}
+        self._lock, self._stop = threading.Lock(), threading.Event()
         self.record(0)
+        self._beat = threading.Thread(target=self._heartbeat, args=(heartbeat_s,), daemon=True)
+        self._beat.start()
+
+    def _heartbeat(self, every: float) -> None:
+        while not self._stop.wait(every):
+            try:
+                self.record(self.entry["failed"])
+            except OSError:  # the folder went away: nothing left to keep
+                return
 
     def record(self, failed: int) -> None:
-        timing = {"sessions": []}
-        if os.path.exists(self.path):
-            with open(self.path) as f:
-                timing = json.load(f)
-        sessions = [s for s in timing["sessions"] if s.get("started") != self.entry["started"]]
-        self.entry.update(wall_s=time.perf_counter() - self.t0, failed=failed)
-        timing["sessions"] = sessions + [self.entry]
-        atomic_write_text(self.path, json.dumps(timing, indent=2) + "\n")
+        with self._lock:
+            timing = {"sessions": []}
+            if os.path.exists(self.path):
+                with open(self.path) as f:
+                    timing = json.load(f)
+            started = self.entry["started"]
+            sessions = [s for s in timing["sessions"] if s.get("started") != started]
+            self.entry.update(wall_s=time.perf_counter() - self.t0, failed=failed)
+            timing["sessions"] = sessions + [self.entry]
+            atomic_write_text(self.path, json.dumps(timing, indent=2) + "\n")
+
+    def close(self, failed: int) -> None:
+        """Stop the heartbeat and record the session's final time."""
+        self._stop.set()
+        self._beat.join()
+        self.record(failed)
 
 
 def reproduce(preset_name: str, out: str, executor: str = "local",
@@ -429,24 +449,26 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
     trials = grid(preset)
     failures: dict[str, str] = {}
     session = _Session(out, len(trials), jobs)
-    if executor == "ray":
-        failures = _run_with_ray(trials, out, preset, progress, cpus_per_trial)
-    elif jobs > 1:
-        todo = _unfinished(trials, out, preset)
-        failures = _run_local_pool(todo, out, preset, jobs, progress, session)
-    for i, trial in enumerate(trials if executor == "local" and jobs == 1 else ()):
-        if progress:
-            print(f"[{i + 1}/{len(trials)}] {trial.name}", flush=True)
-        try:
-            run_trial(trial, out, preset, progress)
-        except TRIAL_ERRORS as err:
-            failures[trial.name] = f"{type(err).__name__}: {err}"
+    try:
+        if executor == "ray":
+            failures = _run_with_ray(trials, out, preset, progress, cpus_per_trial)
+        elif jobs > 1:
+            todo = _unfinished(trials, out, preset)
+            failures = _run_local_pool(todo, out, preset, jobs, progress, session)
+        for i, trial in enumerate(trials if executor == "local" and jobs == 1 else ()):
             if progress:
-                print(f"  failed: {failures[trial.name]}", flush=True)
-                traceback.print_exc()
-        session.record(len(failures))
+                print(f"[{i + 1}/{len(trials)}] {trial.name}", flush=True)
+            try:
+                run_trial(trial, out, preset, progress)
+            except TRIAL_ERRORS as err:
+                failures[trial.name] = f"{type(err).__name__}: {err}"
+                if progress:
+                    print(f"  failed: {failures[trial.name]}", flush=True)
+                    traceback.print_exc()
+            session.record(len(failures))
+    finally:  # also on an interrupt: the session keeps the time it ran
+        session.close(len(failures))
     atomic_write_text(os.path.join(out, "failures.json"), json.dumps(failures, indent=2) + "\n")
-    session.record(len(failures))
     from camappo.experiments.report import report
 
     report(out, progress=progress)
