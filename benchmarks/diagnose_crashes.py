@@ -36,7 +36,7 @@ def run(act, params, n=400, seed=1):
             rec = jax.tree_util.tree_map(lambda old, new: jnp.where(newcrash, new, old), rec,
                  dict(t=st2.t, x=tr.x[:sc.max_avs], lane=tr.lane[:sc.max_avs], crashed=info["crashed"], spawn=st.spawn_lane,
                       hx=tr.x[sc.max_avs:], hlane=tr.lane[sc.max_avs:], hcr=tr.crashed[sc.max_avs:] & tr.present[sc.max_avs:], speed=tr.speed[:sc.max_avs]))
-            return (obs2, st2, info["action_mask"], alive & ~done, rec), (a, info["av_mask"], info["lane"], tr.x[:sc.max_avs])
+            return (obs2, st2, info["action_mask"], alive & ~done, rec), (a, info["av_mask"] & alive, info["lane"], tr.x[:sc.max_avs], tr.speed[:sc.max_avs])
         A=sc.max_avs; H=sc.max_vehicles-A
         rec0 = dict(t=jnp.int32(0), x=jnp.zeros(A), lane=jnp.zeros(A,jnp.int32), crashed=jnp.zeros(A,bool), spawn=jnp.zeros(A,jnp.int32),
                     hx=jnp.zeros(H), hlane=jnp.zeros(H,jnp.int32), hcr=jnp.zeros(H,bool), speed=jnp.zeros(A))
@@ -60,6 +60,11 @@ def run(act, params, n=400, seed=1):
     for k, v in sorted(c.items(), key=lambda kv: -kv[1])[:25]: print(k, v)
     a, am = np.asarray(traj[0]), np.asarray(traj[1])
     print("action freq", np.bincount(a[am], minlength=5) / am.sum())
+    if sc.attack_k > 0 and sc.attack_target != "none":
+        att = am & attacked[:, None, :]  # [n, T, A]: the attacked AV's decisions while alive
+        spd = np.asarray(traj[4])
+        print("attacked AV: action freq", np.bincount(a[att], minlength=5) / max(att.sum(), 1),
+              f"mean speed {spd[att].mean():.2f} m/s (other AVs {spd[am & ~attacked[:, None, :]].mean():.2f})")
     return rec, traj
 if __name__ == "__main__":
     if sys.argv[1] == "scripted":

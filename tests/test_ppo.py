@@ -83,6 +83,40 @@ def test_config_is_validated():
         ppo.PPOConfig(num_envs=6, num_minibatches=4)
     with pytest.raises(ScenarioError, match="gamma"):
         ppo.PPOConfig(gamma=1.5)
+    with pytest.raises(ScenarioError, match="obs_norm='yes'"):
+        ppo.PPOConfig(obs_norm="yes")
+    from camappo.algos.acktr import ACKTRConfig
+    with pytest.raises(ScenarioError, match="obs_norm=True is invalid for maacktr"):
+        ACKTRConfig(obs_norm=True)
+
+
+def test_running_observation_statistics():
+    from camappo.algos.actor_critic import OBS_COUNT0, update_obs_stats
+
+    rng = np.random.default_rng(0)
+    net = ppo.ActorCritic((8,), obs_norm=True)
+    params = net.init(jax.random.key(0), jnp.zeros((3, 2, 5)))
+    batches = [rng.normal(2.0, 3.0, (7, 3, 2, 5)).astype(np.float32) for _ in range(2)]
+    weights = [rng.random((7, 3)) < 0.6 for _ in range(2)]
+    for obs, w in zip(batches, weights):
+        params = update_obs_stats(params, jnp.asarray(obs), jnp.asarray(w))
+    rows = np.concatenate([o[w].reshape(-1, 10) for o, w in zip(batches, weights)])
+    p = params["params"]
+    # pooled statistics of the present rows only (the prior of weight 1e-4 is negligible)
+    assert float(p["obs_count"]) == pytest.approx(len(rows) + OBS_COUNT0)
+    np.testing.assert_allclose(p["obs_mean"], rows.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(p["obs_var"], rows.var(0), rtol=1e-3, atol=1e-4)
+    # the network reads the standardised input: the same dense layers without obs_norm on
+    # (x - mean) / std give the same outputs
+    plain = ppo.ActorCritic((8,))
+    dense = {k: v for k, v in p.items() if not k.startswith("obs_")}
+    x = jnp.asarray(batches[0][:2])
+    z = ((x.reshape(2, 3, 10) - p["obs_mean"]) / jnp.sqrt(p["obs_var"] + 1e-8)).reshape(x.shape)
+    for a, b in zip(net.apply(params, x), plain.apply({"params": dense}, z)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    # and the statistics get no gradient
+    grads = jax.grad(lambda q: jnp.sum(net.apply(q, x)[0]))(params)["params"]
+    assert not jnp.any(grads["obs_mean"]) and not jnp.any(grads["obs_var"])
 
 
 def test_short_training_changes_loss_and_reward():

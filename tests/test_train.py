@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import jax
@@ -48,16 +49,30 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
         False, True, False, True, False]
 
 
-def test_checkpoint_round_trip_and_policy(tmp_path):
+@pytest.mark.parametrize("obs_norm", [False, True])
+def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm):
     out = str(tmp_path / "run")
-    run = Run(cfg(algo="mappo", k_target=None), out, progress=False)
+    c = cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(TINY, obs_norm=obs_norm))
+    run = Run(c, out, progress=False)
     run.train()
     template = run._init(jax.random.key(1))
-    restored = Run(cfg(algo="mappo", k_target=None), out, resume=True, progress=False)._load(template)
+    restored = Run(c, out, resume=True, progress=False)._load(template)
     assert int(restored.update) == 5
     net, params, conf = load_policy(out)
     for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(restored.params)):
         assert np.array_equal(np.asarray(a), np.asarray(b))
+    if obs_norm:
+        # the statistics folded in exactly the 5 rollouts' present AV decisions (4 to 6 AVs per
+        # decision), untouched by the optimiser
+        p = params["params"]
+        n = float(p["obs_count"]) - 1e-4
+        decisions = 5 * TINY.num_envs * TINY.num_steps
+        assert n == pytest.approx(round(n), abs=1e-2) and 4 * decisions <= n <= 6 * decisions
+        presence = np.asarray(p["obs_mean"]).reshape(-1, 5)[:, 0]
+        assert presence[0] == pytest.approx(1.0)  # the ego row is always present
+        assert np.all(np.asarray(p["obs_var"]) >= 0)
+    else:
+        assert "obs_mean" not in params["params"]
     assert conf["train"]["algo"] == "mappo"
     # the evaluation protocol on it: three scenarios, every metric with an interval
     assert cli.main(["evaluate", out, "--k", "2", "--episodes", "4", "--policy", "greedy"]) == 0

@@ -79,6 +79,9 @@ class ACKTRConfig(RolloutConfig):
         if self.central_critic:
             raise ScenarioError("central_critic=True is invalid for maacktr: its K-FAC batch is "
                                 "one AV decision per row (use the PPO family)")
+        if self.obs_norm:
+            raise ScenarioError("obs_norm=True is invalid for maacktr: K-FAC registers only the "
+                                "dense layers (use the PPO family)")
         for name in ("momentum", "curvature_ema"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:

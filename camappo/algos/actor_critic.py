@@ -46,6 +46,10 @@ class RolloutConfig:
     """Hidden layer widths of the actor and of the critic."""
     central_critic: bool = False
     """Critic on the observations of all AVs of the episode (the paper's default is False)."""
+    obs_norm: bool = False
+    """Standardise the networks' input feature by feature with the running mean and variance of
+    the present AVs' observations seen in training (updated after each update from its rollout,
+    stored with the parameters, no gradient). The environment's observation is unchanged."""
 
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps"))
@@ -54,6 +58,10 @@ class RolloutConfig:
             if not 0.0 <= value <= 1.0:
                 raise ScenarioError(f"{name}={value!r} is invalid: must be in [0, 1]")
         positive(self, ("reward_scale",))
+        for name in ("central_critic", "obs_norm"):
+            if not isinstance(getattr(self, name), bool):
+                raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
+                                    "False")
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
             raise ScenarioError(f"hidden={self.hidden!r} is invalid: positive integer widths")
 
@@ -101,10 +109,20 @@ class ActorCritic(nn.Module):
 
     hidden: tuple[int, ...]
     central_critic: bool = False
+    obs_norm: bool = False
 
     @nn.compact
     def __call__(self, obs):
         own = obs.reshape(obs.shape[:-2] + (-1,))  # [.., A, N * 5]
+        if self.obs_norm:
+            # Running statistics live with the parameters (so checkpoints and evaluation carry
+            # them) but get no gradient: update_obs_stats sets them between updates.
+            dim = own.shape[-1]
+            mean = self.param("obs_mean", nn.initializers.zeros, (dim,))
+            var = self.param("obs_var", nn.initializers.ones, (dim,))
+            self.param("obs_count", nn.initializers.constant(OBS_COUNT0), ())
+            own = (own - jax.lax.stop_gradient(mean)) / jnp.sqrt(jax.lax.stop_gradient(var) + 1e-8)
+            own = jnp.clip(own, -OBS_NORM_CLIP, OBS_NORM_CLIP)
         logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
         critic_in = own
         if self.central_critic:
@@ -116,8 +134,29 @@ class ActorCritic(nn.Module):
         return logits, value
 
 
+OBS_COUNT0 = 1e-4  # prior count of the running statistics (mean 0, variance 1), as gymnasium's
+OBS_NORM_CLIP = 10.0  # standardised inputs are clipped to +-10 (CleanRL / gymnasium's wrappers)
+
+
 def make_network(cfg: RolloutConfig) -> ActorCritic:
-    return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic))
+    return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm))
+
+
+def update_obs_stats(params, obs, weight):
+    """Fold a batch of observations [.., N, 5] (rows where ``weight`` [..] is 1) into the running
+    mean and variance of ``params`` (Chan et al.'s parallel update); other parameters unchanged."""
+    p = params["params"]
+    x = obs.reshape((-1, p["obs_mean"].shape[0]))
+    w = weight.reshape(-1).astype(x.dtype)[:, None]
+    n = jnp.sum(w)
+    batch_mean = jnp.sum(w * x, axis=0) / jnp.maximum(n, 1.0)
+    batch_var = jnp.sum(w * (x - batch_mean) ** 2, axis=0) / jnp.maximum(n, 1.0)
+    count = p["obs_count"]
+    total = count + n
+    delta = batch_mean - p["obs_mean"]
+    mean = p["obs_mean"] + delta * n / total
+    var = (p["obs_var"] * count + batch_var * n + delta**2 * count * n / total) / total
+    return {**params, "params": {**p, "obs_mean": mean, "obs_var": var, "obs_count": total}}
 
 
 def masked_logits(logits, mask):

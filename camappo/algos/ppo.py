@@ -28,7 +28,7 @@ import optax
 from camappo.algos.actor_critic import (
     ActorCritic, RolloutConfig, RunnerState, Transition, entropy, episode_metrics, gae,
     log_prob, make_network, make_rollout, masked_logits, normalised, policy_fn, positive,
-    weighted_mean,
+    update_obs_stats, weighted_mean,
 )
 from camappo.scenario import Scenario, ScenarioError, require_ints
 
@@ -170,6 +170,8 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
         (params, opt_state, _), stats = jax.lax.scan(
             epoch, (runner.params, runner.opt_state, k_epochs), None, length=cfg.update_epochs
         )
+        if cfg.obs_norm:  # after the epochs, so that they saw the statistics the rollout used
+            params = update_obs_stats(params, ro.traj.obs, ro.traj.agent)
         runner = runner._replace(params=params, opt_state=opt_state, key=key,
                                  update=runner.update + 1)
         metrics = {k: jnp.mean(v) for k, v in stats.items()}

@@ -305,7 +305,8 @@ def load_policy(run_dir: str):
         train = conf["train"]
         learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
         net = make_network(ppo.PPOConfig(hidden=tuple(learner["hidden"]),
-                                         central_critic=bool(learner.get("central_critic"))))
+                                         central_critic=bool(learner.get("central_critic")),
+                                         obs_norm=bool(learner.get("obs_norm"))))
         sc = conf["scenario"]
         obs = jnp.zeros((sc["av_count"][1], sc["obs_vehicles"], 5))
     except (ValueError, KeyError, TypeError) as err:
