@@ -100,6 +100,10 @@ class MLP(nn.Module):
         return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
 
 
+OBS_COUNT0 = 1e-4  # prior count of the running statistics (mean 0, variance 1), as gymnasium's
+OBS_NORM_CLIP = 10.0  # standardised inputs are clipped to +-10 (CleanRL / gymnasium's wrappers)
+
+
 class ActorCritic(nn.Module):
     """Actor logits [.., A, 5] and critic values [.., A] from the AVs' observations [.., A, N, 5].
 
@@ -132,10 +136,6 @@ class ActorCritic(nn.Module):
             critic_in = rolled.reshape(rolled.shape[:-2] + (-1,))
         value = MLP(self.hidden, 1, 1.0, name="critic")(critic_in)[..., 0]
         return logits, value
-
-
-OBS_COUNT0 = 1e-4  # prior count of the running statistics (mean 0, variance 1), as gymnasium's
-OBS_NORM_CLIP = 10.0  # standardised inputs are clipped to +-10 (CleanRL / gymnasium's wrappers)
 
 
 def make_network(cfg: RolloutConfig) -> ActorCritic:
