@@ -57,6 +57,10 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     assert all(len(c["env_steps"]) == 2 == len(c["episode_return"]) for c in curves.values())
     for png in ("fig6_reward.png", "fig7_speed.png", "fig5_speeds.png"):
         assert os.path.getsize(os.path.join(out, png)) > 1000
+    # a grid whose settings changed since (here the PPO budget) refuses the old trials up front
+    monkeypatch.setitem(rp.PRESETS, "tiny", rp.dataclasses.replace(TINY, ppo_steps=4 * 16 * 3))
+    with pytest.raises(rp.ScenarioError, match=r"ppo\.total_env_steps: 128 in the run, 192 now"):
+        rp.reproduce("tiny", out, progress=False)
     # the report is rebuilt from the run directories alone
     os.remove(os.path.join(out, "REPORT.md"))
     assert cli.main(["report", out]) == 0 and os.path.exists(os.path.join(out, "REPORT.md"))

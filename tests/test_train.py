@@ -39,6 +39,11 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run.train()
     assert [l["update"] for l in lines(f"{out}/metrics.jsonl")] == [1, 2, 3]
+    # resuming under other settings (another override, a changed default) is refused by name
+    changed = r"ppo\.learning_rate: 0\.0005 in the run, 0\.001 now"
+    with pytest.raises(ScenarioError, match=changed):
+        Run(cfg(ppo=dataclasses.replace(TINY, learning_rate=1e-3)), out, resume=True,
+            progress=False)
     last = Run(cfg(), out, resume=True, progress=False).train()
     updates = [l["update"] for l in lines(f"{out}/metrics.jsonl")]
     assert updates == [1, 2, 3, 4, 5] and last["update"] == 5

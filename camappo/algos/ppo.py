@@ -50,6 +50,11 @@ class PPOConfig(RolloutConfig):
     """Hidden layer widths of the actor and of the critic. 64 x 64 trains 1.6x faster on 2
     cores and is as good for MAPPO, but CA-MAPPO loses ~0.06 success with it (README,
     "Hyperparameters"), so the default stays 128 x 128."""
+    obs_norm: bool = True
+    """Standardise the networks' input with running statistics (RolloutConfig.obs_norm). On by
+    default: relative speeds reach the network divided by 80 m/s, and with standardised inputs
+    CA-MAPPO K_target 5 keeps 0.83 / 0.78 / 0.72 success where it kept 0.72 / 0.70 / 0.64 without
+    (README, "Standardised network inputs"). MAACKTR keeps False (K-FAC registers dense layers)."""
     learning_rate: float = 5e-4
     """Adam step size (at the start; see anneal_lr)."""
     anneal_lr: bool = True

@@ -43,7 +43,7 @@ import time
 import traceback
 from typing import Any
 
-from camappo.scenario import PAPER_TRAIN_ATTACK, ScenarioError
+from camappo.scenario import PAPER_TRAIN_ATTACK, Scenario, ScenarioError
 from camappo.util import atomic_write_bytes, atomic_write_text
 
 EXECUTORS = ("local", "ray")
@@ -144,6 +144,11 @@ def train_config(trial: Trial, preset: Preset):
                             trial.train_attack)
 
 
+def trial_scenario(trial: Trial):
+    """The scenario a trial trains in (the default, with the sweep's N)."""
+    return Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
+
+
 def ad_twin(trial: Trial, preset: Preset) -> Trial | None:
     """The Ad-MAPPO trial of the grid that this CA-MAPPO trial is identical to, if any.
 
@@ -182,7 +187,6 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     """Train (or resume) and evaluate one trial; returns its done.json record."""
     from camappo.experiments.summary import evaluate_run
     from camappo.experiments.train import Run
-    from camappo.scenario import Scenario
 
     run_dir = os.path.join(root, "trials", trial.name)
     done_path = os.path.join(run_dir, "done.json")
@@ -194,8 +198,7 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
             _copy_twin(trial, twin, root, preset, progress)
         else:
             resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
-            sc = Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
-            Run(train_config(trial, preset), run_dir, sc, resume=resume,
+            Run(train_config(trial, preset), run_dir, trial_scenario(trial), resume=resume,
                 progress=progress).train()
     for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
         evaluate_run(run_dir, k, preset.episodes)
@@ -443,10 +446,15 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
         raise ScenarioError(f"jobs={jobs} is invalid with executor={executor!r}: the ray "
                             "executor sizes its trials with cpus_per_trial")
     preset = PRESETS[preset_name]
+    trials = grid(preset)
+    from camappo.experiments.train import require_same_config
+
+    for trial in trials:  # before any work: a run of other settings must not be reused or resumed
+        require_same_config(os.path.join(out, "trials", trial.name), train_config(trial, preset),
+                            trial_scenario(trial))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "preset.json"),
                       json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
-    trials = grid(preset)
     failures: dict[str, str] = {}
     session = _Session(out, len(trials), jobs)
     try:

@@ -178,6 +178,8 @@ class Run:
             raise CheckpointError(f"--resume: no checkpoint at {self.ckpt_path}")
         if not resume and os.path.exists(self.ckpt_path):
             raise ScenarioError(f"out={out!r} already holds a run: pass --resume or a new folder")
+        if resume:  # a checkpoint of other settings would train on under the new ones, silently
+            require_same_config(out, cfg, self.scenario)
         self.resume = resume
         self.net, _, self._init, self._update = cfg.learner_module.make_update(cfg.learner,
                                                                               self.scenario)
@@ -248,9 +250,8 @@ class Run:
         cfg = self.cfg
         os.makedirs(self.out, exist_ok=True)
         atomic_write_text(os.path.join(self.out, "config.json"),
-                          json.dumps({"train": cfg.to_dict(),
-                                      "scenario": dataclasses.asdict(self.scenario)},
-                                     indent=2, default=str) + "\n")
+                          json.dumps(config_record(cfg, self.scenario), indent=2,
+                                     default=str) + "\n")
         runner = self._init(ev.train_key(cfg.seed))
         if self.resume:
             runner = self._load(runner)
@@ -292,6 +293,45 @@ class Run:
         atomic_write_bytes(os.path.join(self.out, "policy.msgpack"),
                            serialization.to_bytes(jax.device_get(runner.params)))
         return last
+
+
+def _as_json(value) -> Any:
+    return json.loads(json.dumps(value, default=str))
+
+
+def config_record(cfg: TrainConfig, scenario: Scenario) -> dict[str, Any]:
+    """What ``config.json`` holds for ``cfg`` trained in ``scenario``."""
+    return {"train": cfg.to_dict(), "scenario": dataclasses.asdict(scenario)}
+
+
+def _differences(stored, wanted, path: str = "") -> list[str]:
+    if isinstance(stored, dict) and isinstance(wanted, dict):
+        out = []
+        for name in sorted(set(stored) | set(wanted)):
+            out += _differences(stored.get(name, "<absent>"), wanted.get(name, "<absent>"),
+                                f"{path}.{name}" if path else name)
+        return out
+    return [] if stored == wanted else [f"{path}: {stored!r} in the run, {wanted!r} now"]
+
+
+def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> None:
+    """Fail, naming the fields, when ``run_dir/config.json`` records other settings than
+    ``cfg`` and ``scenario`` (a changed default, another override): resuming or reusing that run
+    would mix two configurations. A run directory without config.json passes (nothing to say)."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        return
+    try:
+        with open(path) as f:
+            stored = json.load(f)
+        stored = {"train": stored["train"], "scenario": stored["scenario"]}
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{path} is corrupt: {err!r}") from None
+    diff = _differences(stored, _as_json(config_record(cfg, scenario)))
+    if diff:
+        shown = "; ".join(diff[:5]) + (f"; and {len(diff) - 5} more" if len(diff) > 5 else "")
+        raise ScenarioError(f"{run_dir!r} was trained with other settings ({shown}): use the "
+                            "same settings, or a new folder for the new ones")
 
 
 def load_policy(run_dir: str):
