@@ -28,7 +28,7 @@ bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json
 
 # What results/ holds: MAPPO, MAACKTR and CA-MAPPO (K_target 5), 3 seeds, evaluated at K = 5
-# and CA-MAPPO trained against the second straight (about an hour on 2 cores, two trials at a
+# and CA-MAPPO trained against the second straight (60-80 minutes on 2 cores, two trials at a
 # time, one core each; rerun to resume). The run directories stay in runs/results.
 results: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset results --out runs/results --jobs 2
