@@ -450,8 +450,9 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
     from camappo.experiments.train import require_same_config
 
     for trial in trials:  # before any work: a run of other settings must not be reused or resumed
-        require_same_config(os.path.join(out, "trials", trial.name), train_config(trial, preset),
-                            trial_scenario(trial))
+        run_dir = os.path.join(out, "trials", trial.name)
+        if os.path.exists(os.path.join(run_dir, "config.json")):  # (an invalid trial fails alone)
+            require_same_config(run_dir, train_config(trial, preset), trial_scenario(trial))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "preset.json"),
                       json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
