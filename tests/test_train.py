@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from camappo import cli
+from camappo.algos.actor_critic import OBS_COUNT0
 from camappo.algos.ppo import PPOConfig
 from camappo.experiments.train import CheckpointError, Run, TrainConfig, load_policy
 from camappo.scenario import ScenarioError
@@ -70,7 +71,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm):
         # the statistics folded in exactly the 5 rollouts' present AV decisions (4 to 6 AVs per
         # decision), untouched by the optimiser
         p = params["params"]
-        n = float(p["obs_count"]) - 1e-4
+        n = float(p["obs_count"]) - OBS_COUNT0
         decisions = 5 * TINY.num_envs * TINY.num_steps
         assert n == pytest.approx(round(n), abs=1e-2) and 4 * decisions <= n <= 6 * decisions
         presence = np.asarray(p["obs_mean"]).reshape(-1, 5)[:, 0]
