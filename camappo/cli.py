@@ -21,6 +21,7 @@ import argparse
 import os
 import sys
 
+from camappo import stats
 from camappo.scenario import PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, ScenarioError
 
 
@@ -176,6 +177,11 @@ def _train(args) -> int:
     return 0
 
 
+def rate(r: dict, name: str) -> str:
+    """A rate of an evaluation row with its Wilson bounds."""
+    return stats.fmt_rate(r[name], r[name + "_ci95_lo"], r[name + "_ci95_hi"])
+
+
 def _evaluate(args) -> int:
     import os
 
@@ -194,11 +200,11 @@ def _evaluate(args) -> int:
              "episode length |", "|---|---|---|---|---|---|"]
     for name, r in results.items():
         lines.append(
-            f"| {name} | {r['success_rate']:.2f} ± {r['success_rate_ci95']:.2f} | "
-            f"{r['avg_speed']:.2f} ± {r['avg_speed_ci95']:.2f} | "
-            f"{r['avg_reward']:.2f} ± {r['avg_reward_ci95']:.2f} | "
-            f"{r['collision_rate']:.2f} ± {r['collision_rate_ci95']:.2f} | "
-            f"{r['episode_length']:.1f} ± {r['episode_length_ci95']:.1f} |")
+            f"| {name} | {rate(r, 'success_rate')} | {stats.fmt(r['avg_speed'], r['avg_speed_ci95'])} | "
+            f"{stats.fmt(r['avg_reward'], r['avg_reward_ci95'])} | {rate(r, 'collision_rate')} | "
+            f"{stats.fmt(r['episode_length'], r['episode_length_ci95'], 1)} |")
+    lines += ["", "Rates: Wilson 95% interval in brackets; means: ± the 95% t interval over "
+              "episodes."]
     table = "\n".join(lines)
     print(table)
     stem = os.path.join(args.run_dir, f"eval_k{args.k:g}_{args.policy}")

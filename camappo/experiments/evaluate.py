@@ -4,7 +4,7 @@ A policy is run for whole episodes (no auto-reset) in a test scenario: ideal (no
 the AV of the first straight, attack on the AV of the second straight, at a given K. Metrics per
 episode: success (100 decisions without an AV collision), collision, avg. speed (mean AV speed over
 the episode's decisions), avg. reward (episode sum of the mean AV reward, unscaled) and length;
-summarised with 95% confidence intervals. Evaluation keys come from their own stream
+summarised with 95% intervals (``camappo.stats``: Wilson for rates, t for means). Evaluation keys come from their own stream
 (``EVAL_STREAM``), separate from the training stream.
 """
 
@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from camappo import stats
 from camappo.envs import merge
 from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, ATTACK_SECOND, Scenario, ScenarioError
 
@@ -80,15 +81,24 @@ def make_evaluator(act: Callable, episodes: int, horizon: int):
     return jax.jit(evaluate)
 
 
+RATES = ("success", "crashed")  # 0/1 per episode: Wilson intervals (camappo.stats)
+
+
 def summarize(per_episode: dict[str, Any]) -> dict[str, float]:
+    """Means over the episodes with 95% intervals: Wilson for the success and collision rates
+    (also as ``*_ci95_lo`` / ``*_ci95_hi``), t for the others (``*_ci95`` half-widths)."""
     out: dict[str, float] = {}
     names = {"success": "success_rate", "crashed": "collision_rate", "avg_speed": "avg_speed",
              "return": "avg_reward", "length": "episode_length"}
     for k, name in names.items():
         v = np.asarray(per_episode[k], np.float64)
-        n = v.size
-        out[name] = float(v.mean())
-        out[name + "_ci95"] = float(1.96 * v.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        if k in RATES:
+            r = stats.rate_summary(v)
+            out[name], out[name + "_ci95"] = r["mean"], r["ci95"]
+            out[name + "_ci95_lo"], out[name + "_ci95_hi"] = r["lo"], r["hi"]
+        else:
+            mean, half = stats.t_interval(v)
+            out[name], out[name + "_ci95"] = mean, (None if math.isnan(half) else half)
     out["episodes"] = int(np.asarray(per_episode["success"]).size)
     return out
 

@@ -9,8 +9,8 @@ spawn, observation, reward and masks and differ only in their dynamics:
   happens on each (compared until the earlier end);
 - statistical: the same policy on many episodes of each backend (independent draws of the same
   spawn distribution): crash rate, success rate, mean AV speed, episode length and return, each
-  with a 95% confidence interval, and whether the two means agree (their difference lies within
-  1.96 standard errors of the difference).
+  with a 95% t interval, and whether the two means agree (Welch's 95% interval of their
+  difference contains 0).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from camappo import stats
 from camappo.envs import merge
 from camappo.envs import single
 from camappo.envs.single import make_core
@@ -192,18 +193,14 @@ METRICS = single.METRICS
 episodes = single.run_episodes
 
 
-def mean_ci(values: np.ndarray) -> tuple[float, float]:
-    n = values.size
-    se = values.std(ddof=1) / math.sqrt(n) if n > 1 else 0.0
-    return float(values.mean()), float(1.96 * se)
-
-
 def agreement(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
-    ma, ca = mean_ci(a)
-    mb, cb = mean_ci(b)
-    half = math.sqrt(ca**2 + cb**2)  # 95% half-width of the difference of the means
+    """Means of the two backends with their t intervals, and Welch's interval of the difference:
+    they agree when that interval contains 0 (``camappo.stats``)."""
+    ma, ca = stats.t_interval(a)
+    mb, cb = stats.t_interval(b)
+    diff, half = stats.difference_interval(a, b)
     return {"jax": ma, "jax_ci95": ca, "highway_env": mb, "highway_env_ci95": cb,
-            "difference": ma - mb, "difference_ci95": half, "agree": abs(ma - mb) <= half + 1e-12}
+            "difference": diff, "difference_ci95": half, "agree": abs(diff) <= half + 1e-12}
 
 
 def statistical(sc: Scenario, n: int = 200, seed: int = 0, progress=None) -> list[dict[str, Any]]:

@@ -12,8 +12,9 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 
+from camappo import stats as st
 from camappo.envs import merge, wrappers
 from camappo.scenario import Scenario, require_ints
 
@@ -56,19 +57,20 @@ def make_rollout(params: Scenario, batch: int, steps: int):
 
 
 def summarize(episodes: dict[str, Any]) -> dict[str, float]:
-    """Mean and 95% confidence half-width of each outcome over the finished episodes."""
-    done = jnp.asarray(episodes["done"])
+    """Mean and 95% interval half-width of each outcome over the finished episodes (Wilson
+    for the success and collision rates, t for the others; ``camappo.stats``)."""
+    done = np.asarray(episodes["done"])
     n = int(done.sum())
     out: dict[str, float] = {"episodes": n}
     for name in ("success", "crashed", "avg_speed", "return", "length"):
-        values = jnp.asarray(episodes[name], jnp.float32)[done]
+        values = np.asarray(episodes[name], np.float64)[done]
         if n == 0:
             out[name], out[name + "_ci95"] = math.nan, math.nan
-            continue
-        mean = float(values.mean())
-        std = float(values.std(ddof=1)) if n > 1 else 0.0
-        out[name] = mean
-        out[name + "_ci95"] = 1.96 * std / math.sqrt(n)
+        elif name in ("success", "crashed"):
+            r = st.rate_summary(values)
+            out[name], out[name + "_ci95"] = r["mean"], r["ci95"]
+        else:
+            out[name], out[name + "_ci95"] = st.t_interval(values)
     return out
 
 
@@ -81,7 +83,7 @@ def simulate(params: Scenario, cfg: SimulateConfig) -> dict[str, float]:
     t0 = time.perf_counter()
     episodes = jax.block_until_ready(compiled(key))
     run_s = time.perf_counter() - t0
-    stats = summarize(episodes)
+    stats = summarize(jax.device_get(episodes))
     stats.update(
         batch=cfg.batch, steps=cfg.steps, compile_s=compile_s, run_s=run_s,
         steps_per_s=cfg.batch * cfg.steps / run_s,
@@ -96,13 +98,13 @@ def format_report(stats: dict[str, float]) -> str:
         f"throughput: {stats['steps_per_s']:,.0f} policy steps/s "
         f"(compile {stats['compile_s']:.1f} s, run {stats['run_s']:.2f} s)",
         "",
-        "| outcome | mean | 95% CI |",
-        "|---|---|---|",
+        "| outcome | mean ± 95% interval |",
+        "|---|---|",
     ]
     for name, label in (
         ("success", "success rate"), ("crashed", "collision rate"),
         ("avg_speed", "avg. speed [m/s]"), ("return", "avg. reward"),
         ("length", "episode length [decisions]"),
     ):
-        lines.append(f"| {label} | {stats[name]:.3f} | ±{stats[name + '_ci95']:.3f} |")
+        lines.append(f"| {label} | {st.fmt(stats[name], stats[name + '_ci95'], 3)} |")
     return "\n".join(lines)

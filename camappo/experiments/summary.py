@@ -15,13 +15,11 @@ seeds, beside the paper's number where the paper has one (``paper_tables.json``)
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections import defaultdict
 from typing import Any
 
-import numpy as np
-
+from camappo import stats
 from camappo.scenario import PAPER_TRAIN_ATTACK
 from camappo.util import atomic_write_text
 
@@ -94,8 +92,9 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
                "scenario": scenario, "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
         for name in FIELDS + ("episode_length",):
-            row[name] = r[name]
-            row[name + "_ci95"] = r[name + "_ci95"]
+            for suffix in ("", "_ci95", "_ci95_lo", "_ci95_hi"):
+                if name + suffix in r:  # rates carry their Wilson bounds
+                    row[name + suffix] = r[name + suffix]
         rows.append(row | timing)
     return rows
 
@@ -110,17 +109,11 @@ def load_paper(path: str | None = None) -> dict[str, Any]:
         return json.load(f)
 
 
-def mean_ci(values) -> tuple[float, float]:
-    """Mean and 95% half-width (1.96 s / sqrt(n)) of per-seed values."""
-    v = np.asarray(values, np.float64)
-    half = 1.96 * v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0
-    return float(v.mean()), float(half)
-
-
 def cell(values, ref: float | None = None) -> str:
-    mean, half = mean_ci(values)
-    out = f"{mean:.2f} ± {half:.2f}"
-    return out if ref is None else out + f" ({ref:g})"
+    """Mean over seeds ± the t interval across seeds ("—" for one seed), the paper's value in
+    brackets."""
+    out = stats.fmt_across(values)
+    return out if ref is None else out + f" [{ref:g}]"
 
 
 def trained_against(attack: str | None) -> str:
@@ -156,8 +149,9 @@ def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
         kt_s = "-" if kt is None else f"{kt:g}{trained_against(atk)}"
         lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append("Mean over seeds ± 95% interval across seeds; the paper's number in brackets "
-                 "(its Tables 3-5, where it has the cell).")
+    lines.append("Mean over seeds ± 95% Student-t interval across seeds (\"—\": one seed, no "
+                 "spread); the paper's number in square brackets (its Tables 3-5, where it has "
+                 "the cell).")
     lines += ["", timing_table(rows)]
     return "\n".join(lines) + "\n"
 
