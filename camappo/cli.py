@@ -138,6 +138,18 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--policy", choices=["sample", "greedy"], default="sample",
                         help="sample actions from the policy (default) or take the most likely")
 
+    p_plan = sub.add_parser("plan", help="the model-predictive planner baseline (true state)")
+    p_plan.add_argument("--episodes", type=_positive_int, default=1000)
+    p_plan.add_argument("--plans", type=_positive_int, default=None,
+                        help="candidate joint plans per decision (MPCConfig.n_plans, 128)")
+    p_plan.add_argument("--horizon", type=_positive_int, default=None,
+                        help="decisions per plan (MPCConfig.horizon, 10)")
+    p_plan.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
+    p_plan.add_argument("--chunk", type=_positive_int, default=50,
+                        help="episodes planned together per compiled call")
+    p_plan.add_argument("--json", metavar="PATH", help="also write the result as JSON")
+    _add_scenario(p_plan)
+
     p_fid = sub.add_parser("fidelity", help="compare the fast backend with highway-env")
     p_fid.add_argument("--episodes", type=_positive_int, default=200,
                        help="episodes per backend and policy in the statistical check")
@@ -174,6 +186,25 @@ def _train(args) -> int:
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "
           f"K {last.get('k', 0.0):.2f}; policy in {args.out}/policy.msgpack")
+    return 0
+
+
+def _plan(args) -> int:
+    import dataclasses
+    import json
+
+    from camappo.algos.mpc import MPCConfig
+    from camappo.experiments.plan import format_report, run_planner
+    from camappo.util import atomic_write_text, scenario_from_overrides
+
+    fields = {k: v for k, v in (("n_plans", args.plans), ("horizon", args.horizon)) if v}
+    cfg = dataclasses.replace(MPCConfig(), **fields)
+    result = run_planner(scenario_from_overrides(args.overrides), cfg, args.episodes, args.seed,
+                         args.chunk)
+    print(format_report(result))
+    if args.json:
+        atomic_write_text(args.json, json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -346,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         handlers = {"fidelity": _fidelity, "train": _train, "evaluate": _evaluate,
                     "summarize": _summarize, "render": _render, "reproduce": _reproduce,
-                    "report": _report}
+                    "report": _report, "plan": _plan}
         if args.command in handlers:
             return handlers[args.command](args)
     except ScenarioError as err:

@@ -11,6 +11,7 @@ summarised with 95% intervals (``camappo.stats``: Wilson for rates, t for means)
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, Callable
 
 import jax
@@ -42,10 +43,17 @@ def scenario_of(conf: dict[str, Any]) -> Scenario:
     })
 
 
-def make_evaluator(act: Callable, episodes: int, horizon: int):
-    """A jitted (key, net_params, scenario) -> per-episode metrics.
+def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = None,
+                   chunk: int | None = None, desc: str | None = None):
+    """A jitted (key, net_params, scenario) -> per-episode metrics: the one episode runner.
 
-    ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy."""
+    ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy; with
+    ``carry0`` the policy is stateful and sees the true simulator state (the planner):
+    ``act(net_params, key, obs, mask, state, carry) -> (actions, carry)``, starting from
+    ``carry0`` in every episode. Episode i always starts from the i-th split of the key, so
+    ``chunk`` (episodes per compiled call, for slow policies; ``desc`` shows a progress bar)
+    changes nothing but memory and progress output."""
+    stateful = carry0 is not None
 
     def one_episode(key, net_params, scenario: Scenario):
         k_reset, k_run = jax.random.split(key)
@@ -53,9 +61,12 @@ def make_evaluator(act: Callable, episodes: int, horizon: int):
         mask = merge.action_mask(state, scenario)
 
         def body(carry, k):
-            obs, state, mask, alive, ret, speed, length, crashed, success = carry
+            obs, state, mask, pcarry, alive, ret, speed, length, crashed, success = carry
             k_act, k_env = jax.random.split(k)
-            actions = act(net_params, k_act, obs, mask)
+            if stateful:
+                actions, pcarry = act(net_params, k_act, obs, mask, state, pcarry)
+            else:
+                actions = act(net_params, k_act, obs, mask)
             obs2, state2, _, done, info = merge.step(k_env, state, actions, scenario)
             live = alive.astype(jnp.float32)
             ret = ret + live * info["mean_reward"]
@@ -64,21 +75,41 @@ def make_evaluator(act: Callable, episodes: int, horizon: int):
             crashed = crashed | (alive & info["terminated"])
             success = success | (alive & info["success"])
             alive = alive & ~done
-            return (obs2, state2, info["action_mask"], alive, ret, speed, length, crashed,
-                    success), None
+            return (obs2, state2, info["action_mask"], pcarry, alive, ret, speed, length,
+                    crashed, success), None
 
-        init = (obs, state, mask, jnp.array(True), 0.0, 0.0, jnp.int32(0), jnp.array(False),
-                jnp.array(False))
+        init = (obs, state, mask, carry0 if stateful else jnp.zeros(()), jnp.array(True), 0.0,
+                0.0, jnp.int32(0), jnp.array(False), jnp.array(False))
         out, _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
-        _, _, _, _, ret, speed, length, crashed, success = out
+        _, _, _, _, _, ret, speed, length, crashed, success = out
         return {"return": ret, "avg_speed": speed / jnp.maximum(length, 1), "length": length,
                 "crashed": crashed.astype(jnp.float32), "success": success.astype(jnp.float32)}
 
-    def evaluate(key, net_params, scenario):
-        keys = jax.random.split(key, episodes)
-        return jax.vmap(one_episode, in_axes=(0, None, None))(keys, net_params, scenario)
+    on_keys = jax.jit(jax.vmap(one_episode, in_axes=(0, None, None)))
+    if chunk is None or chunk >= episodes:
+        return jax.jit(lambda key, net_params, scenario: on_keys(
+            jax.random.split(key, episodes), net_params, scenario))
 
-    return jax.jit(evaluate)
+    def evaluate(key, net_params, scenario):
+        from tqdm import tqdm
+
+        keys = jax.random.split(key, episodes)
+        parts = []
+        with tqdm(total=episodes, desc=desc, unit="episode", disable=desc is None) as bar:
+            for start in range(0, episodes, chunk):
+                n = min(chunk, episodes - start)
+                ks = keys[start:start + n]
+                if n < chunk:  # pad the last chunk: one compiled shape
+                    ks = jnp.concatenate([ks, keys[:chunk - n]])
+                t0 = time.perf_counter()
+                part = jax.device_get(on_keys(ks, net_params, scenario))
+                evaluate.chunk_seconds.append(time.perf_counter() - t0)  # the first compiles
+                parts.append(jax.tree_util.tree_map(lambda x: x[:n], part))
+                bar.update(n)
+        return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+
+    evaluate.chunk_seconds = []
+    return evaluate
 
 
 RATES = ("success", "crashed")  # 0/1 per episode: Wilson intervals (camappo.stats)

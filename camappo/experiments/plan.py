@@ -1,0 +1,64 @@
+"""The planner baseline: ``camappo plan [--episodes 1000] [--plans 128] [--horizon 10]``.
+
+Runs :mod:`camappo.algos.mpc` for whole episodes with the evaluation's episode runner, on the
+evaluation's keys of the ideal scenario (``evaluate.eval_key(seed)`` folded with 0), so its
+episodes start from the same initial states as a learner's ideal evaluation with the same seed.
+The planner reads the true state, so the observation attacks do not change its numbers. Reports
+success, collision, speed, reward and length with 95% intervals (``camappo.stats``), and the
+planning cost per decision.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import numpy as np
+
+from camappo import stats
+from camappo.algos import mpc
+from camappo.experiments import evaluate as ev
+from camappo.scenario import Scenario
+
+
+def run_planner(params: Scenario, cfg: mpc.MPCConfig, episodes: int, seed: int = 0,
+                chunk: int = 50, progress: bool = True) -> dict[str, Any]:
+    """Evaluate the planner on ``episodes`` ideal episodes; the result of ``evaluate.summarize``
+    plus ``ms_per_decision`` (wall time / decisions of the chunks after the first, which compiles)."""
+    act, carry0 = mpc.policy(cfg, params)
+    chunk = min(chunk, episodes)
+    runner = ev.make_evaluator(act, episodes, params.horizon, carry0, chunk=chunk,
+                               desc="mpc" if progress else None)
+    ideal = params.replace(attack_k=0.0, attack_target=ev.SCENARIOS["ideal"])
+    key = jax.random.fold_in(ev.eval_key(seed), 0)
+    per_episode = runner(key, None, ideal)
+    out = ev.summarize(per_episode)
+    # planning cost: the chunks after the first (which includes compilation)
+    secs = runner.chunk_seconds
+    lengths = np.asarray(per_episode["length"], np.float64)
+    timed = slice(chunk, None) if len(secs) > 1 else slice(None)
+    wall = float(sum(secs[1:])) if len(secs) > 1 else float(sum(secs))
+    decisions = float(lengths[timed].sum())
+    out.update(ms_per_decision=1000.0 * wall / decisions, wall_s=float(sum(secs)), seed=seed,
+               planner=dataclasses.asdict(cfg), scenario="ideal", algo="mpc")
+    return out
+
+
+def format_report(r: dict[str, Any]) -> str:
+    p = r["planner"]
+    return "\n".join([
+        f"mpc planner: {p['n_plans']} plans x {p['horizon']} decisions, {r['episodes']} ideal "
+        f"episodes (evaluation seed {r['seed']}); acts on the true state, so the observation "
+        "attacks do not reach it",
+        "",
+        "| success rate | collision rate | avg. speed [m/s] | avg. reward | ms per decision |",
+        "|---|---|---|---|---|",
+        f"| {stats.fmt_rate(r['success_rate'], r['success_rate_ci95_lo'], r['success_rate_ci95_hi'])}"
+        f" | {stats.fmt_rate(r['collision_rate'], r['collision_rate_ci95_lo'], r['collision_rate_ci95_hi'])}"
+        f" | {stats.fmt(r['avg_speed'], r['avg_speed_ci95'])} | "
+        f"{stats.fmt(r['avg_reward'], r['avg_reward_ci95'])} | {r['ms_per_decision']:.1f} |",
+        "",
+        "Rates: Wilson 95% interval in brackets; means: ± the 95% t interval over episodes. "
+        "ms per decision: all episodes planned together (vmapped), wall time / decisions.",
+    ])
