@@ -21,7 +21,8 @@ from camappo.experiments.train import load_policy
 from camappo.algos import ppo
 sc = Scenario()
 if len(sys.argv) > 4:
-    sc = sc.replace(attack_k=float(sys.argv[3]), attack_target=sys.argv[4])
+    from camappo.scenario import ATTACK_TARGETS
+    sc = sc.replace(attack_k=float(sys.argv[3]), attack_target=ATTACK_TARGETS.index(sys.argv[4]))
 def run(act, params, n=400, seed=1):
     def ep(key):
         k0, k1 = jax.random.split(key)
@@ -60,7 +61,7 @@ def run(act, params, n=400, seed=1):
     for k, v in sorted(c.items(), key=lambda kv: -kv[1])[:25]: print(k, v)
     a, am = np.asarray(traj[0]), np.asarray(traj[1])
     print("action freq", np.bincount(a[am], minlength=5) / am.sum())
-    if sc.attack_k > 0 and sc.attack_target != "none":
+    if sc.attack_k > 0 and int(sc.attack_target) != 0:  # 0: ATTACK_NONE
         att = am & attacked[:, None, :]  # [n, T, A]: the attacked AV's decisions while alive
         spd = np.asarray(traj[4])
         print("attacked AV: action freq", np.bincount(a[att], minlength=5) / max(att.sum(), 1),

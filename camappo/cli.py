@@ -126,14 +126,15 @@ def build_parser() -> argparse.ArgumentParser:
     p_sum = sub.add_parser("summarize", help="evaluate finished runs and write summary.json/.md")
     p_sum.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     p_sum.add_argument("--k", type=float, default=5.0, help="noise intensity of the attacks")
-    p_sum.add_argument("--episodes", type=_positive_int, default=100)
-    p_sum.add_argument("--policy", choices=["sample", "greedy"], default="sample")
+    p_sum.add_argument("--episodes", type=_positive_int, default=1000)
+    p_sum.add_argument("--policy", choices=["sample", "greedy"], nargs="+",
+                       default=["sample", "greedy"], help="action choices evaluated (both)")
     p_sum.add_argument("--out", default="results", help="folder for summary.json and summary.md")
 
     p_eval = sub.add_parser("evaluate", help="evaluate a trained run in the three test scenarios")
     p_eval.add_argument("run_dir")
     p_eval.add_argument("--k", type=float, default=1.0, help="noise intensity of the attacks")
-    p_eval.add_argument("--episodes", type=_positive_int, default=100)
+    p_eval.add_argument("--episodes", type=_positive_int, default=1000)
     p_eval.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
     p_eval.add_argument("--policy", choices=["sample", "greedy"], default="sample",
                         help="sample actions from the policy (default) or take the most likely")
@@ -279,9 +280,9 @@ def _report(args) -> int:
 def _summarize(args) -> int:
     from camappo.experiments.summary import summarize
 
-    rows = summarize(args.run_dirs, args.k, args.out, args.episodes, args.policy)
-    print(f"wrote {len(rows)} rows to {args.out}/summary.json and the table to "
-          f"{args.out}/summary.md")
+    rows = summarize(args.run_dirs, args.k, args.out, args.episodes, tuple(args.policy))
+    print(f"wrote {len(rows)} per-seed rows to {args.out}/runs.json, the cells over seeds to "
+          f"{args.out}/summary.json and the table to {args.out}/summary.md")
     return 0
 
 

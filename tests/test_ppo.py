@@ -119,6 +119,29 @@ def test_running_observation_statistics():
     assert not jnp.any(grads["obs_mean"]) and not jnp.any(grads["obs_var"])
 
 
+def test_value_norm_scales_the_critic_by_running_return_statistics():
+    from camappo.algos.actor_critic import (OBS_COUNT0, standardised_value,
+                                            update_return_stats)
+
+    net = ppo.ActorCritic((8,), value_norm=True)
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(4, 3, 2, 5)), jnp.float32)
+    params = net.init(jax.random.key(0), x)
+    _, v0 = net.apply(params, x)  # prior statistics: mean 0, variance 1
+    targets = jnp.asarray([[1.0, 3.0, 100.0], [5.0, 7.0, 100.0]])
+    present = jnp.asarray([[True, True, False], [True, True, False]])
+    params = update_return_stats(params, targets, present)
+    p = params["params"]
+    # mean 4 and variance 5 of (1, 3, 5, 7): the absent slots (100) are ignored
+    assert float(p["ret_count"]) == pytest.approx(4 + OBS_COUNT0)
+    assert float(p["ret_mean"]) == pytest.approx(4.0, abs=1e-3)
+    assert float(p["ret_var"]) == pytest.approx(5.0, abs=1e-3)
+    _, v1 = net.apply(params, x)
+    np.testing.assert_allclose(v1, v0 * np.sqrt(5.0) + 4.0, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(standardised_value(params, v1), v0, rtol=1e-3, atol=1e-3)
+    grads = jax.grad(lambda q: jnp.sum(net.apply(q, x)[1]))(params)["params"]
+    assert not jnp.any(grads["ret_mean"]) and not jnp.any(grads["ret_var"])
+
+
 def test_short_training_changes_loss_and_reward():
     cfg = ppo.PPOConfig(num_envs=8, num_steps=32, total_env_steps=8 * 32 * 6, num_minibatches=2,
                         update_epochs=2, hidden=(32, 32))

@@ -12,9 +12,11 @@ import pytest
 from camappo import cli
 from camappo.experiments import reproduce as rp
 
+# Sampled and greedy evaluations, and a planner row of 4 plans x 2 decisions
 TINY = rp.Preset("tiny", seeds=(0,), k_targets=(1.0,), eval_ks=(1.0,), episodes=2,
                  ppo_steps=4 * 16 * 2, acktr_steps=4 * 16 * 2, obs_sweep=(), num_envs=4,
-                 num_steps=16)
+                 num_steps=16, mpc_plans=4, mpc_horizon=2)
+FEW = dict(policies=("sample",), mpc_plans=0)  # the other tests: sampled only, no planner
 
 
 def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
@@ -35,8 +37,8 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     finished = sorted(os.listdir(os.path.join(out, "trials")))
     assert finished == sorted(trained) and len(trained) == 2
     stamps = {n: os.path.getmtime(os.path.join(out, "trials", n, "done.json")) for n in finished}
-    killed = json.load(open(os.path.join(out, "timing.json")))["sessions"]
-    assert len(killed) == 1 and killed[0]["wall_s"] > 0  # the killed session's time is kept
+    killed = json.load(open(os.path.join(out, "timing.json")))["invocations"]
+    assert len(killed) == 1 and killed[0]["wall_s"] > 0  # the killed invocation's time is kept
 
     monkeypatch.setattr(rp, "run_trial", real)
     result = rp.reproduce("tiny", out, progress=False)
@@ -44,13 +46,16 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     for n, t in stamps.items():  # finished trials were not redone
         assert os.path.getmtime(os.path.join(out, "trials", n, "done.json")) == t
     rows = json.load(open(os.path.join(out, "summary.json")))
-    assert len(rows) == 4 * 3 and {r["algo"] for r in rows} == {"mappo", "maacktr", "ad-mappo",
-                                                                 "ca-mappo"}
-    sessions = json.load(open(os.path.join(out, "timing.json")))["sessions"]
-    assert len(sessions) == 2 and sessions[0]["wall_s"] == killed[0]["wall_s"]
+    assert len(rows) == 4 * 3 * 2 and {r["algo"] for r in rows} == {"mappo", "maacktr",
+                                                                     "ad-mappo", "ca-mappo"}
+    assert {r["policy"] for r in rows} == {"sample", "greedy"}
+    assert json.load(open(os.path.join(out, "mpc.json")))["episodes"] == 2
+    runs = json.load(open(os.path.join(out, "timing.json")))["invocations"]
+    assert len(runs) == 2 and runs[0]["wall_s"] == killed[0]["wall_s"]
     report = open(os.path.join(out, "REPORT.md")).read()
-    assert "over 2 session(s)" in report
-    assert "## Table 2" in report and "## Table 3" in report and "(0.72)" in report
+    assert "over 2 invocation(s)" in report
+    assert "## Table 2" in report and "## Table 3" in report and "[0.72]" in report
+    assert "greedy actions (argmax)" in report and "| mpc planner, true state (4 plans x 2)" in report
     assert "## CA-MAPPO against the 0.70 success bar" in report and "finished trials" in report
     curves = json.load(open(os.path.join(out, "curves.json")))
     assert set(curves) == set(os.listdir(os.path.join(out, "trials")))
@@ -77,7 +82,7 @@ def _alive(pid: int) -> bool:
 def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, monkeypatch):
     # a sweep point with N = 0 observed vehicles fails inside its worker; the others go on
     tiny2 = rp.dataclasses.replace(TINY, name="tiny2", algos=("mappo", "ad-mappo", "ca-mappo"),
-                                   obs_sweep=(0,))
+                                   obs_sweep=(0,), **FEW)
     monkeypatch.setitem(rp.PRESETS, "tiny2", tiny2)
     out = str(tmp_path / "repro")
     if sys.platform.startswith("linux"):  # killed while both workers train: they end with it
@@ -112,8 +117,8 @@ def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, m
     rows = json.load(open(os.path.join(out, "summary.json")))
     assert len(rows) == 3 * 3
     assert json.load(open(os.path.join(out, "failures.json"))) == result["failures"]
-    assert json.load(open(os.path.join(out, "timing.json")))["sessions"][-1]["jobs"] == 2
-    assert "Trials at a time per session: 2, 2" in open(os.path.join(out, "REPORT.md")).read()
+    assert json.load(open(os.path.join(out, "timing.json")))["invocations"][-1]["jobs"] == 2
+    assert "Trials at a time per invocation: 2, 2" in open(os.path.join(out, "REPORT.md")).read()
     # rerun: nothing left but the failing trial, which fails again; finished ones are kept
     stamps = [os.path.getmtime(os.path.join(out, "trials", r["name"], "done.json"))
               for r in records]
@@ -155,14 +160,14 @@ def test_ca_mappo_with_k0_at_k_target_is_a_copy_of_its_identical_ad_mappo_twin(t
     assert "not trained: a copy of ad-mappo_k1_s0" in timing_table(rows)
 
 
-def test_session_time_is_kept_between_trials_too(tmp_path):
-    session = rp._Session(str(tmp_path), trials=3, jobs=2, heartbeat_s=0.05)
+def test_invocation_time_is_kept_between_trials_too(tmp_path):
+    invocation = rp._Invocation(str(tmp_path), trials=3, jobs=2, heartbeat_s=0.05)
     time.sleep(0.5)  # a long trial, with no trial finishing
-    entry = json.load(open(tmp_path / "timing.json"))["sessions"][0]
+    entry = json.load(open(tmp_path / "timing.json"))["invocations"][0]
     assert entry["wall_s"] >= 0.3 and entry["jobs"] == 2  # written by the heartbeat
-    session.close(failed=1)
-    assert not session._beat.is_alive()
-    entry = json.load(open(tmp_path / "timing.json"))["sessions"][0]
+    invocation.close(failed=1)
+    assert not invocation._beat.is_alive()
+    entry = json.load(open(tmp_path / "timing.json"))["invocations"][0]
     assert entry["failed"] == 1 and entry["wall_s"] >= 0.5
 
 
@@ -196,7 +201,7 @@ def test_paper_grid_runs_the_hardest_level_first():
 
 def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_path):
     one = rp.Preset("one", seeds=(0,), algos=("mappo",), eval_ks=(1.0,), episodes=2,
-                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16)
+                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
     trial = rp.Trial("mappo", None, 0)
     rp.run_trial(trial, str(tmp_path), one, progress=False)
     run_dir = tmp_path / "trials" / trial.name
@@ -233,7 +238,7 @@ def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
     # CA-MAPPO at K_target 1 is a copy of Ad-MAPPO's run: under Ray it must wait for its twin
     small = rp.Preset("two", seeds=(0,), algos=("mappo", "ad-mappo", "ca-mappo"),
                       k_targets=(1.0,), eval_ks=(1.0,), episodes=2, ppo_steps=4 * 16,
-                      acktr_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16)
+                      acktr_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
     monkeypatch.setitem(rp.PRESETS, "two", small)
     results = {}
     for executor in ("local", "ray"):
@@ -309,7 +314,7 @@ def test_obs_sweep_trains_every_n_with_its_budget_and_stays_out_of_the_tables(tm
                                                                               monkeypatch):
     sweep = rp.Preset("sweep", seeds=(0,), algos=("mappo",), k_targets=(1.0,), eval_ks=(1.0,),
                       episodes=2, ppo_steps=4 * 16 * 2, obs_sweep=(4, 8),
-                      sweep_steps=4 * 16, num_envs=4, num_steps=16)
+                      sweep_steps=4 * 16, num_envs=4, num_steps=16, **FEW)
     monkeypatch.setitem(rp.PRESETS, "sweep", sweep)
     out = str(tmp_path / "sweep")
     assert rp.reproduce("sweep", out, progress=False)["failures"] == {}
@@ -319,5 +324,5 @@ def test_obs_sweep_trains_every_n_with_its_budget_and_stays_out_of_the_tables(tm
         "total_env_steps"] for n in ("mappo_n8_s0", "mappo_s0")}
     assert steps == {"mappo_n8_s0": 4 * 16, "mappo_s0": 4 * 16 * 2}
     rows = json.load(open(os.path.join(out, "summary.json")))
-    assert len(rows) == 3 and {r["seed"] for r in rows} == {0}  # the main run only
+    assert len(rows) == 3 and {tuple(r["seeds"]) for r in rows} == {(0,)}  # the main run only
     assert os.path.getsize(os.path.join(out, "fig3_obs_sweep.png")) > 1000

@@ -93,7 +93,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm):
     from camappo.experiments.summary import summarize
 
     rows = summarize([out, str(tmp_path / "unfinished")], 2.0, str(tmp_path / "res"), episodes=3,
-                     progress=False)
+                     policies=("sample",), progress=False)
     assert len(rows) == 3 and {r["scenario"] for r in rows} == {"ideal", "attack-first",
                                                                  "attack-second"}
     for r in rows:
@@ -101,9 +101,13 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm):
                 "avg_speed", "avg_reward", "collision_rate"} <= set(r)
         assert r["algo"] == "mappo" and r["k_target"] is None and r["k"] == 2.0
         assert r["episodes"] == 3 and r["train_env_steps"] == 4 * 16 * 5
-    assert json.load(open(tmp_path / "res" / "summary.json")) == rows
+    assert json.load(open(tmp_path / "res" / "runs.json")) == rows
+    cells = json.load(open(tmp_path / "res" / "summary.json"))  # one seed: no spread
+    assert len(cells) == 3 and all(c["seeds"] == [0] and c["success_rate_ci95"] is None
+                                   for c in cells)
     md = open(tmp_path / "res" / "summary.md").read()
-    assert "| 2 | mappo | - | ideal | 1 |" in md and "env steps/s" in md
+    assert "| 2 | mappo | - | ideal | sample | 1 | " in md and "env steps/s" in md
+    assert "± " not in md.split("| 2 | mappo | - | ideal | sample | 1 | ")[1].split("\n")[0]
     # an animation of one attacked episode: one frame per decision (plus the start), all one size
     from PIL import Image
 
@@ -162,6 +166,40 @@ def test_missing_and_corrupt_checkpoints_give_clear_errors(tmp_path, capsys):
         Run(cfg(), str(out), resume=True, progress=False).train()
     assert cli.main(["evaluate", str(tmp_path / "nowhere")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+def test_out_that_is_a_file_is_a_clear_error(tmp_path, capsys):
+    path = tmp_path / "a_file"
+    path.write_text("x")
+    assert cli.main(["train", "--algo", "mappo", "--out", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "is a file" in err and "Traceback" not in err
+
+
+def test_run_killed_before_its_first_checkpoint_starts_over_cleanly(tmp_path):
+    out = str(tmp_path / "run")
+    c = cfg(algo="mappo", k_target=None, checkpoint_every=100)  # no checkpoint until the end
+
+    class Killed(Exception):
+        pass
+
+    run = Run(c, out, progress=False)
+    real, calls = run._update, []
+
+    def killed_at_third(runner, scenario):
+        calls.append(1)
+        if len(calls) == 3:
+            raise Killed
+        return real(runner, scenario)
+
+    run._update = killed_at_third
+    with pytest.raises(Killed):
+        run.train()
+    assert [l["update"] for l in lines(f"{out}/metrics.jsonl")] == [1, 2]
+    # --resume has no checkpoint to continue from: it starts over, and so does a plain rerun;
+    # either way metrics.jsonl holds each update once, in order
+    Run(c, out, resume=True, progress=False).train()
+    assert [l["update"] for l in lines(f"{out}/metrics.jsonl")] == [1, 2, 3, 4, 5]
 
 
 @pytest.mark.parametrize("kw, field", [

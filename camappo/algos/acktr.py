@@ -82,6 +82,9 @@ class ACKTRConfig(RolloutConfig):
         if self.obs_norm:
             raise ScenarioError("obs_norm=True is invalid for maacktr: K-FAC registers only the "
                                 "dense layers (use the PPO family)")
+        if self.value_norm:
+            raise ScenarioError("value_norm=True is invalid for maacktr: K-FAC registers only "
+                                "the dense layers (use the PPO family)")
         for name in ("momentum", "curvature_ema"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:

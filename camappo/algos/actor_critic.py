@@ -50,6 +50,11 @@ class RolloutConfig:
     """Standardise the networks' input feature by feature with the running mean and variance of
     the present AVs' observations seen in training (updated after each update from its rollout,
     stored with the parameters, no gradient). The environment's observation is unchanged."""
+    value_norm: bool = False
+    """The critic predicts standardised returns: its output is scaled back with the running
+    mean and variance of the value targets (updated from each rollout before the epochs, stored
+    with the parameters, no gradient), and its loss is computed on the standardised scale (Yu et
+    al. 2022's ValueNorm)."""
 
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps"))
@@ -58,7 +63,7 @@ class RolloutConfig:
             if not 0.0 <= value <= 1.0:
                 raise ScenarioError(f"{name}={value!r} is invalid: must be in [0, 1]")
         positive(self, ("reward_scale",))
-        for name in ("central_critic", "obs_norm"):
+        for name in ("central_critic", "obs_norm", "value_norm"):
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
                                     "False")
@@ -114,6 +119,7 @@ class ActorCritic(nn.Module):
     hidden: tuple[int, ...]
     central_critic: bool = False
     obs_norm: bool = False
+    value_norm: bool = False
 
     @nn.compact
     def __call__(self, obs):
@@ -135,28 +141,57 @@ class ActorCritic(nn.Module):
             rolled = jnp.stack([jnp.roll(own, -i, axis=-2) for i in range(n)], axis=-3)
             critic_in = rolled.reshape(rolled.shape[:-2] + (-1,))
         value = MLP(self.hidden, 1, 1.0, name="critic")(critic_in)[..., 0]
+        if self.value_norm:  # the head predicts standardised returns; scale them back
+            mean = self.param("ret_mean", nn.initializers.zeros, ())
+            var = self.param("ret_var", nn.initializers.ones, ())
+            self.param("ret_count", nn.initializers.constant(OBS_COUNT0), ())
+            value = value * jnp.sqrt(jax.lax.stop_gradient(var) + 1e-8) + \
+                jax.lax.stop_gradient(mean)
         return logits, value
 
 
 def make_network(cfg: RolloutConfig) -> ActorCritic:
-    return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm))
+    return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
+                       bool(cfg.value_norm))
 
 
-def update_obs_stats(params, obs, weight):
-    """Fold a batch of observations [.., N, 5] (rows where ``weight`` [..] is 1) into the running
-    mean and variance of ``params`` (Chan et al.'s parallel update); other parameters unchanged."""
-    p = params["params"]
-    x = obs.reshape((-1, p["obs_mean"].shape[0]))
+def running_moments(mean, var, count, x, weight):
+    """Fold the rows of ``x`` [M, D] weighted 0/1 by ``weight`` [M] into running (mean, var,
+    count) (Chan et al.'s parallel update)."""
     w = weight.reshape(-1).astype(x.dtype)[:, None]
     n = jnp.sum(w)
     batch_mean = jnp.sum(w * x, axis=0) / jnp.maximum(n, 1.0)
     batch_var = jnp.sum(w * (x - batch_mean) ** 2, axis=0) / jnp.maximum(n, 1.0)
-    count = p["obs_count"]
     total = count + n
-    delta = batch_mean - p["obs_mean"]
-    mean = p["obs_mean"] + delta * n / total
-    var = (p["obs_var"] * count + batch_var * n + delta**2 * count * n / total) / total
+    delta = batch_mean - mean
+    new_mean = mean + delta * n / total
+    new_var = (var * count + batch_var * n + delta**2 * count * n / total) / total
+    return new_mean, new_var, total
+
+
+def update_obs_stats(params, obs, weight):
+    """Fold a batch of observations [.., N, 5] (rows where ``weight`` [..] is 1) into the running
+    mean and variance of ``params``; other parameters unchanged."""
+    p = params["params"]
+    x = obs.reshape((-1, p["obs_mean"].shape[0]))
+    mean, var, total = running_moments(p["obs_mean"], p["obs_var"], p["obs_count"], x, weight)
     return {**params, "params": {**p, "obs_mean": mean, "obs_var": var, "obs_count": total}}
+
+
+def update_return_stats(params, targets, weight):
+    """Fold value targets [..] (where ``weight`` is 1) into the critic's return statistics."""
+    p = params["params"]
+    mean, var, total = running_moments(p["ret_mean"][None], p["ret_var"][None], p["ret_count"],
+                                       targets.reshape(-1, 1), weight)
+    return {**params, "params": {**p, "ret_mean": mean[0], "ret_var": var[0],
+                                 "ret_count": total}}
+
+
+def standardised_value(params, value):
+    """A critic output on the scale its loss uses: (value - mean) / std of the return
+    statistics (value_norm), with no gradient through the statistics."""
+    p = jax.lax.stop_gradient(params["params"])
+    return (value - p["ret_mean"]) / jnp.sqrt(p["ret_var"] + 1e-8)
 
 
 def masked_logits(logits, mask):

@@ -28,7 +28,7 @@ import optax
 from camappo.algos.actor_critic import (
     ActorCritic, RolloutConfig, RunnerState, Transition, entropy, episode_metrics, gae,
     log_prob, make_network, make_rollout, masked_logits, normalised, policy_fn, positive,
-    update_obs_stats, weighted_mean,
+    standardised_value, update_obs_stats, update_return_stats, weighted_mean,
 )
 from camappo.scenario import Scenario, ScenarioError, require_ints
 
@@ -138,6 +138,8 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
         logp = log_prob(logits, t.action)
         w = t.agent.astype(jnp.float32)  # absent AV slots contribute nothing
         pg = clipped_policy_loss(logp, t.logp, normalised(adv, w), cfg.clip_eps, w)
+        if cfg.value_norm:  # the loss on standardised returns (ValueNorm)
+            value, target = standardised_value(params, value), standardised_value(params, target)
         vf = huber_value_loss(value, target, cfg.huber_delta, w)
         ent = weighted_mean(entropy(logits, t.mask), w)
         total = pg + cfg.vf_coef * vf - ent_coef * ent
@@ -147,6 +149,9 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
 
     def update(runner: RunnerState, scenario: Scenario):
         runner, ro = rollout(runner, scenario)
+        if cfg.value_norm:  # before the epochs: the targets are standardised by these
+            runner = runner._replace(params=update_return_stats(
+                runner.params, ro.targets, ro.traj.agent))
 
         def epoch(carry, _):
             params, opt_state, key = carry

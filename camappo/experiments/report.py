@@ -27,10 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from camappo import stats
 from camappo.experiments.summary import (
-    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, group, load_paper, rows_of,
-    timing_table, trained_against,
+    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, group, load_paper,
+    rows_of, timing_table, trained_against,
 )
+from camappo.stats import fmt_rate
 from camappo.util import atomic_write_text
 
 PAPER_TABLES = {"table2_k1": 1.0, "table3_k1": 1.0, "table4_k3": 3.0, "table5_k5": 5.0}
@@ -52,7 +54,7 @@ def load_trials(out: str) -> list[dict[str, Any]]:
             with open(path) as f:
                 metrics = [json.loads(line) for line in f if line.strip()]
         evals = []
-        for e in sorted(glob.glob(os.path.join(run_dir, "eval_k*_sample.json"))):
+        for e in sorted(glob.glob(os.path.join(run_dir, "eval_k*_*.json"))):
             with open(e) as f:
                 evals.append(json.load(f))
         # Fig. 3's sweep runs are named ..._n<N>_s<seed> (reproduce.Trial.name): their budget is
@@ -63,10 +65,21 @@ def load_trials(out: str) -> list[dict[str, Any]]:
     return trials
 
 
-def table(rows, k: float, algos, paper_cells: dict[str, Any]) -> str:
-    groups = group(rows)
+def table(rows, k: float, algos, paper_cells: dict[str, Any], policy: str = "sample",
+          ceiling: dict[str, Any] | None = None) -> str:
+    """One of Tables 2-5 for one action choice; ``ceiling`` (the planner's result) is its first
+    row, the same in every scenario (the attacks do not reach it)."""
+    groups = group(rows, policy)
     lines = ["| algorithm | scenario | seeds | " + " | ".join(NAMES[f] for f in FIELDS) + " |",
              "|---|---|---|" + "---|" * len(FIELDS)]
+    if ceiling is not None:
+        p = ceiling["planner"]
+        label = f"mpc planner, true state ({p['n_plans']} plans x {p['horizon']})"
+        values = [fmt_rate(ceiling[f], ceiling[f + "_ci95_lo"], ceiling[f + "_ci95_hi"])
+                  if f + "_ci95_lo" in ceiling else stats.fmt(ceiling[f], ceiling[f + "_ci95"])
+                  for f in FIELDS]
+        lines.append(f"| {label} | every scenario (unattacked by construction) | – | "
+                     + " | ".join(values) + " |")
     attacks = sorted({key[2] for key in groups if key[2] is not None}, key=lambda a: (
         a != PAPER_TRAIN_ATTACK, a))
     for algo, kt in algos:
@@ -304,7 +317,14 @@ def report(out: str, progress: bool = True) -> str:
             continue
         for e in t["evals"]:
             rows.extend(rows_of(t["dir"], e))
-    atomic_write_text(os.path.join(out, "summary.json"), json.dumps(rows, indent=2) + "\n")
+    # summary.json: one row per cell, mean over seeds with t intervals; runs.json: per seed
+    atomic_write_text(os.path.join(out, "summary.json"),
+                      json.dumps(cells(rows), indent=2) + "\n")
+    atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
+    ceiling = None
+    if os.path.exists(os.path.join(out, "mpc.json")):
+        with open(os.path.join(out, "mpc.json")) as f:
+            ceiling = json.load(f)
     # The learning curves behind Figs. 6 and 7, per run, in a small file that can be committed.
     fields = ("env_steps", "wall_s", "episode_return", "episode_avg_speed", "episode_success", "k")
     curve_data = {os.path.basename(t["dir"]): {f: [m.get(f) for m in t["metrics"]] for f in fields}
@@ -316,24 +336,35 @@ def report(out: str, progress: bool = True) -> str:
         with open(preset_path) as f:
             preset = json.load(f)
         lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, {preset['episodes']} "
-                  f"evaluation episodes per scenario and K, {preset['ppo_steps']:,} env steps "
-                  f"(PPO family), {preset['acktr_steps']:,} (MAACKTR). Sampled actions. Cells: "
-                  "mean over seeds ± 95% interval across seeds (the paper's number).", ""]
+                  f"evaluation episodes per scenario, K and seed (keys disjoint from "
+                  f"training's), {preset['ppo_steps']:,} env steps (PPO family), "
+                  f"{preset['acktr_steps']:,} (MAACKTR).", ""]
+    lines += ["Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where "
+              "one seed gives no spread), the paper's number in square brackets. The planner "
+              "row (`camappo plan`, one evaluation stream, Wilson intervals) is the ceiling: it "
+              "acts on the true state, so the attacks do not reach it.", ""]
     ks = sorted({r["k"] for r in rows})
-    if 1.0 in ks:
-        lines += ["## Table 2: MAPPO trained without noise, tested at K = 1", "",
-                  table(rows, 1.0, [("mappo", None)], paper.get("table2_k1", {})), ""]
-    for name, k in PAPER_TABLES.items():
-        if name == "table2_k1" or k not in ks:
-            continue
-        algos = [("mappo", None), ("maacktr", None), ("ad-mappo", k), ("ca-mappo", k)]
-        lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}", "",
-                  table(rows, k, algos, paper.get(name, {})), ""]
-    for k in ks:
-        if k not in PAPER_TABLES.values():
-            algos = [(a, kt) for a in ALGO_ORDER for kt in sorted(
-                {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
-            lines += [f"## K = {k:g}", "", table(rows, k, algos, {}), ""]
+    policies = [p for p in ("sample", "greedy") if any(r.get("policy", "sample") == p
+                                                       for r in rows)]
+    how = {"sample": "actions sampled from the policy", "greedy": "greedy actions (argmax)"}
+    for policy in policies:
+        suffix = f" ({how[policy]})"
+        if 1.0 in ks:
+            lines += ["## Table 2: MAPPO trained without noise, tested at K = 1" + suffix, "",
+                      table(rows, 1.0, [("mappo", None)], paper.get("table2_k1", {}), policy,
+                            ceiling), ""]
+        for name, k in PAPER_TABLES.items():
+            if name == "table2_k1" or k not in ks:
+                continue
+            algos = [("mappo", None), ("maacktr", None), ("ad-mappo", k), ("ca-mappo", k)]
+            lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}" + suffix, "",
+                      table(rows, k, algos, paper.get(name, {}), policy, ceiling), ""]
+        for k in ks:
+            if k not in PAPER_TABLES.values():
+                algos = [(a, kt) for a in ALGO_ORDER for kt in sorted(
+                    {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
+                lines += [f"## K = {k:g}" + suffix, "", table(rows, k, algos, {}, policy,
+                                                             ceiling), ""]
     lines += robustness_check(rows)
     lines += curriculum_lines(trials)
     figures = []
@@ -353,17 +384,16 @@ def report(out: str, progress: bool = True) -> str:
     timing_path = os.path.join(out, "timing.json")
     if os.path.exists(timing_path):
         with open(timing_path) as f:
-            sessions = json.load(f)["sessions"]
-        total = sum(s["wall_s"] for s in sessions)
-        parallel = [s for s in sessions if s.get("jobs", 1) > 1]
-        lines += [f"Reproduction wall time: {total:,.0f} s over {len(sessions)} session(s) "
-                  "(a resumed session counts only its own time)."
-                  + (" Trials at a time per session: "
-                     f"{', '.join(str(s.get('jobs', 1)) for s in sessions)} (each pinned to "
+            timing = json.load(f)
+        invocations = timing.get("invocations", [])
+        total = sum(s["wall_s"] for s in invocations)
+        parallel = [s for s in invocations if s.get("jobs", 1) > 1]
+        lines += [f"Reproduction wall time: {total:,.0f} s over {len(invocations)} "
+                  "invocation(s) of the command (a resumed one counts only its own time)."
+                  + (" Trials at a time per invocation: "
+                     f"{', '.join(str(s.get('jobs', 1)) for s in invocations)} (each pinned to "
                      "its share of the cores), so the trials' own times below overlap."
                      if parallel else ""), ""]
-        lines += [f"- session {i + 1}: {s['note']}" for i, s in enumerate(sessions)
-                  if s.get("note")] + ([""] if any(s.get("note") for s in sessions) else [])
     done = []
     for t in trials:
         path = os.path.join(t["dir"], "done.json")
@@ -389,5 +419,6 @@ def report(out: str, progress: bool = True) -> str:
     text = "\n".join(lines)
     atomic_write_text(os.path.join(out, "REPORT.md"), text)
     if progress:
-        print(f"wrote {out}/REPORT.md, {out}/summary.json and {len(figures)} figures")
+        print(f"wrote {out}/REPORT.md, {out}/summary.json, {out}/runs.json and {len(figures)} "
+              "figures")
     return text

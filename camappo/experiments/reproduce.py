@@ -62,8 +62,15 @@ class Preset:
     """K_target of Ad-MAPPO and CA-MAPPO."""
     eval_ks: tuple[float, ...] = (1.0, 3.0, 5.0)
     """Noise intensities of the evaluations (Tables 3-5)."""
-    episodes: int = 100
-    """Evaluation episodes per scenario, K and seed."""
+    episodes: int = 1000
+    """Evaluation episodes per scenario, K, seed and action choice (the fast backend makes
+    1,000 cheap; they resolve differences of ~0.03 in a success rate near 0.9)."""
+    policies: tuple[str, ...] = ("sample", "greedy")
+    """Action choices evaluated: sampled from the policy, and its argmax."""
+    mpc_plans: int = 128
+    """Plans per decision of the planner row (``camappo plan``); 0 skips the planner."""
+    mpc_horizon: int = 10
+    """Decisions per plan of the planner row."""
     ppo_steps: int = 4_000_000
     """Training budget of the PPO family (env decisions)."""
     acktr_steps: int = 2_000_000
@@ -85,7 +92,8 @@ PRESETS = {
                       train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=()),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
-                    obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64),
+                    obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64,
+                    mpc_plans=32, mpc_horizon=6),
 }
 
 
@@ -201,7 +209,8 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
             Run(train_config(trial, preset), run_dir, trial_scenario(trial), resume=resume,
                 progress=progress).train()
     for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
-        evaluate_run(run_dir, k, preset.episodes)
+        for policy in preset.policies:
+            evaluate_run(run_dir, k, preset.episodes, policy)
     if finished:
         with open(done_path) as f:
             return json.load(f)
@@ -291,7 +300,7 @@ TRIAL_ERRORS = (ScenarioError, RuntimeError, ValueError, FloatingPointError)
 
 
 def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, progress: bool,
-                    session: "_Session") -> dict[str, str]:
+                    invocation: "_Invocation") -> dict[str, str]:
     """The local executor with ``jobs`` pinned worker processes (spawned: JAX must not fork)."""
     ctx = multiprocessing.get_context("spawn")
     groups = cpu_groups(jobs)
@@ -333,7 +342,7 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
                         n += 1
                     else:
                         submit(copy)
-                session.record(len(failures))
+                invocation.record(len(failures))
     finally:  # on an interrupt, don't wait for queued trials (the running ones resume later)
         pool.shutdown(wait=True, cancel_futures=True)
     return failures
@@ -391,10 +400,11 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
     return failures
 
 
-class _Session:
-    """This reproduction's entry in ``DIR/timing.json``, rewritten (atomically) after every
-    trial and every ``heartbeat_s`` seconds in between (a daemon thread), so that a session
-    that is killed keeps the time it ran, to within a heartbeat."""
+class _Invocation:
+    """This invocation's entry in ``DIR/timing.json`` ("invocations": one per run of the
+    command on the folder), rewritten (atomically) after every trial and every ``heartbeat_s``
+    seconds in between (a daemon thread), so that a killed invocation keeps the time it ran, to
+    within a heartbeat."""
 
     def __init__(self, out: str, trials: int, jobs: int = 1, heartbeat_s: float = 30.0) -> None:
         self.path, self.t0 = os.path.join(out, "timing.json"), time.perf_counter()
@@ -414,21 +424,44 @@ class _Session:
 
     def record(self, failed: int) -> None:
         with self._lock:
-            timing = {"sessions": []}
+            timing = {"invocations": []}
             if os.path.exists(self.path):
                 with open(self.path) as f:
                     timing = json.load(f)
             started = self.entry["started"]
-            sessions = [s for s in timing["sessions"] if s.get("started") != started]
+            earlier = [s for s in timing["invocations"] if s.get("started") != started]
             self.entry.update(wall_s=time.perf_counter() - self.t0, failed=failed)
-            timing["sessions"] = sessions + [self.entry]
+            timing["invocations"] = earlier + [self.entry]
             atomic_write_text(self.path, json.dumps(timing, indent=2) + "\n")
 
     def close(self, failed: int) -> None:
-        """Stop the heartbeat and record the session's final time."""
+        """Stop the heartbeat and record the invocation's final time."""
         self._stop.set()
         self._beat.join()
         self.record(failed)
+
+
+def planner_row(out: str, preset: Preset, progress: bool = True) -> None:
+    """``DIR/mpc.json``: the planner on the preset's ideal evaluation episodes (seed 0's
+    stream), the ceiling row of the report; kept when it exists with the same settings."""
+    if not preset.mpc_plans:
+        return
+    from camappo.algos.mpc import MPCConfig
+    from camappo.experiments.plan import run_planner
+
+    path = os.path.join(out, "mpc.json")
+    cfg = MPCConfig(n_plans=preset.mpc_plans, horizon=preset.mpc_horizon)
+    if os.path.exists(path):
+        with open(path) as f:
+            kept = json.load(f)
+        if kept.get("planner") == json.loads(json.dumps(dataclasses.asdict(cfg))) and \
+                kept.get("episodes") == preset.episodes:
+            return
+    if progress:
+        print(f"planner row: {cfg.n_plans} plans x {cfg.horizon} decisions, "
+              f"{preset.episodes} episodes", flush=True)
+    result = run_planner(Scenario(), cfg, preset.episodes, seed=0, progress=progress)
+    atomic_write_text(path, json.dumps(result, indent=2) + "\n")
 
 
 def reproduce(preset_name: str, out: str, executor: str = "local",
@@ -457,13 +490,13 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
     atomic_write_text(os.path.join(out, "preset.json"),
                       json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
     failures: dict[str, str] = {}
-    session = _Session(out, len(trials), jobs)
+    invocation = _Invocation(out, len(trials), jobs)
     try:
         if executor == "ray":
             failures = _run_with_ray(trials, out, preset, progress, cpus_per_trial)
         elif jobs > 1:
             todo = _unfinished(trials, out, preset)
-            failures = _run_local_pool(todo, out, preset, jobs, progress, session)
+            failures = _run_local_pool(todo, out, preset, jobs, progress, invocation)
         for i, trial in enumerate(trials if executor == "local" and jobs == 1 else ()):
             if progress:
                 print(f"[{i + 1}/{len(trials)}] {trial.name}", flush=True)
@@ -474,10 +507,11 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
                 if progress:
                     print(f"  failed: {failures[trial.name]}", flush=True)
                     traceback.print_exc()
-            session.record(len(failures))
-    finally:  # also on an interrupt: the session keeps the time it ran
-        session.close(len(failures))
+            invocation.record(len(failures))
+    finally:  # also on an interrupt: the invocation keeps the time it ran
+        invocation.close(len(failures))
     atomic_write_text(os.path.join(out, "failures.json"), json.dumps(failures, indent=2) + "\n")
+    planner_row(out, preset, progress)
     from camappo.experiments.report import report
 
     report(out, progress=progress)

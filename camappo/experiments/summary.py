@@ -1,20 +1,22 @@
-"""Results from run directories: ``summary.json`` rows and a markdown table beside the paper.
+"""Results from run directories: per-seed rows, cells over seeds, a markdown table.
 
 ``camappo summarize RUN_DIR [RUN_DIR ...] --k K --out DIR`` evaluates every finished run that
 has no evaluation at K yet (``camappo evaluate``'s protocol, written into the run directory),
-then writes ``DIR/summary.json``: a list of rows with the fields
+then writes
 
-    algo, k_target (null when trained without noise), seed, scenario, k, episodes,
-    success_rate, avg_speed, avg_reward, collision_rate
-
-(plus the 95% half-widths, the episode length and the policy's action choice), and
-``DIR/summary.md``: per algorithm and scenario the mean over seeds with a 95% interval across
-seeds, beside the paper's number where the paper has one (``paper_tables.json``).
+- ``DIR/runs.json``: one row per run and scenario (algo, k_target, train_attack, seed,
+  scenario, k, episodes, policy, success_rate, avg_speed, avg_reward, collision_rate,
+  episode_length, each with its within-seed 95% interval: Wilson for rates, t for means);
+- ``DIR/summary.json``: one row per cell (algo, k_target, train_attack, k, scenario, policy),
+  each metric's mean over seeds with its Student-t 95% interval across seeds (``*_ci95``;
+  null for one seed) and the per-seed values;
+- ``DIR/summary.md``: the cells as a table beside the paper's numbers (``paper_tables.json``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections import defaultdict
 from typing import Any
@@ -122,32 +124,64 @@ def trained_against(attack: str | None) -> str:
     return "" if attack in (None, PAPER_TRAIN_ATTACK) else f" vs {attack}"
 
 
-def group(rows: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
+def group(rows: list[dict[str, Any]], policy: str | None = "sample"
+          ) -> dict[tuple, list[dict[str, Any]]]:
+    """Per-seed rows by (algo, k_target, train_attack, k, scenario), of one action choice
+    (``policy``; None: all)."""
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        groups[(r["algo"], r["k_target"], r.get("train_attack"), r["k"], r["scenario"])].append(r)
+        if policy is None or r.get("policy", "sample") == policy:
+            groups[(r["algo"], r["k_target"], r.get("train_attack"), r["k"], r["scenario"])
+                   ].append(r)
     return groups
+
+
+def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of ``summary.json``: one per (algo, k_target, train_attack, k, scenario,
+    policy), each metric's mean over seeds with the 95% Student-t interval across seeds in
+    ``*_ci95`` (None for one seed), the per-seed values in ``per_seed`` and the seeds' training
+    times."""
+    out = []
+    for policy in sorted({r.get("policy", "sample") for r in rows}):
+        for (algo, kt, atk, k, sc), g in group(rows, policy).items():
+            g = sorted(g, key=lambda r: r["seed"])
+            cell_row = {"algo": algo, "k_target": kt, "train_attack": atk, "k": k,
+                        "scenario": sc, "policy": policy, "seeds": [r["seed"] for r in g],
+                        "episodes_per_seed": sorted({r["episodes"] for r in g}),
+                        "per_seed": {}}
+            for name in FIELDS + ("episode_length",):
+                values = [r[name] for r in g]
+                mean, half = stats.t_interval(values)
+                cell_row[name] = mean
+                cell_row[name + "_ci95"] = None if math.isnan(half) else half
+                cell_row["per_seed"][name] = values
+            cell_row["train_wall_s"] = [r.get("train_wall_s") for r in g]
+            out.append(cell_row)
+    return out
 
 
 def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
     """Mean over seeds ± 95% interval across seeds, the paper's number in brackets."""
-    groups = group(rows)
 
     def order(key):
         algo, kt, atk, k, sc = key
         return (k, ALGO_ORDER.index(algo) if algo in ALGO_ORDER else 99, kt or 0.0, atk or "",
                 SCENARIO_ORDER.index(sc))
 
-    lines = ["| eval K | algorithm | K_target | scenario | seeds | success rate | avg. speed [m/s] "
-             "| avg. reward | collision rate |", "|---|---|---|---|---|---|---|---|---|"]
-    for key in sorted(groups, key=order):
-        algo, kt, atk, k, sc = key
-        g = groups[key]
-        ref = {} if trained_against(atk) else \
-            paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
-        cells = [cell([r[name] for r in g], ref.get(name)) for name in FIELDS]
-        kt_s = "-" if kt is None else f"{kt:g}{trained_against(atk)}"
-        lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
+    lines = ["| eval K | algorithm | K_target | scenario | actions | seeds | success rate | "
+             "avg. speed [m/s] | avg. reward | collision rate |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for policy in ("sample", "greedy"):
+        groups = group(rows, policy)
+        for key in sorted(groups, key=order):
+            algo, kt, atk, k, sc = key
+            g = groups[key]
+            ref = {} if trained_against(atk) else \
+                paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
+            values = [cell([r[name] for r in g], ref.get(name)) for name in FIELDS]
+            kt_s = "-" if kt is None else f"{kt:g}{trained_against(atk)}"
+            lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {policy} | {len(g)} | "
+                         + " | ".join(values) + " |")
     lines.append("")
     lines.append("Mean over seeds ± 95% Student-t interval across seeds (\"—\": one seed, no "
                  "spread); the paper's number in square brackets (its Tables 3-5, where it has "
@@ -174,8 +208,8 @@ def timing_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 100,
-              policy: str = "sample", paper_path: str | None = None,
+def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
+              policies: tuple[str, ...] = ("sample", "greedy"), paper_path: str | None = None,
               progress: bool = True) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for run_dir in run_dirs:
@@ -183,13 +217,15 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 100,
             if progress:
                 print(f"skip {run_dir}: not finished (no policy.msgpack)")
             continue
-        evaluation = evaluate_run(run_dir, k, episodes, policy)
-        rows.extend(rows_of(run_dir, evaluation))
-        if progress:
-            best = evaluation["results"]
-            print(f"{run_dir}: " + ", ".join(
-                f"{s} {r['success_rate']:.2f}" for s, r in best.items()))
+        for policy in policies:
+            evaluation = evaluate_run(run_dir, k, episodes, policy)
+            rows.extend(rows_of(run_dir, evaluation))
+            if progress:
+                best = evaluation["results"]
+                print(f"{run_dir} ({policy}): " + ", ".join(
+                    f"{s} {r['success_rate']:.3f}" for s, r in best.items()))
     os.makedirs(out, exist_ok=True)
-    atomic_write_text(os.path.join(out, "summary.json"), json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")
     atomic_write_text(os.path.join(out, "summary.md"), markdown(rows, load_paper(paper_path)))
     return rows

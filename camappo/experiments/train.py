@@ -174,11 +174,18 @@ class Run:
         self.scenario = scenario or Scenario()
         self.ckpt_path = os.path.join(out, "checkpoints", "latest.msgpack")
         self.metrics_path = os.path.join(out, "metrics.jsonl")
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise ScenarioError(f"out={out!r} is invalid: it is a file, not a run directory")
         if resume and not os.path.exists(self.ckpt_path):
-            raise CheckpointError(f"--resume: no checkpoint at {self.ckpt_path}")
-        if not resume and os.path.exists(self.ckpt_path):
+            if not os.path.exists(os.path.join(out, "config.json")):
+                raise CheckpointError(f"--resume: {out!r} holds no run (no config.json, no "
+                                      f"checkpoint at {self.ckpt_path})")
+            # killed before its first checkpoint: nothing to continue, so it starts over
+            require_same_config(out, cfg, self.scenario)
+            resume = False
+        elif not resume and os.path.exists(self.ckpt_path):
             raise ScenarioError(f"out={out!r} already holds a run: pass --resume or a new folder")
-        if resume:  # a checkpoint of other settings would train on under the new ones, silently
+        elif resume:  # a checkpoint of other settings would train on under the new ones, silently
             require_same_config(out, cfg, self.scenario)
         self.resume = resume
         self.net, _, self._init, self._update = cfg.learner_module.make_update(cfg.learner,
@@ -256,6 +263,8 @@ class Run:
         if self.resume:
             runner = self._load(runner)
             self._trim_metrics(int(runner.update))
+        elif os.path.exists(self.metrics_path):  # lines of a run killed before its checkpoint
+            os.remove(self.metrics_path)
         k = self.curriculum.k if self.curriculum else (cfg.k_target or 0.0)
         steps_per_update = cfg.learner.steps_per_update
         start, total = int(runner.update), cfg.learner.num_updates
@@ -346,7 +355,8 @@ def load_policy(run_dir: str):
         learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
         net = make_network(ppo.PPOConfig(hidden=tuple(learner["hidden"]),
                                          central_critic=bool(learner.get("central_critic")),
-                                         obs_norm=bool(learner.get("obs_norm"))))
+                                         obs_norm=bool(learner.get("obs_norm")),
+                                         value_norm=bool(learner.get("value_norm"))))
         sc = conf["scenario"]
         obs = jnp.zeros((sc["av_count"][1], sc["obs_vehicles"], 5))
     except (ValueError, KeyError, TypeError) as err:
