@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: run test bench results clean
+.PHONY: run test test-all bench results clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ run: $(VENV)/.installed
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest
 
+# Also the slow end-to-end tests (the 200-episode fidelity check, the Ray Tune executor).
+test-all: $(VENV)/.installed-test
+	$(BIN)/python -m pytest -m "slow or not slow"
+
 bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json
 
@@ -33,8 +37,8 @@ bench: $(VENV)/.installed
 results: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset results --out runs/results --jobs 2
 	mkdir -p results
-	cp runs/results/REPORT.md runs/results/summary.json runs/results/curves.json \
-	   runs/results/*.png results/
+	cp runs/results/REPORT.md runs/results/summary.json runs/results/runs.json \
+	   runs/results/curves.json runs/results/mpc.json runs/results/*.png results/
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache .jax_cache

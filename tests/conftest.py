@@ -1,5 +1,14 @@
+import os
+
 import jax
 import pytest
+
+# A persistent compilation cache: programs compiled once (also by the spawned workers of the
+# reproduction tests, which set the same variable) are read back instead of compiled again.
+_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from camappo.scenario import Scenario
 

@@ -183,3 +183,28 @@ def test_a_network_policy_runs_on_either_backend():
         out = run_episodes(backend, sc, policy, n=2)
         assert out["length"].shape == (2,) and (out["length"] >= 1).all()
     assert seen and all(seen)  # every chosen action was available
+
+
+def test_collision_weight_changes_only_the_training_reward_of_collisions():
+    from camappo.algos.actor_critic import make_network, make_rollout
+
+    sc = Scenario()
+    trajs = []
+    for weight in (None, 1000.0):
+        cfg = ppo.PPOConfig(num_envs=8, num_steps=40, hidden=(8,), collision_weight=weight,
+                            ent_coef=0.0)
+        net = make_network(cfg)
+        reset, rollout = make_rollout(cfg, net, sc)
+        params = net.init(jax.random.key(0), ppo.init_obs(sc))
+        runner = reset(jax.random.key(1), params, None)
+        _, ro = jax.jit(rollout)(runner, sc)
+        trajs.append(jax.device_get(ro.traj))
+    base, heavy = trajs
+    np.testing.assert_array_equal(base.action, heavy.action)  # same keys, same episodes
+    crash = (base.done > 0) & (base.trunc == 0)  # [T, E] steps that ended in a collision
+    assert crash.any()
+    np.testing.assert_allclose(base.reward[~crash], heavy.reward[~crash], atol=1e-6)
+    lower = heavy.reward[crash] < base.reward[crash] - 1e-3  # some AV of those saw the crash
+    assert lower.any(axis=-1).all()
+    with pytest.raises(ScenarioError, match="collision_weight"):
+        ppo.PPOConfig(collision_weight=-1.0)

@@ -50,6 +50,13 @@ class RolloutConfig:
     """Standardise the networks' input feature by feature with the running mean and variance of
     the present AVs' observations seen in training (updated after each update from its rollout,
     stored with the parameters, no gradient). The environment's observation is unchanged."""
+    collision_weight: float | None = 1000.0
+    """Weight of the collision term (Eq. 2) in the reward the learner trains on; None keeps the
+    scenario's ``w_collision`` (200, MARL_CAVs'). A decision of this project (the paper gives no
+    weights): with 200 a collision costs about as much as 30 decisions of tailgating under the
+    headway term, and the learned AVs ran into slower leaders; 1000 lifted MAPPO's noise-free
+    success from 0.84 to 0.93 (docs/experiments.md, 2026-12-16). Evaluations always score with
+    the scenario's weights, so reported rewards stay comparable."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
@@ -67,6 +74,8 @@ class RolloutConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
                                     "False")
+        if self.collision_weight is not None:
+            positive(self, ("collision_weight",), allow_zero=True)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
             raise ScenarioError(f"hidden={self.hidden!r} is invalid: positive integer widths")
 
@@ -274,12 +283,21 @@ class Rollout(NamedTuple):
     targets: jnp.ndarray  # [T, E, A] value targets
 
 
+def training_scenario(cfg: RolloutConfig, scenario: Scenario) -> Scenario:
+    """The scenario the learner collects experience in: ``scenario`` with the learner's
+    collision weight, if it sets one."""
+    if cfg.collision_weight is None:
+        return scenario
+    return scenario.replace(w_collision=float(cfg.collision_weight))
+
+
 def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
     """(reset(key, params, opt_state) -> RunnerState, rollout(runner, scenario) -> (runner, Rollout)).
 
     Neither function is jitted here: each learner jits them inside its own update.
     """
     n_av = env_params.max_avs
+    env_params = training_scenario(cfg, env_params)
     v_reset = jax.vmap(wrappers.reset, in_axes=(0, None))
     v_step = jax.vmap(wrappers.step, in_axes=(0, 0, 0, None))
     v_mask = jax.vmap(wrappers.action_mask, in_axes=(0, None))
@@ -292,6 +310,8 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
                            agent, k_run, jnp.zeros((), jnp.int32))
 
     def rollout(runner: RunnerState, scenario: Scenario):
+        scenario = training_scenario(cfg, scenario)
+
         def env_step(r: RunnerState, _):
             key, k_act, k_env = jax.random.split(r.key, 3)
             logits, value = net.apply(r.params, r.obs)

@@ -90,7 +90,8 @@ PRESETS = {
     # What results/ holds (issues 4 and 5): the hardest level only.
     "results": Preset("results", seeds=(0, 1, 2), algos=("mappo", "maacktr", "ca-mappo"),
                       train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
-                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=()),
+                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), mpc_plans=64,
+                      mpc_horizon=8),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64,
                     mpc_plans=32, mpc_horizon=6),
