@@ -1,72 +1,84 @@
-"""Where and when a trained policy's episodes end in a collision (the tuning runs of the README).
+"""Where and when a trained policy's episodes end in a collision.
 
     python benchmarks/diagnose_crashes.py RUN_DIR [greedy] [K TARGET]   # a trained run
     python benchmarks/diagnose_crashes.py scripted                      # SLOWER, ramp AVs merge
 
-400 episodes with the default scenario (or the attack TARGET, e.g. second-straight, at K) on keys
-from jax.random.key(1) (not the training stream); prints the success rate, a histogram of the
-decision at which an AV collided, how many crashed episodes involve the attacked AV, the
-collisions by (spawn lane, lane, x bin of 50 m, whether an HDV crashed too) and the action mix.
-This is the script behind the "success (sampled / greedy)" column of the README's tuning table
-and its crash breakdown (`RUN_DIR sample 5 second-straight`).
+400 episodes of the default scenario (or the attack TARGET, e.g. second-straight, at K) from
+the evaluation's episode runner (``make_evaluator(record=True)``) on keys from jax.random.key(1)
+(not the training stream). Prints the success rate, a histogram of the decision of the first AV
+collision, how many crashed episodes involve the attacked AV, the crashed AVs by (spawn lane,
+lane, x bin of 50 m, whether an HDV crashed too), what each crashed AV ran into (the nearest
+other crashed vehicle: an HDV or AV ahead in the same lane, during a lane change, or the
+merge-lane obstacle) and the action mix.
 """
 import sys
+from collections import Counter
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from camappo.envs import merge
-from camappo.scenario import Scenario
-from camappo.experiments.train import load_policy
+
 from camappo.algos import ppo
+from camappo.experiments import evaluate as ev
+from camappo.experiments.train import load_policy
+from camappo.scenario import ATTACK_TARGETS, Scenario
+
 sc = Scenario()
 if len(sys.argv) > 4:
-    from camappo.scenario import ATTACK_TARGETS
     sc = sc.replace(attack_k=float(sys.argv[3]), attack_target=ATTACK_TARGETS.index(sys.argv[4]))
+
+
 def run(act, params, n=400, seed=1):
-    def ep(key):
-        k0, k1 = jax.random.split(key)
-        obs, st = merge.reset(k0, sc); mask = merge.action_mask(st, sc)
-        def body(c, k):
-            obs, st, mask, alive, rec = c
-            ka, ke = jax.random.split(k)
-            a = act(params, ka, obs, mask)
-            obs2, st2, _, done, info = merge.step(ke, st, a, sc)
-            tr = st2.traffic
-            newcrash = alive & info["terminated"]
-            rec = jax.tree_util.tree_map(lambda old, new: jnp.where(newcrash, new, old), rec,
-                 dict(t=st2.t, x=tr.x[:sc.max_avs], lane=tr.lane[:sc.max_avs], crashed=info["crashed"], spawn=st.spawn_lane,
-                      hx=tr.x[sc.max_avs:], hlane=tr.lane[sc.max_avs:], hcr=tr.crashed[sc.max_avs:] & tr.present[sc.max_avs:], speed=tr.speed[:sc.max_avs]))
-            return (obs2, st2, info["action_mask"], alive & ~done, rec), (a, info["av_mask"] & alive, info["lane"], tr.x[:sc.max_avs], tr.speed[:sc.max_avs])
-        A=sc.max_avs; H=sc.max_vehicles-A
-        rec0 = dict(t=jnp.int32(0), x=jnp.zeros(A), lane=jnp.zeros(A,jnp.int32), crashed=jnp.zeros(A,bool), spawn=jnp.zeros(A,jnp.int32),
-                    hx=jnp.zeros(H), hlane=jnp.zeros(H,jnp.int32), hcr=jnp.zeros(H,bool), speed=jnp.zeros(A))
-        (o,s,m,alive,rec), traj = jax.lax.scan(body, (obs, st, mask, jnp.array(True), rec0), jax.random.split(k1, sc.horizon))
-        return rec, traj
-    rec, traj = jax.jit(jax.vmap(ep))(jax.random.split(jax.random.key(seed), n))
-    rec = jax.device_get(rec)
-    crashed_eps = rec["t"] > 0
-    print("success", 1 - crashed_eps.mean())
-    from collections import Counter
-    c = Counter(); ts=[]
-    for e in np.nonzero(crashed_eps)[0]:
-        ts.append(rec["t"][e])
-        for i in np.nonzero(rec["crashed"][e])[0]:
-            c[(int(rec["spawn"][e][i]), int(rec["lane"][e][i]), int(rec["x"][e][i]//50*50), "hdvcr" if rec["hcr"][e].any() else "")] += 1
-    print("crash t hist", np.histogram(ts, bins=10, range=(0,100))[0])
-    attacked = np.asarray(jax.vmap(lambda k: merge.reset(jax.random.split(k)[0], sc)[1].attacked)(
-        jax.random.split(jax.random.key(seed), n)))
-    hit = sum(bool((rec["crashed"][e] & attacked[e]).any()) for e in np.nonzero(crashed_eps)[0])
-    print(f"crashed episodes: {int(crashed_eps.sum())} of {n}, {hit} with the attacked AV crashed")
-    for k, v in sorted(c.items(), key=lambda kv: -kv[1])[:25]: print(k, v)
-    a, am = np.asarray(traj[0]), np.asarray(traj[1])
-    print("action freq", np.bincount(a[am], minlength=5) / am.sum())
+    out = jax.device_get(ev.make_evaluator(act, n, sc.horizon, record=True)(
+        jax.random.key(seed), params, sc))
+    A = sc.max_avs
+    tr, length = out["trace"], out["length"]
+    crashed = out["crashed"] > 0
+    print(f"success {out['success'].mean():.3f} of {n} episodes")
+    print("first collision at decision (histogram, 10 bins):",
+          np.histogram(length[crashed], bins=10, range=(0, 100))[0])
+    kinds, where, hit = Counter(), Counter(), 0
+    for e in np.flatnonzero(crashed):
+        t = length[e] - 1
+        traffic = jax.tree_util.tree_map(lambda x: x[e, t], tr["state"].traffic)
+        before = jax.tree_util.tree_map(lambda x: x[e, max(t - 1, 0)], tr["state"].traffic)
+        spawn, attacked = tr["state0"].spawn_lane[e], tr["state0"].attacked[e]
+        down = np.flatnonzero(traffic.crashed & traffic.present)
+        hit += bool((traffic.crashed[:A] & attacked).any())
+        hdv = bool((down >= A).any())
+        for i in down[down < A]:
+            where[(int(spawn[i]), int(traffic.lane[i]), int(traffic.x[i] // 50 * 50),
+                   "HDV crashed too" if hdv else "")] += 1
+            others = [j for j in down if j != i]
+            if not others:
+                kinds["merge-lane obstacle"] += 1
+                continue
+            j = min(others, key=lambda j: abs(traffic.x[j] - traffic.x[i]))
+            who = "an AV" if j < A else "an HDV"
+            changing = (before.target_lane[i] != before.lane[i]) or (
+                before.target_lane[j] != before.lane[j])
+            rel = "ahead" if traffic.x[j] > traffic.x[i] else "behind"
+            kinds[f"{who} {rel}" + (", during a lane change" if changing else ", same lane")] += 1
+    print(f"crashed episodes: {int(crashed.sum())}, {hit} with the attacked AV crashed")
+    print("what the crashed AVs ran into:")
+    for k, v in kinds.most_common():
+        print(f"  {k}: {v}")
+    print("crashed AVs by (spawn lane, lane, x bin, HDV):")
+    for k, v in where.most_common(15):
+        print(f"  {k}: {v}")
+    alive = tr["alive"][..., None] & tr["state"].traffic.present[..., :A]
+    actions = tr["actions"]
+    print("action mix (LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER):",
+          np.round(np.bincount(actions[alive], minlength=5) / alive.sum(), 4))
     if sc.attack_k > 0 and int(sc.attack_target) != 0:  # 0: ATTACK_NONE
-        att = am & attacked[:, None, :]  # [n, T, A]: the attacked AV's decisions while alive
-        spd = np.asarray(traj[4])
-        print("attacked AV: action freq", np.bincount(a[att], minlength=5) / max(att.sum(), 1),
-              f"mean speed {spd[att].mean():.2f} m/s (other AVs {spd[am & ~attacked[:, None, :]].mean():.2f})")
-    return rec, traj
+        att = alive & tr["state0"].attacked[:, None, :]
+        speed = tr["state"].traffic.speed[..., :A]
+        print("attacked AV: action mix", np.round(np.bincount(actions[att], minlength=5)
+                                                  / max(att.sum(), 1), 4),
+              f"mean speed {speed[att].mean():.2f} m/s (other AVs {speed[alive & ~att].mean():.2f})")
+    return out
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "scripted":
         def act(p, k, obs, mask):
@@ -74,5 +86,4 @@ if __name__ == "__main__":
         run(act, None)
     else:
         net, params, conf = load_policy(sys.argv[1])
-        greedy = len(sys.argv) > 2 and sys.argv[2] == "greedy"
-        run(ppo.policy_fn(net, greedy=greedy), params)
+        run(ppo.policy_fn(net, greedy=len(sys.argv) > 2 and sys.argv[2] == "greedy"), params)

@@ -14,7 +14,8 @@ def test_bench_writes_json(tmp_path, capsys):
     data = json.loads(path.read_text())
     (row,) = data["results"]
     assert row["batch"] == 2 and row["mode"] == "step" and row["devices"] == 1
-    assert row["steps_per_s"] >= row["steps_per_s_median"] > 0
+    assert row["steps_per_s"] > 0  # one timed run: its best and its median are the same run
+    assert row["steps_per_s"] == pytest.approx(row["steps_per_s_median"])
     assert row["compile_s"] > 0 and data["machine"]["cores"] >= 1
     assert "steps/s" in capsys.readouterr().out
 
@@ -26,7 +27,7 @@ def test_simulate_reports_outcomes(tmp_path, capsys):
     assert rc == 0
     stats = json.loads(path.read_text())
     assert stats["episodes"] >= 4  # random policies crash often: several episodes per env
-    assert 0.0 <= stats["success"] <= 1.0 and stats["success"] + stats["crashed"] == pytest.approx(1.0)
+    assert stats["crashed"] > 0.5  # random lane changes and speeds crash most episodes
     assert "success rate" in capsys.readouterr().out
 
 

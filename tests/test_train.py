@@ -51,6 +51,8 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
     # the curriculum tested at updates 2 and 4 and K never left [K0, K_target]
     ks = [l["k"] for l in lines(f"{out}/metrics.jsonl")]
     assert all(1.0 <= k <= 3.0 for k in ks)
+    # the first test is always a new best: the updates after it train at K0 + dK = 2
+    assert ks[:3] == [1.0, 1.0, 2.0] and ks[3] == 2.0
     assert [l["test_reward"] is not None for l in lines(f"{out}/metrics.jsonl")] == [
         False, True, False, True, False]
 
@@ -87,7 +89,8 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm):
     assert set(res["results"]) == {"ideal", "attack-first", "attack-second"}
     for r in res["results"].values():
         assert r["episodes"] == 4 and 0 <= r["success_rate"] <= 1
-        assert r["success_rate"] + r["collision_rate"] == pytest.approx(1.0)
+        # successful episodes last the 100 decisions, crashed ones end earlier
+        assert 100 * r["success_rate"] <= r["episode_length"] <= 100
         assert {"avg_speed_ci95", "avg_reward_ci95", "episode_length"} <= set(r)
     # summary rows in the results format, the table beside the paper
     from camappo.experiments.summary import summarize

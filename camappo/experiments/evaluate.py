@@ -44,7 +44,7 @@ def scenario_of(conf: dict[str, Any]) -> Scenario:
 
 
 def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = None,
-                   chunk: int | None = None, desc: str | None = None):
+                   chunk: int | None = None, desc: str | None = None, record: bool = False):
     """A jitted (key, net_params, scenario) -> per-episode metrics: the one episode runner.
 
     ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy; with
@@ -52,7 +52,10 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
     ``act(net_params, key, obs, mask, state, carry) -> (actions, carry)``, starting from
     ``carry0`` in every episode. Episode i always starts from the i-th split of the key, so
     ``chunk`` (episodes per compiled call, for slow policies; ``desc`` shows a progress bar)
-    changes nothing but memory and progress output."""
+    changes nothing but memory and progress output. With ``record`` the result also holds
+    ``trace``: the initial ``state0`` / ``obs0`` and per decision [T, ...] the ``state`` and
+    ``obs`` after it, the ``actions`` and whether the episode was still running (``alive``) when
+    it was taken (render and the crash diagnostics read it)."""
     stateful = carry0 is not None
 
     def one_episode(key, net_params, scenario: Scenario):
@@ -74,16 +77,22 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             length = length + alive.astype(jnp.int32)
             crashed = crashed | (alive & info["terminated"])
             success = success | (alive & info["success"])
+            step_out = ({"state": state2, "obs": obs2, "actions": actions, "alive": alive}
+                        if record else None)
             alive = alive & ~done
             return (obs2, state2, info["action_mask"], pcarry, alive, ret, speed, length,
-                    crashed, success), None
+                    crashed, success), step_out
 
         init = (obs, state, mask, carry0 if stateful else jnp.zeros(()), jnp.array(True), 0.0,
                 0.0, jnp.int32(0), jnp.array(False), jnp.array(False))
-        out, _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
+        out, steps = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
         _, _, _, _, _, ret, speed, length, crashed, success = out
-        return {"return": ret, "avg_speed": speed / jnp.maximum(length, 1), "length": length,
-                "crashed": crashed.astype(jnp.float32), "success": success.astype(jnp.float32)}
+        result = {"return": ret, "avg_speed": speed / jnp.maximum(length, 1), "length": length,
+                  "crashed": crashed.astype(jnp.float32),
+                  "success": success.astype(jnp.float32)}
+        if record:
+            result["trace"] = dict(steps, state0=state, obs0=obs)
+        return result
 
     on_keys = jax.jit(jax.vmap(one_episode, in_axes=(0, None, None)))
     if chunk is None or chunk >= episodes:

@@ -14,7 +14,6 @@ import jax
 import numpy as np
 
 from camappo.algos.actor_critic import policy_fn
-from camappo.envs import merge
 from camappo.experiments import evaluate as ev
 from camappo.render import render_frame
 from camappo.scenario import Scenario, ScenarioError
@@ -32,25 +31,19 @@ def believed_positions(sc: Scenario, obs_row_block) -> np.ndarray:
 
 
 def episode_trace(net, params, sc: Scenario, key, greedy: bool = False):
-    """[(state, obs)] at the start and after every decision of one episode, and its outcome.
+    """[(state, obs)] at the start and after every decision of one episode, and its outcome,
+    from the evaluation's episode runner (episode 0 of ``key``'s evaluation).
 
     The initial state depends on ``key`` only, not on the attack: the same key gives the same
     traffic in every test scenario (Fig. 5)."""
-    act = jax.jit(policy_fn(net, greedy))
-    step = jax.jit(merge.step)
-    k_reset, key = jax.random.split(key)
-    obs, state = jax.jit(merge.reset)(k_reset, sc)
-    mask = merge.action_mask(state, sc)
-    trace, outcome = [(state, obs)], "truncated"
-    for _ in range(sc.horizon):
-        key, k_act, k_env = jax.random.split(key, 3)
-        actions = act(params, k_act, obs, mask)
-        obs, state, _, done, info = step(k_env, state, actions, sc)
-        mask = info["action_mask"]
-        trace.append((state, obs))
-        if bool(done):
-            outcome = "collision" if bool(info["terminated"]) else "success"
-            break
+    runner = ev.make_evaluator(policy_fn(net, greedy), 1, sc.horizon, record=True)
+    out = jax.device_get(runner(key, params, sc))
+    tr = jax.tree_util.tree_map(lambda x: x[0], out["trace"])
+    n = int(out["length"][0])
+    trace = [(tr["state0"], tr["obs0"])] + [
+        (jax.tree_util.tree_map(lambda x, t=t: x[t], tr["state"]), tr["obs"][t]) for t in range(n)]
+    outcome = "collision" if out["crashed"][0] else (
+        "success" if out["success"][0] else "truncated")
     return trace, outcome
 
 
