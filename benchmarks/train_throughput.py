@@ -7,7 +7,7 @@ Times UPDATES (default 5) jitted rollout-and-update steps, after one for compila
 - the PPOConfig defaults (one seed), split into the rollout alone and the whole update;
 - the same with hidden layers of 64 units;
 - three seeds of the default in one vmapped program (jax.vmap over the runner and the scenario),
-  the "several seeds in one program" of issue 4.
+  to see whether several seeds share the cores better than one after another.
 With configurations given (each a ';'-separated list of PPOConfig overrides, e.g.
 "update_epochs=2;num_minibatches=8"), times the defaults and then each of them instead, all in
 this one process so that their ratios are comparable.

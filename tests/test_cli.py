@@ -76,28 +76,32 @@ def test_bench_needs_the_devices_it_shards_over():
         bench.BenchConfig(batches=(3,), devices=(2,))
 
 
-def test_bench_compare_reports_both_references(tmp_path, capsys):
+def test_bench_compare_reports_the_highway_env_backend(tmp_path, capsys):
     path = tmp_path / "cmp.json"
     rc = cli.main(["bench", "--batch", "4", "--steps", "2", "--repeats", "1", "--mode", "step",
                    "--devices", "1", "--compare", "--reference-steps", "3", "--json", str(path)])
     assert rc == 0
     data = json.loads(path.read_text())
     refs = data["references"]
-    assert set(refs) == {"reference", "native", "native_merge"}
+    assert set(refs) == {"reference"} and refs["reference"]["steps_per_s"] > 0
     (row,) = data["comparison"]
-    for name, ref in refs.items():
-        assert ref["steps_per_s"] > 0
-        assert row[f"ratio_to_{name}"] == pytest.approx(row["steps_per_s"] / ref["steps_per_s"])
-    out = capsys.readouterr().out
-    assert "x native_merge" in out and "merge-v0 road" in out
+    assert row["ratio_to_reference"] == pytest.approx(
+        row["steps_per_s"] / refs["reference"]["steps_per_s"])
+    assert "x reference" in capsys.readouterr().out
 
 
 def test_native_merge_reference_is_a_multi_agent_merge():
-    """The bench's native-merge reference: 5 controlled vehicles (one per main lane, three on the
-    ramp), 5 HDVs, one (8, 5) Kinematics observation per AV, the episode ends on an AV crash."""
-    from camappo.experiments import bench
+    """benchmarks/native_highway_env.py's merge reference: 5 controlled vehicles (one per main
+    lane, three on the ramp), 5 HDVs, one (8, 5) Kinematics observation per AV, the episode ends
+    on an AV crash."""
+    import importlib.util
+    import os
 
-    env = bench._native_merge_env()
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "native_highway_env.py")
+    spec = importlib.util.spec_from_file_location("native_highway_env", path)
+    native = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(native)
+    env = native._native_merge_env()
     obs, _ = env.reset(seed=0)
     assert len(obs) == 5 and all(o.shape == (8, 5) for o in obs)
     lanes = [v.lane_index for v in env.controlled_vehicles]
@@ -107,3 +111,4 @@ def test_native_merge_reference_is_a_multi_agent_merge():
     env.controlled_vehicles[3].crashed = True
     assert env._is_terminated()
     env.close()
+    assert native.native_merge_steps_per_s(steps=3)["steps_per_s"] > 0

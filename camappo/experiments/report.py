@@ -241,7 +241,7 @@ def plot_speed_trajectories(trials, path: str, k: float) -> bool:
     return True
 
 
-ROBUST_SUCCESS = 0.70  # issue 4 / 6: CA-MAPPO keeps at least this success rate in every cell
+ROBUST_SUCCESS = 0.70  # the success rate a robust learner should keep in every cell
 
 
 def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:

@@ -87,7 +87,7 @@ class Preset:
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
-    # What results/ holds (issues 4 and 5): the hardest level only.
+    # What results/ holds: the hardest level only.
     "results": Preset("results", seeds=(0, 1, 2), algos=("mappo", "maacktr", "ca-mappo"),
                       train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), mpc_plans=64,

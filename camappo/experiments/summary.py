@@ -67,7 +67,7 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
 
 def training_time(run_dir: str) -> dict[str, float]:
     """Wall time, env steps and env steps/s of a run (its last metrics line; a resumed run's
-    wall time counts the last session only)."""
+    wall time counts its last invocation only)."""
     last: dict[str, Any] = {}
     path = os.path.join(run_dir, "metrics.jsonl")
     if os.path.exists(path):
