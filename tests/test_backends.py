@@ -6,6 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
+from camappo import render
 from camappo.envs import merge, parallel_env
 from camappo.envs.gym_env import ENV_ID
 from camappo.envs.single import make_core
@@ -30,7 +31,7 @@ def test_pettingzoo_episode_and_state(backend):
     state = env.state()
     assert state.shape == env.state_space.shape and env.state_space.contains(state)
     frame = env.render()
-    assert frame.shape == (150, 600, 3) and frame.dtype == np.uint8
+    assert frame.shape == (render.HEIGHT, render.WIDTH, 3) and frame.dtype == np.uint8
     steps = 0
     while env.agents:
         _, rewards, terms, truncs, infos = env.step({a: IDLE for a in env.agents})

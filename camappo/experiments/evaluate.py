@@ -95,9 +95,10 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
         return result
 
     on_keys = jax.jit(jax.vmap(one_episode, in_axes=(0, None, None)))
-    if chunk is None or chunk >= episodes:
+    if chunk is None:
         return jax.jit(lambda key, net_params, scenario: on_keys(
             jax.random.split(key, episodes), net_params, scenario))
+    chunk = min(chunk, episodes)
 
     def evaluate(key, net_params, scenario):
         from tqdm import tqdm
