@@ -54,7 +54,7 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     assert len(runs) == 2 and runs[0]["wall_s"] == killed[0]["wall_s"]
     report = open(os.path.join(out, "REPORT.md")).read()
     assert "over 2 invocation(s)" in report
-    assert "## Table 2" in report and "## Table 3" in report and "[0.72]" in report
+    assert "## Table 2" in report and "## Table 3" in report and "(paper 0.72)" in report
     assert "greedy actions (argmax)" in report and "| mpc planner, true state (4 plans x 2)" in report
     assert "## CA-MAPPO against the 0.70 success bar" in report and "finished trials" in report
     curves = json.load(open(os.path.join(out, "curves.json")))

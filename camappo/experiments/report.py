@@ -340,7 +340,7 @@ def report(out: str, progress: bool = True) -> str:
                   f"training's), {preset['ppo_steps']:,} env steps (PPO family), "
                   f"{preset['acktr_steps']:,} (MAACKTR).", ""]
     lines += ["Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where "
-              "one seed gives no spread), the paper's number in square brackets. The planner "
+              "one seed gives no spread), then the paper's number. The planner "
               "row (`camappo plan`, one evaluation stream, Wilson intervals) is the ceiling: it "
               "acts on the true state, so the attacks do not reach it.", ""]
     ks = sorted({r["k"] for r in rows})

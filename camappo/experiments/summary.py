@@ -112,10 +112,10 @@ def load_paper(path: str | None = None) -> dict[str, Any]:
 
 
 def cell(values, ref: float | None = None) -> str:
-    """Mean over seeds ± the t interval across seeds ("—" for one seed), the paper's value in
-    brackets."""
+    """Mean over seeds ± the t interval across seeds ("—" for one seed), then the paper's value
+    ("(paper 0.72)")."""
     out = stats.fmt_across(values)
-    return out if ref is None else out + f" [{ref:g}]"
+    return out if ref is None else out + f" (paper {ref:g})"
 
 
 def trained_against(attack: str | None) -> str:
@@ -184,7 +184,7 @@ def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
                          + " | ".join(values) + " |")
     lines.append("")
     lines.append("Mean over seeds ± 95% Student-t interval across seeds (\"—\": one seed, no "
-                 "spread); the paper's number in square brackets (its Tables 3-5, where it has "
+                 "spread); the paper's number as \"(paper ...)\" (its Tables 3-5, where it has "
                  "the cell).")
     lines += ["", timing_table(rows)]
     return "\n".join(lines) + "\n"
