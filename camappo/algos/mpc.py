@@ -34,7 +34,7 @@ CRASH_SCORE = -1e6  # below any reward sum: a plan that collides loses to every 
 
 @dataclasses.dataclass(frozen=True)
 class MPCConfig:
-    """The planner's settings (``camappo plan --set-plan FIELD=VALUE``)."""
+    """The planner's settings (``camappo plan --plans N --horizon H``)."""
 
     n_plans: int = 128
     """Candidate joint plans scored per decision (including the warm start and the two fixed
@@ -73,7 +73,7 @@ def plan_score(state: merge.EnvState, plan, params: Scenario, gamma: float):
         total = total + jnp.where(live, discount * info["mean_reward"], 0.0)
         crash = live & info["terminated"]
         survived = survived + live.astype(jnp.float32) * (~crash)
-        return (nxt, alive & ~crash, total, survived, discount * gamma), crash
+        return (nxt, alive & ~crash, total, survived, discount * gamma), None
 
     init = (state, jnp.array(True), jnp.float32(0.0), jnp.float32(0.0), jnp.float32(1.0))
     (_, alive, total, survived, _), _ = jax.lax.scan(body, init, plan)

@@ -30,13 +30,20 @@ def believed_positions(sc: Scenario, obs_row_block) -> np.ndarray:
     return ego[None, :] + rows[1:, 1:3][seen] * scale[None, :]
 
 
+_TRACERS: dict = {}
+
+
 def episode_trace(net, params, sc: Scenario, key, greedy: bool = False):
     """[(state, obs)] at the start and after every decision of one episode, and its outcome,
     from the evaluation's episode runner (episode 0 of ``key``'s evaluation).
 
     The initial state depends on ``key`` only, not on the attack: the same key gives the same
     traffic in every test scenario (Fig. 5)."""
-    runner = ev.make_evaluator(policy_fn(net, greedy), 1, sc.horizon, record=True)
+    cache_key = (net, greedy, sc.horizon)
+    if cache_key not in _TRACERS:  # one compilation for every scenario and K (dynamic leaves)
+        _TRACERS[cache_key] = ev.make_evaluator(policy_fn(net, greedy), 1, sc.horizon,
+                                                record=True)
+    runner = _TRACERS[cache_key]
     out = jax.device_get(runner(key, params, sc))
     tr = jax.tree_util.tree_map(lambda x: x[0], out["trace"])
     n = int(out["length"][0])

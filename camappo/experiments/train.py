@@ -182,6 +182,9 @@ class Run:
                                       f"checkpoint at {self.ckpt_path})")
             # killed before its first checkpoint: nothing to continue, so it starts over
             require_same_config(out, cfg, self.scenario)
+            if progress:
+                print(f"--resume: {out!r} has no checkpoint yet (killed before the first); "
+                      "starting it over")
             resume = False
         elif not resume and os.path.exists(self.ckpt_path):
             raise ScenarioError(f"out={out!r} already holds a run: pass --resume or a new folder")
