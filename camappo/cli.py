@@ -22,7 +22,11 @@ import os
 import sys
 
 from camappo import stats
-from camappo.scenario import PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, ScenarioError
+from camappo.scenario import ATTACK_KINDS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, ScenarioError
+
+# camappo evaluate --target: the attacked AV(s) and the test scenario each names
+EVAL_TARGETS = {"first-straight": "attack-first", "second-straight": "attack-second",
+                "random": "attack-random", "all": "attack-all"}
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
@@ -107,9 +111,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_render.add_argument("--out", default="episode.gif", help="output file (.gif or .mp4)")
 
     p_rep = sub.add_parser("reproduce", help="the paper's grid: train, evaluate, report")
-    p_rep.add_argument("--preset", choices=["quick", "paper", "results"], default="quick",
+    p_rep.add_argument("--preset", choices=["quick", "paper", "results", "robustness"],
+                       default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
-                            "holds: MAPPO, MAACKTR, CA-MAPPO at K_target 5, 3 seeds, K = 5)")
+                            "holds: MAPPO, MAACKTR, CA-MAPPO at K_target 5, 3 seeds, K = 5), "
+                            "robustness (the four learners at K_target 5 under every attack "
+                            "and target, K = 1, 3, 5)")
     p_rep.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
     p_rep.add_argument("--executor", choices=["local", "ray"], default="local",
                        help="local (default, no server) or ray (Ray Tune; RAY_ADDRESS for a "
@@ -131,13 +138,25 @@ def build_parser() -> argparse.ArgumentParser:
                        default=["sample", "greedy"], help="action choices evaluated (both)")
     p_sum.add_argument("--out", default="results", help="folder for summary.json and summary.md")
 
-    p_eval = sub.add_parser("evaluate", help="evaluate a trained run in the three test scenarios")
+    p_eval = sub.add_parser("evaluate", help="evaluate a trained run under an attack")
     p_eval.add_argument("run_dir")
     p_eval.add_argument("--k", type=float, default=1.0, help="noise intensity of the attacks")
-    p_eval.add_argument("--episodes", type=_positive_int, default=1000)
+    p_eval.add_argument("--attack", default="gaussian", metavar="NAME",
+                        help=f"attack kind: {', '.join(ATTACK_KINDS)} (gaussian: the paper's "
+                             "Eq. 13)")
+    p_eval.add_argument("--target", nargs="+", default=None, metavar="T",
+                        help=f"attacked AV(s): {', '.join(EVAL_TARGETS)} (default: the paper's "
+                             "first-straight and second-straight); the ideal scenario is always "
+                             "evaluated too")
+    p_eval.add_argument("--backend", choices=["jax", "highway-env"], default="jax",
+                        help="jax (default; 1,000 episodes take seconds) or highway-env: the "
+                             "policy on both backends from the same initial states")
+    p_eval.add_argument("--episodes", type=_positive_int, default=None,
+                        help="episodes per scenario (default 1000; 200 with highway-env)")
     p_eval.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
     p_eval.add_argument("--policy", choices=["sample", "greedy"], default="sample",
                         help="sample actions from the policy (default) or take the most likely")
+    _add_scenario(p_eval)
 
     p_plan = sub.add_parser("plan", help="the model-predictive planner baseline (true state)")
     p_plan.add_argument("--episodes", type=_positive_int, default=1000)
@@ -219,18 +238,30 @@ def _evaluate(args) -> int:
 
     from camappo.experiments.summary import evaluate_run
     from camappo.experiments.train import load_policy
-    from camappo.util import atomic_write_text
+    from camappo.util import atomic_write_text, parse_overrides
 
+    for t in args.target or ():
+        if t not in EVAL_TARGETS:
+            raise ScenarioError(f"target={t!r} is invalid: allowed {', '.join(EVAL_TARGETS)}")
+    scenarios = ("ideal",) + tuple(EVAL_TARGETS[t] for t in (
+        args.target or ("first-straight", "second-straight")))
+    overrides = parse_overrides(args.overrides)
     load_policy(args.run_dir)  # clear errors for a missing or corrupt run before any work
-    greedy = args.policy == "greedy"
-    results = evaluate_run(args.run_dir, args.k, args.episodes, args.policy, args.seed,
-                           cache=False)["results"]
-    how = "greedy (argmax of the masked logits)" if greedy else "sampled from the masked logits"
-    lines = [f"policy: {how}; K = {args.k}; "
-             f"{args.episodes} episodes per scenario; evaluation stream seed {args.seed}",
+    how = ("greedy (argmax of the masked logits)" if args.policy == "greedy"
+           else "sampled from the masked logits")
+    head = (f"policy: {how}; attack {args.attack}, K = {args.k:g}; "
+            + "".join(f"{k}={v!r}; " for k, v in overrides.items()))
+    if args.backend == "highway-env":
+        return _evaluate_backends(args, scenarios, overrides, head)
+    episodes = args.episodes or 1000
+    results = evaluate_run(args.run_dir, args.k, episodes, args.policy, args.seed, cache=False,
+                           attack=args.attack, scenarios=scenarios,
+                           overrides=overrides)["results"]
+    lines = [head + f"{episodes} episodes per scenario; evaluation stream seed {args.seed}",
              "", "| scenario | success rate | avg. speed [m/s] | avg. reward | collision rate | "
              "episode length |", "|---|---|---|---|---|---|"]
-    for name, r in results.items():
+    for name in scenarios:
+        r = results[name]
         lines.append(
             f"| {name} | {rate(r, 'success_rate')} | {stats.fmt(r['avg_speed'], r['avg_speed_ci95'])} | "
             f"{stats.fmt(r['avg_reward'], r['avg_reward_ci95'])} | {rate(r, 'collision_rate')} | "
@@ -239,9 +270,36 @@ def _evaluate(args) -> int:
               "episodes."]
     table = "\n".join(lines)
     print(table)
-    stem = os.path.join(args.run_dir, f"eval_k{args.k:g}_{args.policy}")
+    if overrides:  # a changed scenario: the run directory keeps only its own scenario's results
+        return 0
+    kind = "" if args.attack == "gaussian" else f"{args.attack}_"
+    stem = os.path.join(args.run_dir, f"eval_{kind}k{args.k:g}_{args.policy}")
     atomic_write_text(stem + ".md", table + "\n")
     print(f"wrote {stem}.json and {stem}.md")
+    return 0
+
+
+def _evaluate_backends(args, scenarios, overrides, head) -> int:
+    from tqdm import tqdm
+
+    from camappo.experiments.summary import evaluate_backends
+
+    episodes = args.episodes or 200
+    lines = [head + f"{episodes} episodes per scenario and backend, the same initial states on "
+             "both", "", "| scenario | metric | jax | highway-env | difference (95% CI) | agree |",
+             "|---|---|---|---|---|---|"]
+    for name in scenarios:
+        with tqdm(total=2 * episodes, desc=name, unit="episode") as bar:
+            r = evaluate_backends(args.run_dir, name, args.k, episodes, args.policy, args.seed,
+                                  args.attack, overrides, lambda done: bar.update(1))
+        for m, a in r["metrics"].items():
+            lines.append(f"| {name} | {m} | {stats.fmt(a['jax'], a['jax_ci95'])} | "
+                         f"{stats.fmt(a['highway_env'], a['highway_env_ci95'])} | "
+                         f"{a['difference']:+.3f} ± {a['difference_ci95']:.3f} | "
+                         f"{'yes' if a['agree'] else 'NO'} |")
+    lines += ["", "Means ± the 95% t interval over episodes; the two backends agree on a metric "
+              "when Welch's 95% interval of the difference contains 0."]
+    print("\n".join(lines))
     return 0
 
 

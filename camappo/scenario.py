@@ -30,8 +30,11 @@ ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", 
  ATTACK_EITHER) = range(len(ATTACK_TARGETS))
 # Whose observation Ad-/CA-MAPPO may be trained against (the paper: the first straight).
 TRAIN_ATTACK_TARGETS: tuple[str, ...] = ("first-straight", "second-straight", "either-straight",
-                                         "random")
+                                         "random", "all")
 PAPER_TRAIN_ATTACK = TRAIN_ATTACK_TARGETS[0]  # the paper's numbers are for this one only
+# Attack kinds (camappo.sim.attack): drawn from a key alone, or adaptive (need the victim).
+ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic")
+ADAPTIVE_ATTACKS: tuple[str, ...] = ("mad", "critic")
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
@@ -144,6 +147,10 @@ class Scenario:
     attack_sigma: tuple[float, float, float, float] = static((10.0, 1.0, 2.0, 0.2))
     # ^ x m, y m, vx m/s, vy m/s
     attack_absent_rows: bool = static(False)  # decision: padding rows (presence 0) stay zero
+    attack_kind: str = static("gaussian")  # one of ATTACK_KINDS; gaussian is Eq. 13
+    attack_steps: int = static(3)  # projected-gradient steps of the adaptive attacks
+    # ^ decision: 3 steps hurt about as much as 10 (MAPPO, K = 5, first straight, 1,000
+    #   episodes: success 0.189 vs 0.177) at a third of the cost
     attack_k: float = 0.0  # dynamic: noise intensity K >= 0
     attack_target: int | str = ATTACK_NONE  # dynamic: index into ATTACK_TARGETS (or its name)
 
@@ -326,6 +333,11 @@ def _validate(sc: Scenario) -> None:
     if any(v == 0 for v in sc.obs_range):
         _fail("obs_range", sc.obs_range, "ranges must be > 0")
 
+    if sc.attack_kind not in ATTACK_KINDS:
+        _fail("attack_kind", sc.attack_kind, f"allowed: {', '.join(ATTACK_KINDS)}")
+    if not isinstance(sc.attack_steps, int) or isinstance(sc.attack_steps, bool) or \
+            sc.attack_steps < 1:
+        _fail("attack_steps", sc.attack_steps, "must be an integer >= 1")
     if _is_number(sc.attack_k) and not (math.isfinite(sc.attack_k) and sc.attack_k >= 0):
         _fail("attack_k", sc.attack_k, "noise intensity K must be a finite number >= 0")
     if isinstance(sc.attack_target, int) and not isinstance(sc.attack_target, bool):

@@ -71,3 +71,126 @@ def test_k_changes_without_recompiling(sc):
     for k in (0.0, 1.0, 2.5):
         f(jax.random.key(0), sc.replace(attack_k=k, attack_target=ATTACK_FIRST))
     assert f._cache_size() == 1
+
+
+# -- the bounded and adaptive attacks ----------------------------------------------------------
+from camappo.algos.actor_critic import ActorCritic  # noqa: E402
+from camappo.envs import merge as _merge  # noqa: E402
+from camappo.scenario import ScenarioError  # noqa: E402
+
+
+def _victim(sc):
+    """A fixed network whose actor is sensitive to its input (large output scale)."""
+    net = ActorCritic((32,))
+    obs = jnp.zeros((6,) + sc.obs_shape)
+    params = net.init(jax.random.key(7), obs)
+    params = jax.tree_util.tree_map(lambda x: x * 6.0, params)  # logits far from uniform
+    return lambda o: net.apply(params, o)
+
+
+def _physical_obs(sc, seed):
+    state = _merge.reset_state(jax.random.key(seed), sc)
+    return _merge.physical_rows(state, None, sc), _merge.action_mask(state, sc)
+
+
+def _delta(sc, kind, key, obs, attacked, k, mask):
+    s = sc.replace(attack_kind=kind)
+    if kind in ("mad", "critic"):
+        return attack.adaptive(s, key, obs, attacked, k, _victim(sc), mask) - obs
+    return attack.perturb(s, key, obs, attacked, k) - obs
+
+
+@pytest.mark.parametrize("kind", ["uniform", "mad", "critic"])
+def test_bounded_attacks_stay_in_their_box(sc, kind):
+    """Over random spawns, attacked AVs and K: |delta| <= K sigma per feature, presence, the
+    padding rows and the unattacked AVs untouched."""
+    rng = np.random.default_rng(0)
+    sig = np.array(sc.attack_sigma)
+    f = jax.jit(lambda key, obs, att, k, mask: _delta(sc, kind, key, obs, att, k, mask))
+    for trial in range(6):
+        obs, mask = _physical_obs(sc, trial)
+        present = np.asarray(obs[:, 0, 0] > 0)
+        attacked = jnp.asarray(present & (rng.random(6) < 0.5))
+        k = float(rng.uniform(0.1, 8.0))
+        d = np.asarray(f(jax.random.key(trial), obs, attacked, k, mask))
+        assert (np.abs(d[..., 1:]) <= k * sig * (1 + 1e-5) + 1e-5).all()
+        assert (d[..., 0] == 0).all()  # presence
+        assert (d[~np.asarray(attacked)] == 0).all()  # the other AVs see the truth
+        assert (d[np.asarray(obs[..., 0]) == 0] == 0).all()  # padding rows stay zero
+        if np.asarray(attacked).any():
+            assert np.abs(d).max() > 0
+
+
+def test_mad_raises_the_kl_it_maximises_over_uniform(sc):
+    victim = _victim(sc)
+    kls = {"uniform": [], "mad": []}
+    for seed in range(5):
+        obs, mask = _physical_obs(sc, seed)
+        attacked = obs[:, 0, 0] > 0
+        clean = jnp.where(mask, victim(_merge.observation.normalise(sc, obs))[0], -1e9)
+        for kind in kls:
+            d = _delta(sc, kind, jax.random.key(seed), obs, attacked, 2.0, mask)
+            logits = jnp.where(mask, victim(_merge.observation.normalise(sc, obs + d))[0], -1e9)
+            kls[kind].append(float(jnp.sum(jnp.where(attacked, attack.kl(clean, logits, mask),
+                                                     0.0))))
+    assert np.mean(kls["mad"]) > 2 * np.mean(kls["uniform"]) > 0
+
+
+def test_critic_attack_lowers_the_value_below_uniform(sc):
+    victim = _victim(sc)
+    obs, mask = _physical_obs(sc, 3)
+    attacked = obs[:, 0, 0] > 0
+    value = lambda d: float(jnp.sum(jnp.where(
+        attacked, victim(_merge.observation.normalise(sc, obs + d))[1], 0.0)))
+    v_uniform = value(_delta(sc, "uniform", jax.random.key(0), obs, attacked, 2.0, mask))
+    v_critic = value(_delta(sc, "critic", jax.random.key(0), obs, attacked, 2.0, mask))
+    assert v_critic < v_uniform
+
+
+def test_kl_of_hand_computed_distributions():
+    # the third action is impossible: a masked logit of -1e9, excluded from the sum
+    p = jnp.array([[np.log(0.5), np.log(0.5), -1e9]])
+    q = jnp.array([[np.log(0.25), np.log(0.75), -1e9]])
+    mask = jnp.array([[True, True, False]])
+    expected = 0.5 * np.log(0.5 / 0.25) + 0.5 * np.log(0.5 / 0.75)
+    assert np.isclose(float(attack.kl(p, q, mask)[0]), expected, rtol=1e-5)
+
+
+def test_bad_attack_settings_are_named(sc):
+    from camappo.experiments import evaluate as ev
+
+    with pytest.raises(ScenarioError, match="attack_kind='pgd'.*gaussian, uniform, mad, critic"):
+        sc.replace(attack_kind="pgd")
+    with pytest.raises(ScenarioError, match="attack_steps=0"):
+        sc.replace(attack_steps=0)
+    with pytest.raises(ScenarioError, match="attack='fgsm'"):
+        ev.check_attack("fgsm", 1.0)
+    with pytest.raises(ScenarioError, match="k=-1"):
+        ev.check_attack("mad", -1.0)
+    with pytest.raises(ScenarioError, match="scenario='attack-third'"):
+        ev.check_attack("mad", 1.0, ("attack-third",))
+
+
+def test_an_adaptive_attack_needs_the_victim(sc):
+    from camappo.experiments import evaluate as ev
+
+    evaluator = ev.make_evaluator(lambda p, key, obs, mask: jnp.ones(6, jnp.int32), 2, 3)
+    with pytest.raises(ScenarioError, match="needs the victim"):
+        evaluator(jax.random.key(0), None, sc.replace(attack_kind="mad", attack_k=1.0,
+                                                      attack_target="first-straight"))
+
+
+def test_single_target_path_gives_the_full_paths_episodes(sc):
+    """The cheaper adaptive attack on the attacked AV's rows alone changes nothing."""
+    from camappo.algos.actor_critic import policy_fn
+    from camappo.experiments import evaluate as ev
+
+    net = ActorCritic((16,))
+    params = jax.tree_util.tree_map(lambda x: 6.0 * x,
+                                    net.init(jax.random.key(1), jnp.zeros((6,) + sc.obs_shape)))
+    scenario = sc.replace(attack_kind="mad", attack_k=3.0, attack_target="second-straight")
+    out = [jax.device_get(ev.make_evaluator(policy_fn(net), 3, 12, victim=net.apply,
+                                            single_target=single)(
+        jax.random.key(2), params, scenario)) for single in (False, True)]
+    for name in ("return", "length", "success"):
+        assert np.allclose(out[0][name], out[1][name], atol=1e-4)

@@ -326,3 +326,45 @@ def test_obs_sweep_trains_every_n_with_its_budget_and_stays_out_of_the_tables(tm
     rows = json.load(open(os.path.join(out, "summary.json")))
     assert len(rows) == 3 and {tuple(r["seeds"]) for r in rows} == {(0,)}  # the main run only
     assert os.path.getsize(os.path.join(out, "fig3_obs_sweep.png")) > 1000
+
+
+def test_robustness_table_takes_the_worst_attack_per_seed():
+    from camappo.experiments.report import robustness_tables
+
+    def row(attack, sc, success, seed, algo="mappo"):
+        return {"algo": algo, "k_target": None, "train_attack": None, "k": 5.0, "seed": seed,
+                "scenario": sc, "attack": attack, "policy": "sample", "success_rate": success}
+
+    rows = [row("gaussian", "ideal", 0.9, s) for s in (0, 1, 2)]
+    rows += [row("gaussian", "attack-all", v, s) for s, v in enumerate((0.5, 0.4, 0.6))]
+    rows += [row("mad", "attack-all", v, s) for s, v in enumerate((0.2, 0.5, 0.1))]
+    lines = robustness_tables(rows)
+    assert "### K = 5 (sampled actions)" in lines
+    line = next(l for l in lines if l.startswith("| mappo | attack-all"))
+    # per seed the lower of the two: 0.2, 0.4, 0.1 -> mean 0.2333, t interval 4.303 * s / sqrt 3
+    half = 4.302653 * 0.152753 / 3 ** 0.5
+    assert line == (f"| mappo | attack-all | 0.90 ± 0.00 | 0.50 ± {4.302653 * 0.1 / 3 ** 0.5:.2f}"
+                    f" | 0.27 ± {4.302653 * 0.208167 / 3 ** 0.5:.2f} | 0.23 ± {half:.2f} (mad) |")
+    assert robustness_tables(rows[:6]) == []  # one attack kind: no robustness table
+
+
+def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
+    few = rp.Preset("atk", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
+                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
+                    attacks=("uniform", "mad"), attack_targets=("attack-first", "attack-all"))
+    trial = rp.Trial("mappo", None, 0)
+    rp.run_trial(trial, str(tmp_path), few, progress=False)
+    run_dir = tmp_path / "trials" / trial.name
+    assert sorted(p.name for p in run_dir.glob("eval_*.json")) == [
+        "eval_k2_sample.json", "eval_mad_k2_sample.json", "eval_uniform_k2_sample.json"]
+    gauss = json.load(open(run_dir / "eval_k2_sample.json"))["results"]
+    assert sorted(gauss) == ["attack-all", "attack-first", "attack-second", "ideal"]
+    mad = json.load(open(run_dir / "eval_mad_k2_sample.json"))
+    assert mad["attack"] == "mad" and sorted(mad["results"]) == ["attack-all", "attack-first"]
+    from camappo.experiments.report import report
+
+    report(str(tmp_path), progress=False)
+    rows = json.load(open(tmp_path / "summary.json"))
+    assert {(r["attack"], r["target"]) for r in rows} >= {
+        ("mad", "all"), ("uniform", "first-straight"), ("gaussian", "none")}
+    assert "## Robustness: success rate under each attack" in open(tmp_path / "REPORT.md").read()

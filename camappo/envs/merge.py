@@ -177,11 +177,21 @@ def transition(key, state: EnvState, actions, params: Scenario):
     return _transition(state, actions, params)
 
 
-def observation_of(key, state: EnvState, seen, params: Scenario):
-    """The policy observation [A, N, 5] of ``state`` given who each AV sees."""
+def physical_rows(state: EnvState, seen, params: Scenario):
+    """The clean observation [A, N, 5] of ``state`` in physical units (before attack and
+    normalisation), given who each AV sees (``seen``; None: computed here)."""
     tr = state.traffic
+    if seen is None:
+        seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
     vx, vy = tr.speed * jnp.cos(tr.heading), tr.speed * jnp.sin(tr.heading)
-    rows = observation.kinematic_rows(tr.x, tr.y, vx, vy, tr.present, seen)
+    return observation.kinematic_rows(tr.x, tr.y, vx, vy, tr.present, seen)
+
+
+def observation_of(key, state: EnvState, seen, params: Scenario):
+    """The policy observation [A, N, 5] of ``state`` given who each AV sees. A drawn attack
+    (gaussian, uniform) is applied here; an adaptive one (mad, critic) is not: it needs the
+    victim, and the episode runner that knows the victim applies it (``attack.adaptive``)."""
+    rows = physical_rows(state, seen, params)
     rows = attack.perturb(params, key, rows, state.attacked, params.attack_k, params.attack_target)
     return observation.normalise(params, rows)
 

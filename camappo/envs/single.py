@@ -22,7 +22,7 @@ import numpy as np
 
 from camappo.envs import merge
 from camappo.envs.reference import ReferenceSim, check_backend
-from camappo.scenario import Scenario, ScenarioError
+from camappo.scenario import ADAPTIVE_ATTACKS, Scenario, ScenarioError
 from camappo.sim.traffic import Traffic
 
 
@@ -163,15 +163,17 @@ def resolve(scenario: Scenario | None, overrides: dict[str, Any], render_mode=No
     if render_mode not in (None, "rgb_array"):
         raise ScenarioError(f"render_mode={render_mode!r} is invalid: allowed None, 'rgb_array'")
     base = scenario if scenario is not None else Scenario()
-    return base.with_overrides(**overrides) if overrides else base
+    out = base.with_overrides(**overrides) if overrides else base
+    if out.attack_kind in ADAPTIVE_ATTACKS:  # the environment cannot know the victim policy
+        raise ScenarioError(f"attack_kind={out.attack_kind!r} is invalid for an environment: "
+                            "adaptive attacks are applied by the evaluation (camappo evaluate "
+                            "--attack); allowed here: gaussian, uniform")
+    return out
 
 
 def make_core(backend: str, params: Scenario) -> _Core:
     check_backend(backend)
     return FastCore(params) if backend == "jax" else ReferenceCore(params)
-
-
-METRICS = ("crashed", "success", "avg_speed", "length", "return")
 
 
 Policy = Callable[[int, np.ndarray, dict[str, Any], np.random.Generator], np.ndarray]

@@ -20,9 +20,18 @@ import numpy as np
 
 from camappo import stats
 from camappo.envs import merge
-from camappo.scenario import ATTACK_FIRST, ATTACK_NONE, ATTACK_SECOND, Scenario, ScenarioError
+from camappo.scenario import (
+    ADAPTIVE_ATTACKS, ATTACK_ALL, ATTACK_FIRST, ATTACK_KINDS, ATTACK_NONE, ATTACK_RANDOM,
+    ATTACK_SECOND, Scenario, ScenarioError,
+)
+from camappo.sim import attack, observation
 
-SCENARIOS = {"ideal": ATTACK_NONE, "attack-first": ATTACK_FIRST, "attack-second": ATTACK_SECOND}
+# Test scenarios: the paper's three (Section 5.2), then the attack on one AV drawn at random and
+# on every AV. A scenario's index seeds its episodes: every attack kind and K of one scenario
+# starts from the same initial states (paired comparisons).
+SCENARIOS = {"ideal": ATTACK_NONE, "attack-first": ATTACK_FIRST, "attack-second": ATTACK_SECOND,
+             "attack-random": ATTACK_RANDOM, "attack-all": ATTACK_ALL}
+PAPER_SCENARIOS = ("ideal", "attack-first", "attack-second")
 EVAL_STREAM = 0x5EED_E7A1  # folded into the seed's key: evaluation draws never reuse training's
 TRAIN_STREAM = 0x7EA1_0000
 
@@ -44,7 +53,8 @@ def scenario_of(conf: dict[str, Any]) -> Scenario:
 
 
 def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = None,
-                   chunk: int | None = None, desc: str | None = None, record: bool = False):
+                   chunk: int | None = None, desc: str | None = None, record: bool = False,
+                   victim: Callable | None = None, single_target: bool = False):
     """A jitted (key, net_params, scenario) -> per-episode metrics: the one episode runner.
 
     ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy; with
@@ -55,10 +65,20 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
     changes nothing but memory and progress output. With ``record`` the result also holds
     ``trace``: the initial ``state0`` / ``obs0`` and per decision [T, ...] the ``state`` and
     ``obs`` after it, the ``actions`` and whether the episode was still running (``alive``) when
-    it was taken (render and the crash diagnostics read it)."""
+    it was taken (render and the crash diagnostics read it). ``victim(net_params, obs) ->
+    (logits, values)`` is the network the adaptive attacks (``Scenario.attack_kind`` mad or
+    critic) perturb the observation against; it is required for them. With ``single_target``
+    (for scenarios where at most one AV is attacked, and a victim whose outputs for one AV
+    depend on that AV's rows only) the adaptive attack runs on the attacked AV's rows alone:
+    the same perturbation at a fraction of the cost."""
     stateful = carry0 is not None
 
     def one_episode(key, net_params, scenario: Scenario):
+        adaptive = scenario.attack_kind in ADAPTIVE_ATTACKS
+        if adaptive and victim is None:
+            raise ScenarioError(f"attack_kind={scenario.attack_kind!r} needs the victim network: "
+                                "this policy has none (allowed here: "
+                                f"{', '.join(a for a in ATTACK_KINDS if a not in ADAPTIVE_ATTACKS)})")
         k_reset, k_run = jax.random.split(key)
         obs, state = merge.reset(k_reset, scenario)
         mask = merge.action_mask(state, scenario)
@@ -66,6 +86,19 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
         def body(carry, k):
             obs, state, mask, pcarry, alive, ret, speed, length, crashed, success = carry
             k_act, k_env = jax.random.split(k)
+            if adaptive:  # the environment's observation was clean: attack it here
+                rows = merge.physical_rows(state, None, scenario)
+                against = lambda o: victim(net_params, o)  # noqa: E731
+                k_att = jax.random.fold_in(k, 1)
+                if single_target:
+                    i = jnp.argmax(state.attacked)
+                    one = attack.adaptive(scenario, k_att, rows[i][None], state.attacked[i][None],
+                                          scenario.attack_k, against, mask[i][None], i[None])
+                    rows = rows.at[i].set(one[0])
+                else:
+                    rows = attack.adaptive(scenario, k_att, rows, state.attacked,
+                                           scenario.attack_k, against, mask)
+                obs = observation.normalise(scenario, rows)
             if stateful:
                 actions, pcarry = act(net_params, k_act, obs, mask, state, pcarry)
             else:
@@ -144,17 +177,33 @@ def summarize(per_episode: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: int,
-                       scenarios=tuple(SCENARIOS)) -> dict[str, dict[str, float]]:
-    if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
+def check_attack(attack_kind: str, k: float, scenarios=PAPER_SCENARIOS) -> None:
+    """Raise ScenarioError naming the field unless the attack, K and scenarios are valid."""
+    if attack_kind not in ATTACK_KINDS:
+        raise ScenarioError(f"attack={attack_kind!r} is invalid: allowed {', '.join(ATTACK_KINDS)}")
+    if not (isinstance(k, (int, float)) and not isinstance(k, bool) and math.isfinite(k)
+            and k >= 0):
         raise ScenarioError(f"k={k!r} is invalid: noise intensity must be a finite number >= 0")
-    results = {}
-    for i, name in enumerate(scenarios):
+    for name in scenarios:
         if name not in SCENARIOS:
             raise ScenarioError(f"scenario={name!r} is invalid: allowed {', '.join(SCENARIOS)}")
-        sc = base.replace(attack_k=float(k) if name != "ideal" else 0.0,
-                          attack_target=SCENARIOS[name])
-        per_episode = jax.device_get(evaluator(jax.random.fold_in(eval_key(seed), i),
-                                               net_params, sc))
-        results[name] = summarize(per_episode)
+
+
+SINGLE_TARGET = ("attack-first", "attack-second", "attack-random")  # one AV attacked
+
+
+def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: int,
+                       scenarios=PAPER_SCENARIOS, attack_kind: str = "gaussian",
+                       single_evaluator=None) -> dict[str, dict[str, float]]:
+    """Summaries of the evaluator in each named scenario at K under ``attack_kind``
+    (``single_evaluator``, if given, serves the scenarios that attack one AV)."""
+    check_attack(attack_kind, k, scenarios)
+    results = {}
+    for name in scenarios:
+        run = single_evaluator if single_evaluator and name in SINGLE_TARGET else evaluator
+        ideal = name == "ideal"
+        sc = base.replace(attack_k=0.0 if ideal else float(k), attack_target=SCENARIOS[name],
+                          attack_kind="gaussian" if ideal else attack_kind)
+        key = jax.random.fold_in(eval_key(seed), list(SCENARIOS).index(name))
+        results[name] = summarize(jax.device_get(run(key, net_params, sc)))
     return results

@@ -32,6 +32,7 @@ from camappo.experiments.summary import (
     ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, group, load_paper,
     rows_of, timing_table, trained_against,
 )
+from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
 from camappo.util import atomic_write_text
 
@@ -54,7 +55,7 @@ def load_trials(out: str) -> list[dict[str, Any]]:
             with open(path) as f:
                 metrics = [json.loads(line) for line in f if line.strip()]
         evals = []
-        for e in sorted(glob.glob(os.path.join(run_dir, "eval_k*_*.json"))):
+        for e in sorted(glob.glob(os.path.join(run_dir, "eval_*k*_*.json"))):
             with open(e) as f:
                 evals.append(json.load(f))
         # Fig. 3's sweep runs are named ..._n<N>_s<seed> (reproduce.Trial.name): their budget is
@@ -84,7 +85,7 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any], policy: str = "sam
         a != PAPER_TRAIN_ATTACK, a))
     for algo, kt in algos:
         for atk in ([None] if kt is None else attacks):
-            for sc in SCENARIO_ORDER:
+            for sc in SCENARIO_ORDER[:3]:  # the paper's three test scenarios
                 g = groups.get((algo, kt, atk, k, sc))
                 if not g:
                     continue
@@ -96,6 +97,64 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any], policy: str = "sam
                     label += f", trained{variant}"
                 lines.append(f"| {label} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def robustness_tables(rows) -> list[str]:
+    """Markdown lines: per action choice and K, each learner's success rate under every attack
+    kind in every attacked scenario (mean ± t interval across seeds), and the worst case: per
+    seed the lowest success over the kinds (the attacker picks the strongest attack against
+    each trained policy), then its mean ± t across seeds, with the kind that is worst on
+    average. Empty unless more than one attack kind was evaluated."""
+    kinds = [a for a in ATTACK_KINDS if any(r.get("attack", "gaussian") == a for r in rows)]
+    if len(kinds) < 2:
+        return []
+    lines = ["## Robustness: success rate under each attack", "",
+             "The bounded attacks perturb x, y, vx, vy of the attacked AVs' observations within "
+             "K · σ per feature (σ = 10 m, 1 m, 2 m/s, 0.2 m/s); gaussian is the paper's Eq. 13 "
+             "(unbounded). mad: projected sign-gradient ascent on the KL divergence between the "
+             "victim's clean and attacked action distributions; critic: descent on the victim "
+             "critic's value. Cells: mean over seeds ± the 95% t interval across seeds. Worst "
+             "case: the lowest success over the kinds per seed, averaged (in brackets the kind "
+             "worst on average). summary.json has the collision rates and speeds.", ""]
+    targets = [s for s in SCENARIO_ORDER[1:] if any(r["scenario"] == s and r.get(
+        "attack", "gaussian") != "gaussian" for r in rows)]
+    learners = sorted({(r["algo"], r["k_target"], r.get("train_attack")) for r in rows},
+                      key=lambda t: (ALGO_ORDER.index(t[0]) if t[0] in ALGO_ORDER else 99,
+                                     t[1] or 0.0, t[2] or ""))
+    for policy in ("sample", "greedy"):
+        by_kind = {a: group(rows, policy, a) for a in kinds}
+        ks = sorted({key[3] for g in by_kind.values() for key in g}, reverse=True)
+        for k in ks:
+            head = ["| algorithm | scenario | ideal | " + " | ".join(kinds) + " | worst case |",
+                    "|---|---|---|" + "---|" * (len(kinds) + 1)]
+            body = []
+            for algo, kt, atk in learners:
+                label = algo if kt is None else f"{algo} (K_target {kt:g})"
+                label += f", trained{trained_against(atk)}" if trained_against(atk) else ""
+                ideal = by_kind["gaussian"].get((algo, kt, atk, k, "ideal"), []) \
+                    if "gaussian" in by_kind else []
+                for sc in targets:
+                    per_kind = {a: {r["seed"]: r["success_rate"] for r in
+                                    by_kind[a].get((algo, kt, atk, k, sc), [])} for a in kinds}
+                    if not any(per_kind.values()):
+                        continue
+                    seeds = sorted(set.intersection(*(set(v) for v in per_kind.values())))
+                    worst = "–"
+                    if seeds:
+                        means = {a: np.mean([v[s] for s in seeds]) for a, v in per_kind.items()}
+                        worst = (stats.fmt_across([min(v[s] for v in per_kind.values())
+                                                   for s in seeds])
+                                 + f" ({min(means, key=means.get)})")
+                    cells = [stats.fmt_across(list(per_kind[a].values())) if per_kind[a]
+                             else "–" for a in kinds]
+                    body.append(f"| {label} | {sc} | "
+                                + (stats.fmt_across([r["success_rate"] for r in ideal])
+                                   if ideal else "–")
+                                + " | " + " | ".join(cells) + f" | {worst} |")
+            if body:
+                how = "sampled" if policy == "sample" else "greedy"
+                lines += [f"### K = {k:g} ({how} actions)", ""] + head + body + [""]
+    return lines
 
 
 def curves(trials, metric: str):
@@ -365,6 +424,7 @@ def report(out: str, progress: bool = True) -> str:
                     {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
                 lines += [f"## K = {k:g}" + suffix, "", table(rows, k, algos, {}, policy,
                                                              ceiling), ""]
+    lines += robustness_tables(rows)
     lines += robustness_check(rows)
     lines += curriculum_lines(trials)
     figures = []

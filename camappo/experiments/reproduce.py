@@ -71,6 +71,12 @@ class Preset:
     """Plans per decision of the planner row (``camappo plan``); 0 skips the planner."""
     mpc_horizon: int = 10
     """Decisions per plan of the planner row."""
+    attacks: tuple[str, ...] = ()
+    """Attack kinds (``camappo.sim.attack``) evaluated besides the paper's Gaussian noise, at
+    every evaluation K, in the ``attack_targets`` scenarios: the robustness table."""
+    attack_targets: tuple[str, ...] = ()
+    """Test scenarios of the robustness table (attack-first, attack-second, attack-random,
+    attack-all); the Gaussian attack is evaluated in them too."""
     ppo_steps: int = 4_000_000
     """Training budget of the PPO family (env decisions)."""
     acktr_steps: int = 2_000_000
@@ -92,6 +98,12 @@ PRESETS = {
                       train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), mpc_plans=64,
                       mpc_horizon=8),
+    # The robustness table: the four learners at K_target 5 under every attack kind and target.
+    "robustness": Preset("robustness", seeds=(0, 1, 2), k_targets=(5.0,), eval_ks=(5.0, 3.0, 1.0),
+                         policies=("sample",), obs_sweep=(), mpc_plans=0,
+                         attacks=("uniform", "mad", "critic"),
+                         attack_targets=("attack-first", "attack-second", "attack-random",
+                                         "attack-all")),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64,
                     mpc_plans=32, mpc_horizon=6),
@@ -194,6 +206,7 @@ def _copy_twin(trial: Trial, twin: Trial, root: str, preset: Preset, progress: b
 
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and evaluate one trial; returns its done.json record."""
+    from camappo.experiments.evaluate import PAPER_SCENARIOS
     from camappo.experiments.summary import evaluate_run
     from camappo.experiments.train import Run
 
@@ -211,7 +224,12 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
                 progress=progress).train()
     for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
         for policy in preset.policies:
-            evaluate_run(run_dir, k, preset.episodes, policy)
+            evaluate_run(run_dir, k, preset.episodes, policy,
+                         scenarios=PAPER_SCENARIOS + tuple(
+                             s for s in preset.attack_targets if s not in PAPER_SCENARIOS))
+            for attack in preset.attacks:
+                evaluate_run(run_dir, k, preset.episodes, policy, attack=attack,
+                             scenarios=preset.attack_targets)
     if finished:
         with open(done_path) as f:
             return json.load(f)

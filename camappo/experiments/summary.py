@@ -22,47 +22,125 @@ from collections import defaultdict
 from typing import Any
 
 from camappo import stats
-from camappo.scenario import PAPER_TRAIN_ATTACK
+from camappo.scenario import PAPER_TRAIN_ATTACK, ScenarioError
 from camappo.util import atomic_write_text
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
 PAPER_TABLE = {1.0: "table3_k1", 3.0: "table4_k3", 5.0: "table5_k5"}
 ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
-SCENARIO_ORDER = ("ideal", "attack-first", "attack-second")
+SCENARIO_ORDER = ("ideal", "attack-first", "attack-second", "attack-random", "attack-all")
+TARGET_OF = {"ideal": "none", "attack-first": "first-straight",
+             "attack-second": "second-straight", "attack-random": "random", "attack-all": "all"}
 
 
 _EVALUATORS: dict[tuple, Any] = {}
 
 
-def eval_path(run_dir: str, k: float, policy: str) -> str:
-    return os.path.join(run_dir, f"eval_k{k:g}_{policy}.json")
+def eval_path(run_dir: str, k: float, policy: str, attack: str = "gaussian") -> str:
+    """Where a run's evaluation at K is cached (the paper's Gaussian attack: eval_k5_sample.json;
+    another attack kind: eval_mad_k5_sample.json)."""
+    kind = "" if attack == "gaussian" else f"{attack}_"
+    return os.path.join(run_dir, f"eval_{kind}k{k:g}_{policy}.json")
 
 
 def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
-                 seed: int = 0, cache: bool = True) -> dict[str, Any]:
-    """The three-scenario evaluation of one run, written to ``eval_k{K}_{policy}.json`` in the
-    run directory (reused when ``cache`` and it holds the same number of episodes and seed)."""
-    from camappo.algos.actor_critic import policy_fn
+                 seed: int = 0, cache: bool = True, attack: str = "gaussian",
+                 scenarios: tuple[str, ...] | None = None,
+                 overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The evaluation of one run at K under ``attack`` in ``scenarios`` (default: the paper's
+    three) on the fast backend, kept in ``eval_path`` in the run directory together with the
+    other scenarios evaluated there. With ``cache``, scenarios already there with the same
+    episodes and seed are reused and only the missing ones run; without, the requested ones are
+    evaluated again. ``overrides`` (Scenario fields) evaluate in a changed scenario: nothing is
+    read from or written to the run directory then."""
     from camappo.experiments import evaluate as ev
     from camappo.experiments.train import load_policy
 
-    path = eval_path(run_dir, k, policy)
-    if os.path.exists(path):
+    scenarios = tuple(scenarios or ev.PAPER_SCENARIOS)
+    ev.check_attack(attack, k, scenarios)
+    if policy not in ("sample", "greedy"):
+        raise ScenarioError(f"policy={policy!r} is invalid: allowed sample, greedy")
+    path = eval_path(run_dir, k, policy, attack)
+    out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "attack": attack,
+           "results": {}}
+    if not overrides and os.path.exists(path):
         with open(path) as f:
-            cached = json.load(f)
-        if cache and cached.get("episodes") == episodes and cached.get("seed", 0) == seed:
-            return cached
+            kept = json.load(f)
+        if kept.get("episodes") == episodes and kept.get("seed", 0) == seed:
+            out["results"] = kept["results"]
+    todo = tuple(s for s in scenarios if not cache or s not in out["results"])
+    if not todo:
+        return out
     net, params, conf = load_policy(run_dir)
     base = ev.scenario_of(conf)
-    key = (net, policy, episodes, base.horizon)
-    if key not in _EVALUATORS:  # one compilation per network shape, not per run and K
-        _EVALUATORS[key] = ev.make_evaluator(policy_fn(net, policy == "greedy"), episodes,
-                                             base.horizon)
-    evaluator = _EVALUATORS[key]
-    results = ev.evaluate_scenarios(evaluator, params, base, k, seed)
-    out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "results": results}
-    atomic_write_text(path, json.dumps(out, indent=2) + "\n")
+    if overrides:
+        base = base.with_overrides(**overrides)
+    evaluator = run_evaluator(net, policy, episodes, base.horizon)
+    single = None if net.central_critic else run_evaluator(net, policy, episodes, base.horizon,
+                                                           single_target=True)
+    out["results"].update(ev.evaluate_scenarios(evaluator, params, base, k, seed, todo, attack,
+                                                single))
+    if not overrides:
+        atomic_write_text(path, json.dumps(out, indent=2) + "\n")
     return out
+
+
+def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
+                      policy: str = "sample", seed: int = 0, attack: str = "gaussian",
+                      overrides: dict[str, Any] | None = None, progress=None) -> dict[str, Any]:
+    """A trained policy on both backends from the same initial states (episode i of either
+    starts from the same spawn; ``envs.single.run_episodes``), in one scenario: per metric the
+    two means with t intervals and Welch's interval of their difference (policy transfer from
+    the fast backend, where it was trained, to highway-env). Drawn attacks only: the adaptive
+    ones need the jitted evaluation."""
+    import jax
+    import numpy as np
+
+    from camappo.algos.actor_critic import policy_fn
+    from camappo.envs import single
+    from camappo.experiments import evaluate as ev
+    from camappo.experiments.fidelity import agreement
+    from camappo.experiments.train import load_policy
+    from camappo.scenario import ADAPTIVE_ATTACKS
+
+    ev.check_attack(attack, k, (scenario,))
+    if attack in ADAPTIVE_ATTACKS:
+        raise ScenarioError(f"attack={attack!r} is invalid with the highway-env backend: the "
+                            "adaptive attacks run in the fast backend's jitted evaluation; "
+                            "allowed: gaussian, uniform")
+    net, params, conf = load_policy(run_dir)
+    base = ev.scenario_of(conf).with_overrides(**(overrides or {}))
+    ideal = scenario == "ideal"
+    sc = base.replace(attack_k=0.0 if ideal else float(k), attack_kind=attack,
+                      attack_target=ev.SCENARIOS[scenario])
+    act = jax.jit(policy_fn(net, policy == "greedy"))
+
+    def play(t, obs, info, rng):
+        key = jax.random.key(int(rng.integers(2**31)))
+        return np.asarray(act(params, key, obs, info["action_mask"].astype(bool)), np.int32)
+
+    # evaluation seeds: the stream's seed shifted past anything training draws from
+    per = {b: single.run_episodes(b, sc, play, episodes, ev.EVAL_STREAM + seed, progress)
+           for b in ("jax", "highway-env")}
+    return {"scenario": scenario, "k": k, "attack": attack, "policy": policy,
+            "episodes": episodes, "seed": seed,
+            "metrics": {m: agreement(per["jax"][m], per["highway-env"][m])
+                        for m in single.METRICS}}
+
+
+def run_evaluator(net, policy: str, episodes: int, horizon: int, single_target: bool = False):
+    """The compiled evaluator of a trained network: one per network shape, action choice and
+    episode count (not per run, K or attack); ``single_target``: the cheaper one for the
+    scenarios that attack one AV (a network whose outputs per AV read that AV's rows only)."""
+    from camappo.algos.actor_critic import policy_fn
+    from camappo.experiments import evaluate as ev
+
+    key = (net, policy, episodes, horizon, single_target)
+    if key not in _EVALUATORS:
+        _EVALUATORS[key] = ev.make_evaluator(policy_fn(net, policy == "greedy"), episodes,
+                                             horizon, victim=net.apply,
+                                             single_target=single_target)
+    return _EVALUATORS[key]
 
 
 def training_time(run_dir: str) -> dict[str, float]:
@@ -91,7 +169,8 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
                "train_attack": (train.get("train_attack", PAPER_TRAIN_ATTACK)
                                 if train["k_target"] is not None else None),
-               "scenario": scenario, "k": evaluation["k"], "episodes": r["episodes"],
+               "scenario": scenario, "attack": evaluation.get("attack", "gaussian"),
+               "target": TARGET_OF[scenario], "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
         for name in FIELDS + ("episode_length",):
             for suffix in ("", "_ci95", "_ci95_lo", "_ci95_hi"):
@@ -124,13 +203,14 @@ def trained_against(attack: str | None) -> str:
     return "" if attack in (None, PAPER_TRAIN_ATTACK) else f" vs {attack}"
 
 
-def group(rows: list[dict[str, Any]], policy: str | None = "sample"
+def group(rows: list[dict[str, Any]], policy: str | None = "sample", attack: str = "gaussian"
           ) -> dict[tuple, list[dict[str, Any]]]:
     """Per-seed rows by (algo, k_target, train_attack, k, scenario), of one action choice
-    (``policy``; None: all)."""
+    (``policy``; None: all) and one attack kind."""
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        if policy is None or r.get("policy", "sample") == policy:
+        if (policy is None or r.get("policy", "sample") == policy) and \
+                r.get("attack", "gaussian") == attack:
             groups[(r["algo"], r["k_target"], r.get("train_attack"), r["k"], r["scenario"])
                    ].append(r)
     return groups
@@ -142,11 +222,13 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     ``*_ci95`` (None for one seed), the per-seed values in ``per_seed`` and the seeds' training
     times."""
     out = []
-    for policy in sorted({r.get("policy", "sample") for r in rows}):
-        for (algo, kt, atk, k, sc), g in group(rows, policy).items():
+    for policy, attack in sorted({(r.get("policy", "sample"), r.get("attack", "gaussian"))
+                                  for r in rows}):
+        for (algo, kt, atk, k, sc), g in group(rows, policy, attack).items():
             g = sorted(g, key=lambda r: r["seed"])
             cell_row = {"algo": algo, "k_target": kt, "train_attack": atk, "k": k,
-                        "scenario": sc, "policy": policy, "seeds": [r["seed"] for r in g],
+                        "scenario": sc, "attack": attack, "target": TARGET_OF[sc],
+                        "policy": policy, "seeds": [r["seed"] for r in g],
                         "episodes_per_seed": sorted({r["episodes"] for r in g}),
                         "per_seed": {}}
             for name in FIELDS + ("episode_length",):

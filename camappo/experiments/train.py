@@ -33,6 +33,7 @@ from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.experiments import evaluate as ev
 from camappo.scenario import (
+    ADAPTIVE_ATTACKS, ATTACK_KINDS,
     ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
     require_ints,
 )
@@ -75,8 +76,9 @@ class TrainConfig:
     train_attack: str = PAPER_TRAIN_ATTACK
     """Whose observation Ad-/CA-MAPPO's training attack perturbs: the paper trains against the
     attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight",
-    "either-straight" (AV 0 or AV 1, 1/2 each per episode) and "random" (one present AV drawn
-    per episode) are the alternatives."""
+    "either-straight" (AV 0 or AV 1, 1/2 each per episode), "random" (one present AV drawn
+    per episode) and "all" (every AV's observation attacked) are the alternatives. The kind of
+    the training attack is the scenario's ``attack_kind`` (gaussian, Eq. 13, or uniform)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -172,6 +174,12 @@ class Run:
                  resume: bool = False, progress: bool = True) -> None:
         self.cfg, self.out, self.progress = cfg, out, progress
         self.scenario = scenario or Scenario()
+        if self.scenario.attack_kind in ADAPTIVE_ATTACKS:
+            raise ScenarioError(
+                f"attack_kind={self.scenario.attack_kind!r} is invalid for training: the "
+                "adaptive attacks need a fixed victim and are evaluation attacks (camappo "
+                "evaluate --attack); training attacks allowed: "
+                f"{', '.join(k for k in ATTACK_KINDS if k not in ADAPTIVE_ATTACKS)}")
         self.ckpt_path = os.path.join(out, "checkpoints", "latest.msgpack")
         self.metrics_path = os.path.join(out, "metrics.jsonl")
         if os.path.exists(out) and not os.path.isdir(out):
@@ -336,7 +344,10 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
     try:
         with open(path) as f:
             stored = json.load(f)
-        stored = {"train": stored["train"], "scenario": stored["scenario"]}
+        # A scenario field added after the run was trained has a default that keeps the old
+        # behaviour: absent from the run's record means that default.
+        defaults = _as_json(config_record(cfg, Scenario()))["scenario"]
+        stored = {"train": stored["train"], "scenario": {**defaults, **stored["scenario"]}}
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is corrupt: {err!r}") from None
     diff = _differences(stored, _as_json(config_record(cfg, scenario)))

@@ -1,20 +1,38 @@
-"""The Gaussian observation attack of Eq. 13, written once.
+"""Observation attacks: the paper's Gaussian noise (Eq. 13) and stronger ones, written once.
 
-s_noise = s + K * N(0, sigma^2) on x, y, vx, vy of every row of the attacked AV's observation,
-in physical units before normalisation (sigma = 10 m, 1 m, 2 m/s, 0.2 m/s). Presence is never
-perturbed; rows with presence 0 (padding) stay zero unless ``attack_absent_rows``. Only the
-attacked AV's policy input changes: the world, the other AVs' observations and all rewards use the
-true state.
+Every attack perturbs x, y, vx, vy of the rows of the attacked AVs' observations, in physical
+units before normalisation. Presence is never perturbed; rows with presence 0 (padding) stay zero
+unless ``attack_absent_rows``. Only the attacked AVs' policy inputs change: the world, the other
+AVs' observations and all rewards use the true state. ``Scenario.attack_kind`` names the attack:
+
+- ``gaussian``: s + K N(0, sigma^2), Eq. 13 (unbounded; the paper's attack and the default);
+- ``uniform``: s + U(-eps, eps) with the box eps = K sigma per feature;
+- ``mad``: projected gradient ascent on the KL divergence between the victim's action
+  distributions on the clean and the perturbed observation (maximal action difference, SA-PPO's
+  MAD attack), inside the box;
+- ``critic``: the same, descending the victim critic's value of the perturbed observation.
+
+sigma = (10 m, 1 m, 2 m/s, 0.2 m/s) for every kind, so K keeps its meaning across attacks. The
+first two are drawn from the key alone (``perturb``, applied by the environment); the last two
+need the victim network (``adaptive``, applied by the evaluation, which knows the victim); with an
+adaptive kind the environment itself leaves the observation clean.
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 
 from camappo.scenario import (
-    ATTACK_ALL, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND, Scenario,
+    ATTACK_ALL, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND,
+    ADAPTIVE_ATTACKS, Scenario,
 )
+from camappo.sim.observation import normalise
+
+# victim(obs_normalised [A, N, 5]) -> (logits [A, 5], values [A])
+Victim = Callable[[jnp.ndarray], tuple[jnp.ndarray, jnp.ndarray]]
 
 
 def attacked_avs(key, target, av_present):
@@ -38,31 +56,123 @@ def attacked_avs(key, target, av_present):
     return mask & av_present
 
 
+def rows(sc: Scenario, obs, attacked):
+    """[A, N] bool: the observation rows an attack may change."""
+    out = jnp.broadcast_to(attacked[:, None], obs.shape[:-1])
+    if not sc.attack_absent_rows:
+        out = out & (obs[..., 0] > 0)
+    return out
+
+
+def box(sc: Scenario, k, dtype=jnp.float32):
+    """[4] the per-feature bound eps = K sigma of the bounded attacks (m, m, m/s, m/s)."""
+    return jnp.asarray(sc.attack_sigma, dtype) * k
+
+
 def noise(sc: Scenario, key, obs, attacked, k):
     """K * N(0, sigma^2) for features x, y, vx, vy of the attacked AVs' rows, else 0: [A, N, 4].
 
     obs: [A, N, 5] in physical units; attacked: [A] bool; k: noise intensity (may be traced)."""
-    sigma = jnp.asarray(sc.attack_sigma, obs.dtype)
     eps = jax.random.normal(key, obs.shape[:-1] + (4,), obs.dtype)
-    rows = attacked[:, None]
-    if not sc.attack_absent_rows:
-        rows = rows & (obs[..., 0] > 0)
-    return jnp.where(rows[..., None], eps * sigma * k, 0.0)
+    return jnp.where(rows(sc, obs, attacked)[..., None], eps * box(sc, k, obs.dtype), 0.0)
+
+
+def uniform_noise(sc: Scenario, key, obs, attacked, k):
+    """U(-K sigma, K sigma) per feature of the attacked rows, else 0: [A, N, 4]."""
+    u = jax.random.uniform(key, obs.shape[:-1] + (4,), obs.dtype, -1.0, 1.0)
+    return jnp.where(rows(sc, obs, attacked)[..., None], u * box(sc, k, obs.dtype), 0.0)
+
+
+def project(sc: Scenario, delta, obs, attacked, k):
+    """``delta`` [A, N, 4] clipped into the box and zeroed outside the attacked rows."""
+    eps = box(sc, k, delta.dtype)
+    return jnp.where(rows(sc, obs, attacked)[..., None], jnp.clip(delta, -eps, eps), 0.0)
+
+
+def apply(obs, delta):
+    """The perturbed observation: ``delta`` added to x, y, vx, vy; presence untouched."""
+    return obs.at[..., 1:].add(delta)
 
 
 def perturb(sc: Scenario, key, obs, attacked, k, target=None):
-    """The attacked observation s + K N(0, sigma^2) (Eq. 13); presence untouched.
+    """The observation under the scenario's drawn attack (gaussian: Eq. 13, or uniform).
 
-    When ``target`` (the scenario's attack_target) is given, the random draw is skipped with a
-    real branch while nobody can be attacked (target none or K = 0): under vmap with shared
-    scenario parameters the condition is not batched, so the ideal scenario pays nothing.
+    Adaptive kinds (mad, critic) return ``obs`` unchanged: they are applied by ``adaptive``
+    where the victim is known. When ``target`` (the scenario's attack_target) is given, the
+    random draw is skipped with a real branch while nobody can be attacked (target none or
+    K = 0): under vmap with shared scenario parameters the condition is not batched, so the
+    ideal scenario pays nothing.
     """
+    if sc.attack_kind in ADAPTIVE_ATTACKS:
+        return obs
+    draw = uniform_noise if sc.attack_kind == "uniform" else noise
     if target is None:
-        return obs.at[..., 1:].add(noise(sc, key, obs, attacked, k))
+        return apply(obs, draw(sc, key, obs, attacked, k))
     active = (target != ATTACK_NONE) & (k > 0)
+    return jax.lax.cond(active, lambda o: apply(o, draw(sc, key, o, attacked, k)),
+                        lambda o: o, obs)
+
+
+def kl(logits_p, logits_q, mask):
+    """[A] KL(p || q) of two masked categorical distributions (impossible actions excluded)."""
+    lp, lq = jax.nn.log_softmax(logits_p), jax.nn.log_softmax(logits_q)
+    return jnp.sum(jnp.where(mask, jnp.exp(lp) * (lp - lq), 0.0), axis=-1)
+
+
+def objective(sc: Scenario, kind: str, victim: Victim, obs, mask):
+    """f(perturbed physical obs) -> [A], what the adaptive attack ``kind`` maximises per AV:
+    mad, the KL between the victim's clean and perturbed action distributions; critic, minus the
+    victim's value."""
+    masked = lambda logits: jnp.where(mask, logits, -1e9)
+    if kind == "mad":
+        clean = jax.lax.stop_gradient(masked(victim(normalise(sc, obs))[0]))
+        return lambda o: kl(clean, masked(victim(normalise(sc, o))[0]), mask)
+    if kind == "critic":
+        return lambda o: -victim(normalise(sc, o))[1]
+    raise ValueError(f"attack_kind={kind!r} is not adaptive; adaptive: {ADAPTIVE_ATTACKS}")
+
+
+def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None):
+    """Projected sign-gradient ascent of ``f`` (per AV, [A]) over the box, from a uniform start.
+
+    Step size 2.5 eps / steps (Madry et al. 2018: any box corner is reachable); each AV keeps
+    the perturbation of its best iterate. The start of AV slot j is drawn from
+    ``fold_in(key, j)``; ``index`` [A] names the slots of the rows given (default 0..A-1), so an
+    AV's perturbation is the same whether the rows of the others are given or not. Returns
+    delta [A, N, 4] (zero outside the attacked rows)."""
+    alpha = 2.5 * box(sc, k, obs.dtype) / steps
+    total = lambda d: jnp.sum(jnp.where(attacked, f(apply(obs, d)), 0.0))
+    value_and_grad = jax.value_and_grad(total)
+
+    def per_av(d):
+        return jnp.where(attacked, f(apply(obs, d)), -jnp.inf)
+
+    def body(carry, _):
+        d, best_d, best_v = carry
+        _, g = value_and_grad(d)
+        d = project(sc, d + alpha * jnp.sign(g), obs, attacked, k)
+        v = per_av(d)
+        better = v > best_v
+        return (d, jnp.where(better[:, None, None], d, best_d), jnp.maximum(v, best_v)), None
+
+    index = jnp.arange(obs.shape[0]) if index is None else index
+    start = jax.vmap(lambda j, o, a: uniform_noise(sc, jax.random.fold_in(key, j), o[None],
+                                                   a[None], k)[0])
+    d0 = start(index, obs, attacked)
+    (_, best, _), _ = jax.lax.scan(body, (d0, d0, per_av(d0)), None, length=steps)
+    return best
+
+
+def adaptive(sc: Scenario, key, obs, attacked, k, victim: Victim, mask, index=None):
+    """The observation [A, N, 5] (physical units) under the scenario's adaptive attack.
+
+    ``victim`` maps a normalised observation to the victim's (logits, values); ``mask`` [A, 5]
+    are the actions available now; ``index``: the AV slots of the rows (see ``pgd``)."""
+    f = objective(sc, sc.attack_kind, victim, obs, mask)
+    active = jnp.any(attacked) & (k > 0)
     return jax.lax.cond(
         active,
-        lambda o: o.at[..., 1:].add(noise(sc, key, o, attacked, k)),
+        lambda o: apply(o, pgd(sc, key, o, attacked, k, f, sc.attack_steps, index)),
         lambda o: o,
         obs,
     )
