@@ -21,12 +21,15 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 run: $(VENV)/.installed
 	$(BIN)/camappo run
 
+# Two pytest workers (pytest-xdist): the tests are mostly XLA compilations, one core each.
+TEST_WORKERS ?= 2
+
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS)
 
 # Also the slow end-to-end tests (the 200-episode fidelity check, the Ray Tune executor).
 test-all: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -m "slow or not slow"
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) -m "slow or not slow"
 
 bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json

@@ -25,12 +25,12 @@ from flax import struct
 
 # Attack targets (Section 4.2 / 5.2.1). Stored as ints so that the target can be a traced value.
 ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", "random", "all",
-                                   "either-straight")
+                                   "either-straight", "all-or-none")
 (ATTACK_NONE, ATTACK_FIRST, ATTACK_SECOND, ATTACK_RANDOM, ATTACK_ALL,
- ATTACK_EITHER) = range(len(ATTACK_TARGETS))
+ ATTACK_EITHER, ATTACK_ALL_OR_NONE) = range(len(ATTACK_TARGETS))
 # Whose observation Ad-/CA-MAPPO may be trained against (the paper: the first straight).
 TRAIN_ATTACK_TARGETS: tuple[str, ...] = ("first-straight", "second-straight", "either-straight",
-                                         "random", "all")
+                                         "random", "all", "all-or-none")
 PAPER_TRAIN_ATTACK = TRAIN_ATTACK_TARGETS[0]  # the paper's numbers are for this one only
 # Attack kinds (camappo.sim.attack): drawn from a key alone, or adaptive (need the victim).
 ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic")

@@ -5,7 +5,8 @@ import pytest
 
 from camappo.envs import merge
 from camappo.scenario import (
-    ATTACK_ALL, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND,
+    ATTACK_ALL, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM,
+    ATTACK_SECOND,
 )
 from camappo.sim import attack
 
@@ -47,6 +48,9 @@ def test_targets(sc):
                        for k in jax.random.split(key, 400)])
     assert (either.sum(1) == 1).all() and (either[:, 2:] == 0).all()
     assert 0.4 < either[:, 0].mean() < 0.6  # first or second straight, 1/2 each
+    both = np.array([np.asarray(attack.attacked_avs(k, ATTACK_ALL_OR_NONE, present))
+                     for k in jax.random.split(key, 400)])
+    assert set(both.sum(1)) == {0, 4} and 0.4 < both[:, 0].mean() < 0.6  # all or none, 1/2 each
 
 
 def test_attack_only_changes_the_attacked_policy_input(sc, jstep):

@@ -344,7 +344,7 @@ def test_robustness_table_takes_the_worst_attack_per_seed():
     # per seed the lower of the two: 0.2, 0.4, 0.1 -> mean 0.2333, t interval 4.303 * s / sqrt 3
     half = 4.302653 * 0.152753 / 3 ** 0.5
     assert line == (f"| mappo | attack-all | 0.90 ± 0.00 | 0.50 ± {4.302653 * 0.1 / 3 ** 0.5:.2f}"
-                    f" | 0.27 ± {4.302653 * 0.208167 / 3 ** 0.5:.2f} | 0.23 ± {half:.2f} (mad) |")
+                    f" | 0.27 ± {4.302653 * 0.208167 / 3 ** 0.5:.2f} | mad 0.23 ± {half:.2f} |")
     assert robustness_tables(rows[:6]) == []  # one attack kind: no robustness table
 
 

@@ -58,7 +58,7 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
 
 
 @pytest.mark.parametrize("obs_norm", [False, True])
-def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm):
+def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     out = str(tmp_path / "run")
     c = cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(TINY, obs_norm=obs_norm))
     run = Run(c, out, progress=False)
@@ -92,6 +92,23 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm):
         # successful episodes last the 100 decisions, crashed ones end earlier
         assert 100 * r["success_rate"] <= r["episode_length"] <= 100
         assert {"avg_speed_ci95", "avg_reward_ci95", "episode_length"} <= set(r)
+    if obs_norm:  # any attack and target, and the highway-env backend, from the command line
+        assert cli.main(["evaluate", out, "--k", "2", "--episodes", "3", "--attack", "mad",
+                         "--target", "all", "random"]) == 0
+        mad = json.load(open(f"{out}/eval_mad_k2_sample.json"))
+        assert mad["attack"] == "mad" and set(mad["results"]) == {
+            "ideal", "attack-all", "attack-random"}
+        capsys.readouterr()
+        assert cli.main(["evaluate", out, "--k", "2", "--episodes", "2", "--backend",
+                         "highway-env", "--target", "second-straight"]) == 0
+        text = capsys.readouterr().out
+        assert "| ideal | success |" in text and "| attack-second | crashed |" in text
+        for argv, message in ((["--attack", "fgsm"], "attack='fgsm' is invalid"),
+                              (["--target", "third"], "target='third' is invalid"),
+                              (["--attack", "mad", "--backend", "highway-env"],
+                               "attack='mad' is invalid with the highway-env backend")):
+            assert cli.main(["evaluate", out] + argv) == 2
+            assert message in capsys.readouterr().err
     # summary rows in the results format, the table beside the paper
     from camappo.experiments.summary import summarize
 

@@ -114,8 +114,8 @@ def robustness_tables(rows) -> list[str]:
              "(unbounded). mad: projected sign-gradient ascent on the KL divergence between the "
              "victim's clean and attacked action distributions; critic: descent on the victim "
              "critic's value. Cells: mean over seeds ± the 95% t interval across seeds. Worst "
-             "case: the lowest success over the kinds per seed, averaged (in brackets the kind "
-             "worst on average). summary.json has the collision rates and speeds.", ""]
+             "case: the lowest success over the kinds per seed, averaged, after the kind that is "
+             "worst on average. summary.json has the collision rates and speeds.", ""]
     targets = [s for s in SCENARIO_ORDER[1:] if any(r["scenario"] == s and r.get(
         "attack", "gaussian") != "gaussian" for r in rows)]
     learners = sorted({(r["algo"], r["k_target"], r.get("train_attack")) for r in rows},
@@ -142,9 +142,8 @@ def robustness_tables(rows) -> list[str]:
                     worst = "–"
                     if seeds:
                         means = {a: np.mean([v[s] for s in seeds]) for a, v in per_kind.items()}
-                        worst = (stats.fmt_across([min(v[s] for v in per_kind.values())
-                                                   for s in seeds])
-                                 + f" ({min(means, key=means.get)})")
+                        worst = f"{min(means, key=means.get)} " + stats.fmt_across(
+                            [min(v[s] for v in per_kind.values()) for s in seeds])
                     cells = [stats.fmt_across(list(per_kind[a].values())) if per_kind[a]
                              else "–" for a in kinds]
                     body.append(f"| {label} | {sc} | "

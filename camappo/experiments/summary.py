@@ -93,10 +93,7 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
     two means with t intervals and Welch's interval of their difference (policy transfer from
     the fast backend, where it was trained, to highway-env). Drawn attacks only: the adaptive
     ones need the jitted evaluation."""
-    import jax
-    import numpy as np
-
-    from camappo.algos.actor_critic import policy_fn
+    from camappo.algos.ppo import numpy_policy
     from camappo.envs import single
     from camappo.experiments import evaluate as ev
     from camappo.experiments.fidelity import agreement
@@ -113,12 +110,7 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
     ideal = scenario == "ideal"
     sc = base.replace(attack_k=0.0 if ideal else float(k), attack_kind=attack,
                       attack_target=ev.SCENARIOS[scenario])
-    act = jax.jit(policy_fn(net, policy == "greedy"))
-
-    def play(t, obs, info, rng):
-        key = jax.random.key(int(rng.integers(2**31)))
-        return np.asarray(act(params, key, obs, info["action_mask"].astype(bool)), np.int32)
-
+    play = numpy_policy(net, params, policy == "greedy")
     # evaluation seeds: the stream's seed shifted past anything training draws from
     per = {b: single.run_episodes(b, sc, play, episodes, ev.EVAL_STREAM + seed, progress)
            for b in ("jax", "highway-env")}

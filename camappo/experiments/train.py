@@ -77,7 +77,8 @@ class TrainConfig:
     """Whose observation Ad-/CA-MAPPO's training attack perturbs: the paper trains against the
     attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight",
     "either-straight" (AV 0 or AV 1, 1/2 each per episode), "random" (one present AV drawn
-    per episode) and "all" (every AV's observation attacked) are the alternatives. The kind of
+    per episode), "all" (every AV's observation attacked) and "all-or-none" (every AV in half of
+    the episodes, nobody in the others) are the alternatives. The kind of
     the training attack is the scenario's ``attack_kind`` (gaussian, Eq. 13, or uniform)."""
 
     def __post_init__(self) -> None:

@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 
 from camappo.scenario import (
-    ATTACK_ALL, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM, ATTACK_SECOND,
-    ADAPTIVE_ATTACKS, Scenario,
+    ADAPTIVE_ATTACKS, ATTACK_ALL, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE,
+    ATTACK_RANDOM, ATTACK_SECOND, Scenario,
 )
 from camappo.sim.observation import normalise
 
@@ -40,17 +40,20 @@ def attacked_avs(key, target, av_present):
 
     first-straight / second-straight: the AV that spawned on lane 0 / 1 (AV 0 / AV 1);
     random: one present AV drawn uniformly; all: every present AV; either-straight: AV 0 or AV 1
-    with probability 1/2 each (a training attack covering both test scenarios); none: nobody.
+    with probability 1/2 each (a training attack covering both test scenarios); all-or-none:
+    every AV in half of the episodes, nobody in the others (a training attack that keeps clean
+    observations in the training data); none: nobody.
     """
     n_av = av_present.shape[0]
     idx = jnp.arange(n_av)
     logits = jnp.where(av_present, 0.0, -jnp.inf)
     pick = jax.random.categorical(key, logits)
     side = jax.random.bernoulli(jax.random.fold_in(key, 1)).astype(jnp.int32)  # 0: AV 0, 1: AV 1
+    everyone = jax.random.bernoulli(jax.random.fold_in(key, 2))
     mask = jnp.select(
         [target == ATTACK_FIRST, target == ATTACK_SECOND, target == ATTACK_RANDOM,
-         target == ATTACK_EITHER],
-        [idx == 0, idx == 1, idx == pick, idx == side],
+         target == ATTACK_EITHER, target == ATTACK_ALL_OR_NONE],
+        [idx == 0, idx == 1, idx == pick, idx == side, jnp.broadcast_to(everyone, idx.shape)],
         target == ATTACK_ALL,
     )
     return mask & av_present
