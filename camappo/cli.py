@@ -297,8 +297,9 @@ def _evaluate_backends(args, scenarios, overrides, head) -> int:
                          f"{stats.fmt(a['highway_env'], a['highway_env_ci95'])} | "
                          f"{a['difference']:+.3f} ± {a['difference_ci95']:.3f} | "
                          f"{'yes' if a['agree'] else 'NO'} |")
-    lines += ["", "Means ± the 95% t interval over episodes; the two backends agree on a metric "
-              "when Welch's 95% interval of the difference contains 0."]
+    lines += ["", "Rates ± half the Wilson 95% interval, means ± the 95% t interval over "
+              "episodes; the two backends agree on a metric when Welch's 95% interval of the "
+              "difference contains 0."]
     print("\n".join(lines))
     return 0
 

@@ -8,9 +8,9 @@ spawn, observation, reward and masks and differ only in their dynamics:
   share of vehicle-steps on different lanes, and the decision at which the first AV collision
   happens on each (compared until the earlier end);
 - statistical: the same policy on many episodes of each backend (independent draws of the same
-  spawn distribution): crash rate, success rate, mean AV speed, episode length and return, each
-  with a 95% t interval, and whether the two means agree (Welch's 95% interval of their
-  difference contains 0).
+  spawn distribution): crash rate, success rate (Wilson 95% intervals), mean AV speed, episode
+  length and return (t intervals), and whether the two means agree (Welch's 95% interval of
+  their difference contains 0).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from camappo import stats
 from camappo.envs import merge
 from camappo.envs import single
 from camappo.envs.single import make_core
+from camappo.experiments.evaluate import RATES  # 0/1 per episode: Wilson intervals
 from camappo.scenario import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, Scenario
 
 Policy = single.Policy
@@ -193,11 +194,15 @@ METRICS = single.METRICS
 episodes = single.run_episodes
 
 
-def agreement(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
-    """Means of the two backends with their t intervals, and Welch's interval of the difference:
-    they agree when that interval contains 0 (``camappo.stats``)."""
-    ma, ca = stats.t_interval(a)
-    mb, cb = stats.t_interval(b)
+def agreement(a: np.ndarray, b: np.ndarray, rate: bool = False) -> dict[str, Any]:
+    """Means of the two backends with their intervals (Wilson's half-width for a ``rate`` of 0/1
+    outcomes, else t), and Welch's interval of the difference: they agree when that interval
+    contains 0 (``camappo.stats``)."""
+    if rate:
+        ra, rb = stats.rate_summary(a), stats.rate_summary(b)
+        (ma, ca), (mb, cb) = (ra["mean"], ra["ci95"]), (rb["mean"], rb["ci95"])
+    else:
+        (ma, ca), (mb, cb) = stats.t_interval(a), stats.t_interval(b)
     diff, half = stats.difference_interval(a, b)
     return {"jax": ma, "jax_ci95": ca, "highway_env": mb, "highway_env_ci95": cb,
             "difference": diff, "difference_ci95": half, "agree": abs(diff) <= half + 1e-12}
@@ -209,7 +214,8 @@ def statistical(sc: Scenario, n: int = 200, seed: int = 0, progress=None) -> lis
         fast = episodes("jax", sc, policy, n, seed, progress)
         ref = episodes("highway-env", sc, policy, n, seed, progress)
         for m in METRICS:
-            rows.append({"policy": name, "metric": m, "episodes": n} | agreement(fast[m], ref[m]))
+            rows.append({"policy": name, "metric": m, "episodes": n}
+                        | agreement(fast[m], ref[m], rate=m in RATES))
     return rows
 
 

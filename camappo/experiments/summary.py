@@ -116,7 +116,8 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
            for b in ("jax", "highway-env")}
     return {"scenario": scenario, "k": k, "attack": attack, "policy": policy,
             "episodes": episodes, "seed": seed,
-            "metrics": {m: agreement(per["jax"][m], per["highway-env"][m])
+            "metrics": {m: agreement(per["jax"][m], per["highway-env"][m],
+                                     rate=m in ev.RATES)
                         for m in single.METRICS}}
 
 
