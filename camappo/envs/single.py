@@ -176,36 +176,56 @@ def make_core(backend: str, params: Scenario) -> _Core:
     return FastCore(params) if backend == "jax" else ReferenceCore(params)
 
 
-Policy = Callable[[int, np.ndarray, dict[str, Any], np.random.Generator], np.ndarray]
 METRICS = ("crashed", "success", "avg_speed", "length", "return")
+Policy = Callable[[int, np.ndarray, dict[str, Any], np.random.Generator], np.ndarray]
 
 
 def run_episodes(backend: str, sc: Scenario, policy: Policy, n: int, seed: int = 0,
-                 progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    """Roll ``policy(t, obs, info, rng) -> actions`` out for ``n`` episodes on ``backend``.
+                 progress: Callable[[int], None] | None = None, initial=None,
+                 record: bool = False, horizon: int | None = None) -> dict[str, Any]:
+    """Roll ``policy(t, obs, info, rng) -> actions`` out for ``n`` episodes on ``backend``: the
+    one NumPy episode loop (cross-backend evaluation, the fidelity checks).
 
     The same call serves both backends (and trained policies: ``obs`` is the [A, N, 5]
     observation, ``info["action_mask"]`` the [A, 5] mask). Returns per-episode arrays of
     ``crashed``, ``success``, ``avg_speed`` (mean AV speed over decisions), ``length`` and
     ``return`` (sum of the mean AV reward). Episode k uses seed ``seed * 100003 + k`` on either
-    backend, so the two see the same initial states.
+    backend, so the two see the same initial states; ``initial`` (an initial-condition dict,
+    ``merge.initial_conditions``) starts every episode from that state instead. With ``record``
+    the result also has ``trajectories``: per episode the per-decision ``x``, ``y``, ``speed``,
+    ``lane`` [T, V], ``present`` [V] and ``crash_step`` (the decision, 1-based, that ended in an
+    AV collision, or None). ``horizon`` caps the decisions (default: the scenario's).
     """
     core = make_core(backend, sc)
     rng = np.random.default_rng(seed)
     out: dict[str, list] = {m: [] for m in METRICS}
+    trajectories = []
+    horizon = horizon or sc.horizon
     for ep in range(n):
-        obs, info = core.reset(seed=seed * 100_003 + ep)
+        obs, info = core.reset(seed=seed * 100_003 + ep, initial=initial)
         ret, speeds, steps, crashed, success = 0.0, [], 0, False, False
-        while True:
+        rows: dict[str, list] = {"x": [], "y": [], "speed": [], "lane": []}
+        while steps < horizon:
             obs, _, terminated, truncated, info = core.step(policy(steps, obs, info, rng))
             steps += 1
             ret += float(info["mean_reward"])
             speeds.append(float(info["mean_speed"]))
+            if record:
+                a = core.arrays()
+                for k in rows:
+                    rows[k].append(np.asarray(a[k], np.float64))
             if terminated or truncated:
                 crashed, success = bool(terminated), bool(info["success"])
                 break
         for m, v in zip(METRICS, (crashed, success, np.mean(speeds), steps, ret)):
             out[m].append(float(v))
+        if record:
+            trajectories.append({**{k: np.stack(v) for k, v in rows.items()},
+                                 "present": core.arrays()["present"],
+                                 "crash_step": steps if crashed else None})
         if progress:
             progress(ep + 1)
-    return {m: np.asarray(v) for m, v in out.items()}
+    result: dict[str, Any] = {m: np.asarray(v) for m, v in out.items()}
+    if record:
+        result["trajectories"] = trajectories
+    return result

@@ -24,7 +24,6 @@ import numpy as np
 from camappo import stats
 from camappo.envs import merge
 from camappo.envs import single
-from camappo.envs.single import make_core
 from camappo.experiments.evaluate import RATES  # 0/1 per episode: Wilson intervals
 from camappo.scenario import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, Scenario
 
@@ -50,26 +49,10 @@ class Trajectory:
 
 def rollout(backend: str, params: Scenario, initial, policy: Policy, seed: int = 0,
             horizon: int | None = None) -> Trajectory:
-    core = make_core(backend, params)
-    obs, info = core.reset(seed=seed, initial=initial)
-    rng = np.random.default_rng(seed)
-    rows: dict[str, list] = {"x": [], "y": [], "speed": [], "lane": []}
-    crash = None
-    horizon = horizon or params.horizon
-    for t in range(horizon):
-        actions = policy(t, obs, info, rng)
-        obs, _, terminated, truncated, info = core.step(actions)
-        a = core.arrays()
-        for k in rows:
-            rows[k].append(np.asarray(a[k], np.float64))
-        if terminated:
-            crash = t + 1
-            break
-        if truncated:
-            break
-    present = core.arrays()["present"]
-    return Trajectory(**{k: np.stack(v) for k, v in rows.items()}, present=present,
-                      crash_step=crash, steps=len(rows["x"]))
+    """One episode from ``initial`` on ``backend`` (``single.run_episodes``), as a Trajectory."""
+    t = single.run_episodes(backend, params, policy, 1, seed, initial=initial, record=True,
+                            horizon=horizon)["trajectories"][0]
+    return Trajectory(**t, steps=len(t["x"]))
 
 
 # -- scripted policies -------------------------------------------------------------------------
