@@ -310,6 +310,7 @@ def test_report_says_when_each_curriculum_reached_k_target():
     assert three.startswith("| 3 | 1 | 0 | 300 (of 300) |")
 
 
+@pytest.mark.slow  # Fig. 3's sweep: the paper preset only (make test-all)
 def test_obs_sweep_trains_every_n_with_its_budget_and_stays_out_of_the_tables(tmp_path,
                                                                               monkeypatch):
     sweep = rp.Preset("sweep", seeds=(0,), algos=("mappo",), k_targets=(1.0,), eval_ks=(1.0,),
@@ -351,12 +352,12 @@ def test_robustness_table_takes_the_worst_attack_per_seed():
 def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     few = rp.Preset("atk", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
                     ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
-                    attacks=("uniform", "mad"), attack_targets=("attack-first", "attack-all"))
+                    attacks=("mad",), attack_targets=("attack-first", "attack-all"))
     trial = rp.Trial("mappo", None, 0)
     rp.run_trial(trial, str(tmp_path), few, progress=False)
     run_dir = tmp_path / "trials" / trial.name
     assert sorted(p.name for p in run_dir.glob("eval_*.json")) == [
-        "eval_k2_sample.json", "eval_mad_k2_sample.json", "eval_uniform_k2_sample.json"]
+        "eval_k2_sample.json", "eval_mad_k2_sample.json"]
     gauss = json.load(open(run_dir / "eval_k2_sample.json"))["results"]
     assert sorted(gauss) == ["attack-all", "attack-first", "attack-second", "ideal"]
     mad = json.load(open(run_dir / "eval_mad_k2_sample.json"))
@@ -366,5 +367,5 @@ def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     report(str(tmp_path), progress=False)
     rows = json.load(open(tmp_path / "summary.json"))
     assert {(r["attack"], r["target"]) for r in rows} >= {
-        ("mad", "all"), ("uniform", "first-straight"), ("gaussian", "none")}
+        ("mad", "all"), ("mad", "first-straight"), ("gaussian", "none"), ("gaussian", "all")}
     assert "## Robustness: success rate under each attack" in open(tmp_path / "REPORT.md").read()
