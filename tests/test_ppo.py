@@ -208,3 +208,39 @@ def test_collision_weight_changes_only_the_training_reward_of_collisions():
     assert lower.any(axis=-1).all()
     with pytest.raises(ScenarioError, match="collision_weight"):
         ppo.PPOConfig(collision_weight=-1.0)
+
+
+def test_smoothness_regulariser_measures_the_worst_kl_in_the_box():
+    """SA-PPO's penalty: ~0 in a tiny box, above the KL of uniform noise of the same box, and
+    it trains (one update with the regulariser on reports it)."""
+    from camappo.algos.actor_critic import ActorCritic
+    from camappo.envs import merge
+    from camappo.sim import attack
+    from camappo.sim.observation import normalise
+
+    sc = Scenario()
+    net = ActorCritic((32,))
+    keys = jax.random.split(jax.random.key(3), 4)
+    states = [merge.reset_state(k, sc) for k in keys]
+    phys = jnp.stack([merge.physical_rows(s, None, sc) for s in states])  # [4, A, N, 5]
+    obs = normalise(sc, phys)
+    mask = jnp.stack([merge.action_mask(s, sc) for s in states])
+    w = (obs[..., 0, 0] > 0).astype(jnp.float32)
+    params = jax.tree_util.tree_map(lambda x: 6.0 * x, net.init(jax.random.key(1), obs[0]))
+    logits_of = lambda o: net.apply(params, o)[0]  # noqa: E731
+    penalty = lambda k: float(ppo.smoothness_penalty(sc, logits_of, obs, mask, w,  # noqa: E731
+                                                     jax.random.key(0), k))
+    noise = jax.vmap(lambda key, p: attack.uniform_noise(sc, key, p, p[:, 0, 0] > 0, 2.0))(
+        keys, phys)
+    clean = jnp.where(mask, logits_of(obs), -1e9)
+    noisy = jnp.where(mask, logits_of(normalise(sc, attack.apply(phys, noise))), -1e9)
+    uniform_kl = float(jnp.sum(attack.kl(clean, noisy, mask) * w) / jnp.sum(w))
+    assert penalty(1e-4) < 1e-3 and penalty(2.0) > 2 * uniform_kl > 0
+
+    cfg = ppo.PPOConfig(num_envs=4, num_steps=8, total_env_steps=4 * 8 * 2, num_minibatches=2,
+                        update_epochs=1, hidden=(16,), smooth_coef=1.0, smooth_k=2.0)
+    _, _, init, update = ppo.make_update(cfg, sc)
+    _, m = update(init(jax.random.key(0)), sc)
+    assert np.isfinite(float(m["smoothness"])) and float(m["smoothness"]) >= 0
+    with pytest.raises(ScenarioError, match="smooth_coef"):
+        ppo.PPOConfig(smooth_coef=-1.0)

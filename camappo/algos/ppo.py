@@ -31,6 +31,8 @@ from camappo.algos.actor_critic import (
     standardised_value, update_obs_stats, update_return_stats, weighted_mean,
 )
 from camappo.scenario import Scenario, ScenarioError, require_ints
+from camappo.sim import attack
+from camappo.sim.observation import normalise
 
 
 # ---------------------------------------------------------------------------------------------
@@ -76,6 +78,14 @@ class PPOConfig(RolloutConfig):
     """Passes over each rollout."""
     num_minibatches: int = 4
     """Minibatches per pass (the rollout is split over environments)."""
+    smooth_coef: float = 0.0
+    """Weight of SA-PPO's smoothness regulariser (Zhang et al. 2020; an option, 0 = off as in
+    the paper): the KL between the policy on each observation and on its worst perturbation
+    within the attack box K = ``smooth_k`` (found by the MAD attack's projected gradient
+    steps, ``Scenario.attack_steps``), so that no perturbation in the box moves the policy
+    much."""
+    smooth_k: float = 5.0
+    """Noise intensity K of the box of the smoothness regulariser (eps = K sigma per feature)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -86,7 +96,8 @@ class PPOConfig(RolloutConfig):
                 f"num_envs={self.num_envs}"
             )
         positive(self, ("learning_rate", "clip_eps", "huber_delta", "max_grad_norm"))
-        positive(self, ("ent_coef", "vf_coef"), allow_zero=True)
+        positive(self, ("ent_coef", "vf_coef", "smooth_coef"), allow_zero=True)
+        positive(self, ("smooth_k",))
         if self.ent_coef_final is not None:
             positive(self, ("ent_coef_final",), allow_zero=True)
 
@@ -113,6 +124,30 @@ def huber_value_loss(value, target, delta, weight):
     return weighted_mean(optax.huber_loss(value, target, delta=delta), weight)
 
 
+def smoothness_penalty(sc: Scenario, logits_of, obs, mask, weight, key, k: float):
+    """SA-PPO's regulariser: mean over present AVs of KL(pi(s) || pi(s + delta)), delta the MAD
+    attack's worst perturbation within K sigma of each AV's normalised observation ``obs``
+    [..., A, N, 5] (``logits_of``: the policy's logits of a normalised observation). The
+    perturbation is searched on the observation in physical units (``attack.pgd``) and is a
+    constant for the gradient."""
+    scale = jnp.asarray((1.0,) + tuple(sc.obs_range), obs.dtype)
+    lead = obs.shape[:-3]
+    flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
+    keys = jax.random.split(key, int(np.prod(lead)) if lead else 1)
+
+    def one(key, o, m):  # one environment's decision: o [A, N, 5] normalised
+        phys = o * scale
+        present = o[:, 0, 0] > 0
+        clean = jax.lax.stop_gradient(masked_logits(logits_of(o), m))
+        f = lambda x: attack.kl(clean, masked_logits(logits_of(normalise(sc, x)), m), m)  # noqa: E731
+        delta = jax.lax.stop_gradient(attack.pgd(sc, key, phys, present, k, f, sc.attack_steps))
+        attacked = normalise(sc, attack.apply(phys, delta))
+        return attack.kl(masked_logits(logits_of(o), m), masked_logits(logits_of(attacked), m), m)
+
+    kls = jax.vmap(one)(keys, flat(obs), flat(mask))  # [M, A]
+    return weighted_mean(kls, flat(weight))
+
+
 def make_update(cfg: PPOConfig, env_params: Scenario):
     """(network, optimizer, init(key) -> RunnerState, update(runner, scenario) -> (runner, metrics)),
     both jitted."""
@@ -131,7 +166,7 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
         params = net.init(k_net, init_obs(env_params))
         return reset(k_run, params, tx.init(params))
 
-    def loss_fn(params, batch, ent_coef):
+    def loss_fn(params, batch, ent_coef, key):
         t, adv, target = batch
         logits, value = net.apply(params, t.obs)
         logits = masked_logits(logits, t.mask)
@@ -144,8 +179,13 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
         ent = weighted_mean(entropy(logits, t.mask), w)
         total = pg + cfg.vf_coef * vf - ent_coef * ent
         approx_kl = weighted_mean((jnp.exp(logp - t.logp) - 1) - (logp - t.logp), w)
-        return total, {"policy_loss": pg, "value_loss": vf, "entropy": ent,
-                       "approx_kl": approx_kl}
+        stats = {"policy_loss": pg, "value_loss": vf, "entropy": ent, "approx_kl": approx_kl}
+        if cfg.smooth_coef > 0:
+            smooth = smoothness_penalty(env_params, lambda o: net.apply(params, o)[0], t.obs,
+                                        t.mask, w, key, cfg.smooth_k)
+            total = total + cfg.smooth_coef * smooth
+            stats["smoothness"] = smooth
+        return total, stats
 
     def update(runner: RunnerState, scenario: Scenario):
         runner, ro = rollout(runner, scenario)
@@ -166,14 +206,17 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
                 to_minibatches, (ro.traj._replace(episode={}), ro.advantages, ro.targets)
             )
 
-            def minibatch(carry, batch):
+            def minibatch(carry, batch_key):
                 params, opt_state = carry
+                batch, k_smooth = batch_key
                 (_, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                    params, batch, cfg.entropy_weight(runner.update))
+                    params, batch, cfg.entropy_weight(runner.update), k_smooth)
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), stats
 
-            (params, opt_state), stats = jax.lax.scan(minibatch, (params, opt_state), data)
+            keys = jax.random.split(jax.random.fold_in(key, 1), cfg.num_minibatches)
+            (params, opt_state), stats = jax.lax.scan(minibatch, (params, opt_state),
+                                                      (data, keys))
             return (params, opt_state, key), stats
 
         key, k_epochs = jax.random.split(runner.key)
