@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: run test test-all bench results clean
+.PHONY: run test test-all bench results robustness clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,16 @@ results: $(VENV)/.installed
 	mkdir -p results
 	cp runs/results/REPORT.md runs/results/summary.json runs/results/runs.json \
 	   runs/results/curves.json runs/results/mpc.json runs/results/*.png results/
+
+# What results/robustness holds: the four learners at K_target 5 under every attack kind and
+# target at K = 5 (the robustness preset restricted to K = 5; without --eval-k also K = 3 and 1).
+# Its trials are the results preset's runs plus Ad-MAPPO: copy runs/results/trials/* into
+# runs/robustness/trials/ first to reuse them.
+robustness: $(VENV)/.installed
+	$(BIN)/camappo reproduce --preset robustness --out runs/robustness --eval-k 5
+	mkdir -p results/robustness
+	cp runs/robustness/REPORT.md runs/robustness/summary.json runs/robustness/runs.json \
+	   runs/robustness/preset.json runs/robustness/*.png results/robustness/
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .jax_cache

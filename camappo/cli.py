@@ -123,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "cluster)")
     p_rep.add_argument("--cpus-per-trial", type=_positive_int, default=None,
                        help="Ray resources per trial (default: this machine's cores)")
+    p_rep.add_argument("--eval-k", type=float, nargs="+", default=None, metavar="K",
+                       help="evaluate at these K only (default: the preset's); rerunning with "
+                            "more K adds their evaluations to the finished trials")
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
                             "cores (2 finishes a grid ~1.3x sooner on 2 cores; default 1)")
@@ -320,7 +323,7 @@ def _reproduce(args) -> int:
     out = args.out or f"runs/{args.preset}"
     result = reproduce(args.preset, out, args.executor,
                        cpus_per_trial=getattr(args, "cpus_per_trial", None),
-                       jobs=getattr(args, "jobs", 1))
+                       jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None))
     print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/REPORT.md")
     return 1 if result["failures"] else 0
 

@@ -45,6 +45,15 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
     with pytest.raises(ScenarioError, match=changed):
         Run(cfg(ppo=dataclasses.replace(TINY, learning_rate=1e-3)), out, resume=True,
             progress=False)
+    # a field added since the run was recorded (absent from its config.json) means its default:
+    # the run resumes; set to another value, it is refused
+    conf = json.load(open(f"{out}/config.json"))
+    del conf["train"]["ppo"]["smooth_coef"], conf["scenario"]["attack_kind"]
+    with open(f"{out}/config.json", "w") as f:
+        json.dump(conf, f)
+    with pytest.raises(ScenarioError, match=r"ppo\.smooth_coef: 0\.0 in the run, 0\.5 now"):
+        Run(cfg(ppo=dataclasses.replace(TINY, smooth_coef=0.5)), out, resume=True,
+            progress=False)
     last = Run(cfg(), out, resume=True, progress=False).train()
     updates = [l["update"] for l in lines(f"{out}/metrics.jsonl")]
     assert updates == [1, 2, 3, 4, 5] and last["update"] == 5

@@ -229,7 +229,10 @@ def plot_obs_sweep(trials, path: str) -> bool:
         tr = t["conf"]["train"]
         if tr["algo"] != "mappo" or not t["evals"] or t["obs_vehicles"] in points:
             continue
-        points[t["obs_vehicles"]] = min(t["evals"], key=lambda e: e["k"])["results"]["ideal"]
+        with_ideal = [e for e in t["evals"] if "ideal" in e["results"]]
+        if not with_ideal:
+            continue
+        points[t["obs_vehicles"]] = min(with_ideal, key=lambda e: e["k"])["results"]["ideal"]
         steps[t["obs_vehicles"]] = tr["ppo"]["total_env_steps"]
     if len(points) < 2:
         return False

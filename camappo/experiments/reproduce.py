@@ -34,6 +34,7 @@ import concurrent.futures
 import dataclasses
 import datetime
 import json
+import math
 import multiprocessing
 import os
 import signal
@@ -485,9 +486,10 @@ def planner_row(out: str, preset: Preset, progress: bool = True) -> None:
 
 def reproduce(preset_name: str, out: str, executor: str = "local",
               progress: bool = True, cpus_per_trial: int | None = None,
-              jobs: int = 1) -> dict[str, Any]:
+              jobs: int = 1, eval_ks: tuple[float, ...] | None = None) -> dict[str, Any]:
     """Run (or resume) the preset's grid into ``out`` and write its report; ``jobs`` trials at a
-    time with the local executor, each pinned to its share of the cores."""
+    time with the local executor, each pinned to its share of the cores; ``eval_ks`` replaces
+    the preset's evaluation K (preset.json records what ran)."""
     if preset_name not in PRESETS:
         raise ScenarioError(f"preset={preset_name!r} is invalid: allowed {', '.join(PRESETS)}")
     if executor not in EXECUTORS:
@@ -498,6 +500,11 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
         raise ScenarioError(f"jobs={jobs} is invalid with executor={executor!r}: the ray "
                             "executor sizes its trials with cpus_per_trial")
     preset = PRESETS[preset_name]
+    if eval_ks is not None:
+        ks = tuple(float(k) for k in eval_ks)
+        if not ks or not all(math.isfinite(k) and k >= 0 for k in ks):
+            raise ScenarioError(f"eval_ks={eval_ks!r} is invalid: one or more finite K >= 0")
+        preset = dataclasses.replace(preset, eval_ks=ks)
     trials = grid(preset)
     from camappo.experiments.train import require_same_config
 

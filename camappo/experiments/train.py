@@ -345,10 +345,18 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
     try:
         with open(path) as f:
             stored = json.load(f)
-        # A scenario field added after the run was trained has a default that keeps the old
-        # behaviour: absent from the run's record means that default.
-        defaults = _as_json(config_record(cfg, Scenario()))["scenario"]
-        stored = {"train": stored["train"], "scenario": {**defaults, **stored["scenario"]}}
+        # A field added after the run was trained has a default that keeps the old behaviour:
+        # absent from the run's record means that default (of the scenario, the learner's
+        # config and TrainConfig).
+        learner = "acktr" if cfg.algo == "maacktr" else "ppo"
+        fresh = dataclasses.replace(cfg, **{learner: type(getattr(cfg, learner))()})
+        defaults = _as_json(config_record(
+            TrainConfig(algo=cfg.algo, k_target=cfg.k_target, **{learner: getattr(fresh, learner)}),
+            Scenario()))
+        train = {**defaults["train"], **stored["train"]}
+        if isinstance(stored["train"].get(learner), dict):
+            train[learner] = {**defaults["train"][learner], **stored["train"][learner]}
+        stored = {"train": train, "scenario": {**defaults["scenario"], **stored["scenario"]}}
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is corrupt: {err!r}") from None
     diff = _differences(stored, _as_json(config_record(cfg, scenario)))
