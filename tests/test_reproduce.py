@@ -79,6 +79,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow  # the local pool (make run uses it); make test-all
 def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, monkeypatch):
     # a sweep point with N = 0 observed vehicles fails inside its worker; the others go on
     tiny2 = rp.dataclasses.replace(TINY, name="tiny2", algos=("mappo", "ad-mappo", "ca-mappo"),

@@ -66,7 +66,8 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
         False, True, False, True, False]
 
 
-@pytest.mark.parametrize("obs_norm", [False, True])
+# Without standardised inputs (not the default) the same round trip runs in make test-all only.
+@pytest.mark.parametrize("obs_norm", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     out = str(tmp_path / "run")
     c = cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(TINY, obs_norm=obs_norm))
