@@ -227,6 +227,10 @@ def test_bad_preset_and_executor_are_named(tmp_path):
             rp.reproduce("quick", str(tmp_path), jobs=jobs)
     with pytest.raises(ScenarioError, match="jobs=2 is invalid with executor='ray'"):
         rp.reproduce("quick", str(tmp_path), executor="ray", jobs=2)
+    for ks in ((), (-1.0,), (float("inf"),)):
+        with pytest.raises(ScenarioError, match="eval_ks=.* is invalid"):
+            rp.reproduce("quick", str(tmp_path / "ks"), eval_ks=ks)
+    assert not (tmp_path / "ks").exists()  # refused before any work
     with pytest.raises(SystemExit) as exit_:  # argparse: "argument --jobs: 0 is invalid"
         cli.main(["reproduce", "--jobs", "0", "--out", str(tmp_path / "x")])
     assert exit_.value.code == 2
