@@ -396,14 +396,17 @@ def report(out: str, progress: bool = True) -> str:
     if os.path.exists(preset_path):
         with open(preset_path) as f:
             preset = json.load(f)
-        lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, {preset['episodes']} "
-                  f"evaluation episodes per scenario, K and seed (keys disjoint from "
-                  f"training's), {preset['ppo_steps']:,} env steps (PPO family), "
+        attacks = ", ".join(("gaussian",) + tuple(preset.get("attacks", ())))
+        lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, evaluated at K = "
+                  f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
+                  f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "
+                  f"disjoint from training's), {preset['ppo_steps']:,} env steps (PPO family), "
                   f"{preset['acktr_steps']:,} (MAACKTR).", ""]
     lines += ["Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where "
-              "one seed gives no spread), then the paper's number. The planner "
-              "row (`camappo plan`, one evaluation stream, Wilson intervals) is the ceiling: it "
-              "acts on the true state, so the attacks do not reach it.", ""]
+              "one seed gives no spread), then the paper's number."
+              + (" The planner row (`camappo plan`, one evaluation stream, Wilson intervals) is "
+                 "the ceiling: it acts on the true state, so the attacks do not reach it."
+                 if os.path.exists(os.path.join(out, "mpc.json")) else ""), ""]
     ks = sorted({r["k"] for r in rows})
     policies = [p for p in ("sample", "greedy") if any(r.get("policy", "sample") == p
                                                        for r in rows)]
