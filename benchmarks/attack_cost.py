@@ -35,7 +35,7 @@ def main() -> None:
         single = name in ev.SINGLE_TARGET and not net.central_critic
         evaluator = run_evaluator(net, "sample", args.episodes, base.horizon, single)
         for kind in ATTACK_KINDS:
-            sc = base.replace(attack_k=args.k, attack_target=ev.SCENARIOS[name], attack_kind=kind)
+            sc = ev.eval_scenario(base, name, args.k, kind)
             jax.block_until_ready(evaluator(jax.random.key(0), params, sc))  # compile
             t0 = time.perf_counter()
             out = jax.block_until_ready(evaluator(jax.random.key(1), params, sc))

@@ -22,11 +22,14 @@ import os
 import sys
 
 from camappo import stats
-from camappo.scenario import ATTACK_KINDS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, ScenarioError
+from camappo.scenario import (
+    ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
+    ScenarioError,
+)
 
-# camappo evaluate --target: the attacked AV(s) and the test scenario each names
-EVAL_TARGETS = {"first-straight": "attack-first", "second-straight": "attack-second",
-                "random": "attack-random", "all": "attack-all"}
+# camappo evaluate --target: the attacked AV(s), and the test scenario that attacks them
+EVAL_TARGETS = {ATTACK_TARGETS[code]: name for name, code in TEST_SCENARIOS.items()
+                if name != "ideal"}
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:

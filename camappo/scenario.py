@@ -32,6 +32,11 @@ ATTACK_TARGETS: tuple[str, ...] = ("none", "first-straight", "second-straight", 
 TRAIN_ATTACK_TARGETS: tuple[str, ...] = ("first-straight", "second-straight", "either-straight",
                                          "random", "all", "all-or-none")
 PAPER_TRAIN_ATTACK = TRAIN_ATTACK_TARGETS[0]  # the paper's numbers are for this one only
+# Test scenarios of the evaluation: the paper's three (Section 5.2), then the attack on one AV
+# drawn at random and on every AV; each names its attack target.
+TEST_SCENARIOS: dict[str, int] = {"ideal": ATTACK_NONE, "attack-first": ATTACK_FIRST,
+                                  "attack-second": ATTACK_SECOND, "attack-random": ATTACK_RANDOM,
+                                  "attack-all": ATTACK_ALL}
 # Attack kinds (camappo.sim.attack): drawn from a key alone, or adaptive (need the victim).
 ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic")
 ADAPTIVE_ATTACKS: tuple[str, ...] = ("mad", "critic")
@@ -149,8 +154,9 @@ class Scenario:
     attack_absent_rows: bool = static(False)  # decision: padding rows (presence 0) stay zero
     attack_kind: str = static("gaussian")  # one of ATTACK_KINDS; gaussian is Eq. 13
     attack_steps: int = static(3)  # projected-gradient steps of the adaptive attacks
-    # ^ decision: 3 steps hurt about as much as 10 (MAPPO, K = 5, first straight, 1,000
-    #   episodes: success 0.189 vs 0.177) at a third of the cost
+    # ^ decision: 3 steps hurt about as much as 10 (MAPPO seed 0 of results/, K = 5, first
+    #   straight, 1,000 episodes: success 0.203 vs 0.180, overlapping Wilson intervals) at a
+    #   third of the gradient steps
     attack_k: float = 0.0  # dynamic: noise intensity K >= 0
     attack_target: int | str = ATTACK_NONE  # dynamic: index into ATTACK_TARGETS (or its name)
 

@@ -92,6 +92,14 @@ def _victim(sc):
     return lambda o: net.apply(params, o)
 
 
+def _masked(victim, mask):
+    """The victim as the attacks see it: impossible actions masked out of its logits."""
+    def f(o):
+        logits, values = victim(o)
+        return jnp.where(mask, logits, -1e9), values
+    return f
+
+
 def _physical_obs(sc, seed):
     state = _merge.reset_state(jax.random.key(seed), sc)
     return _merge.physical_rows(state, None, sc), _merge.action_mask(state, sc)
@@ -100,7 +108,7 @@ def _physical_obs(sc, seed):
 def _delta(sc, kind, key, obs, attacked, k, mask):
     s = sc.replace(attack_kind=kind)
     if kind in ("mad", "critic"):
-        return attack.adaptive(s, key, obs, attacked, k, _victim(sc), mask) - obs
+        return attack.adaptive(s, key, obs, attacked, k, _masked(_victim(sc), mask), mask) - obs
     return attack.perturb(s, key, obs, attacked, k) - obs
 
 

@@ -228,11 +228,11 @@ def test_smoothness_regulariser_measures_the_worst_kl_in_the_box():
     w = (obs[..., 0, 0] > 0).astype(jnp.float32)
     params = jax.tree_util.tree_map(lambda x: 6.0 * x, net.init(jax.random.key(1), obs[0]))
     logits_of = lambda o: net.apply(params, o)[0]  # noqa: E731
-    penalty = lambda k: float(ppo.smoothness_penalty(sc, logits_of, obs, mask, w,  # noqa: E731
-                                                     jax.random.key(0), k))
+    clean = jnp.where(mask, logits_of(obs), -1e9)
+    penalty = lambda k: float(ppo.smoothness_penalty(  # noqa: E731
+        sc, logits_of, obs, clean, mask, w, jax.random.key(0), k))
     noise = jax.vmap(lambda key, p: attack.uniform_noise(sc, key, p, p[:, 0, 0] > 0, 2.0))(
         keys, phys)
-    clean = jnp.where(mask, logits_of(obs), -1e9)
     noisy = jnp.where(mask, logits_of(normalise(sc, attack.apply(phys, noise))), -1e9)
     uniform_kl = float(jnp.sum(attack.kl(clean, noisy, mask) * w) / jnp.sum(w))
     assert penalty(1e-4) < 1e-3 and penalty(2.0) > 2 * uniform_kl > 0

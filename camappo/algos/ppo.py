@@ -124,27 +124,28 @@ def huber_value_loss(value, target, delta, weight):
     return weighted_mean(optax.huber_loss(value, target, delta=delta), weight)
 
 
-def smoothness_penalty(sc: Scenario, logits_of, obs, mask, weight, key, k: float):
+def smoothness_penalty(sc: Scenario, logits_of, obs, logits, mask, weight, key, k: float):
     """SA-PPO's regulariser: mean over present AVs of KL(pi(s) || pi(s + delta)), delta the MAD
     attack's worst perturbation within K sigma of each AV's normalised observation ``obs``
-    [..., A, N, 5] (``logits_of``: the policy's logits of a normalised observation). The
-    perturbation is searched on the observation in physical units (``attack.pgd``) and is a
-    constant for the gradient."""
+    [..., A, N, 5]. ``logits``: the policy's masked logits on ``obs`` (the loss's, so the clean
+    side costs no second forward pass); ``logits_of``: the policy's raw logits of a normalised
+    observation. The perturbation is searched on the observation in physical units
+    (``attack.pgd``) and is a constant for the gradient."""
     scale = jnp.asarray((1.0,) + tuple(sc.obs_range), obs.dtype)
     lead = obs.shape[:-3]
     flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
     keys = jax.random.split(key, int(np.prod(lead)) if lead else 1)
 
-    def one(key, o, m):  # one environment's decision: o [A, N, 5] normalised
+    def one(key, o, lg, m):  # one environment's decision: o [A, N, 5] normalised
         phys = o * scale
         present = o[:, 0, 0] > 0
-        clean = jax.lax.stop_gradient(masked_logits(logits_of(o), m))
+        clean = jax.lax.stop_gradient(lg)
         f = lambda x: attack.kl(clean, masked_logits(logits_of(normalise(sc, x)), m), m)  # noqa: E731
         delta = jax.lax.stop_gradient(attack.pgd(sc, key, phys, present, k, f, sc.attack_steps))
         attacked = normalise(sc, attack.apply(phys, delta))
-        return attack.kl(masked_logits(logits_of(o), m), masked_logits(logits_of(attacked), m), m)
+        return attack.kl(lg, masked_logits(logits_of(attacked), m), m)
 
-    kls = jax.vmap(one)(keys, flat(obs), flat(mask))  # [M, A]
+    kls = jax.vmap(one)(keys, flat(obs), flat(logits), flat(mask))  # [M, A]
     return weighted_mean(kls, flat(weight))
 
 
@@ -182,7 +183,7 @@ def make_update(cfg: PPOConfig, env_params: Scenario):
         stats = {"policy_loss": pg, "value_loss": vf, "entropy": ent, "approx_kl": approx_kl}
         if cfg.smooth_coef > 0:
             smooth = smoothness_penalty(env_params, lambda o: net.apply(params, o)[0], t.obs,
-                                        t.mask, w, key, cfg.smooth_k)
+                                        logits, t.mask, w, key, cfg.smooth_k)
             total = total + cfg.smooth_coef * smooth
             stats["smoothness"] = smooth
         return total, stats

@@ -19,18 +19,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from camappo import stats
+from camappo.algos.actor_critic import masked_logits
 from camappo.envs import merge
 from camappo.scenario import (
-    ADAPTIVE_ATTACKS, ATTACK_ALL, ATTACK_FIRST, ATTACK_KINDS, ATTACK_NONE, ATTACK_RANDOM,
-    ATTACK_SECOND, Scenario, ScenarioError,
+    ADAPTIVE_ATTACKS, ATTACK_KINDS, TEST_SCENARIOS, Scenario, ScenarioError,
 )
 from camappo.sim import attack, observation
 
-# Test scenarios: the paper's three (Section 5.2), then the attack on one AV drawn at random and
-# on every AV. A scenario's index seeds its episodes: every attack kind and K of one scenario
-# starts from the same initial states (paired comparisons).
-SCENARIOS = {"ideal": ATTACK_NONE, "attack-first": ATTACK_FIRST, "attack-second": ATTACK_SECOND,
-             "attack-random": ATTACK_RANDOM, "attack-all": ATTACK_ALL}
+# A scenario's index seeds its episodes: every attack kind and K of one scenario starts from the
+# same initial states (paired comparisons).
+SCENARIOS = TEST_SCENARIOS
 PAPER_SCENARIOS = ("ideal", "attack-first", "attack-second")
 EVAL_STREAM = 0x5EED_E7A1  # folded into the seed's key: evaluation draws never reuse training's
 TRAIN_STREAM = 0x7EA1_0000
@@ -82,35 +80,53 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
         k_reset, k_run = jax.random.split(key)
         obs, state = merge.reset(k_reset, scenario)
         mask = merge.action_mask(state, scenario)
+        if adaptive:  # the carry holds the clean rows in physical units, attacked per decision
+            obs = merge.physical_rows(state, None, scenario)
+
+        def observe(k_env, state2, seen):
+            if adaptive:
+                return merge.physical_rows(state2, seen, scenario)
+            return merge.observation_of(k_env, state2, seen, scenario)  # as merge.step does
+
+        def policy_input(k, rows, state, mask):
+            """The adaptive attack on the attacked AVs' rows, normalised."""
+            k_att = jax.random.fold_in(k, 1)
+
+            def attacked_rows(rows, attacked, m, index):
+                def against(o):
+                    logits, values = victim(net_params, o)
+                    return masked_logits(logits, m), values
+
+                return attack.adaptive(scenario, k_att, rows, attacked, scenario.attack_k,
+                                       against, m, index)
+
+            if single_target:
+                i = jnp.argmax(state.attacked)
+                one = attacked_rows(rows[i][None], state.attacked[i][None], mask[i][None],
+                                    i[None])
+                rows = rows.at[i].set(one[0])
+            else:
+                rows = attacked_rows(rows, state.attacked, mask, None)
+            return observation.normalise(scenario, rows)
 
         def body(carry, k):
             obs, state, mask, pcarry, alive, ret, speed, length, crashed, success = carry
             k_act, k_env = jax.random.split(k)
-            if adaptive:  # the environment's observation was clean: attack it here
-                rows = merge.physical_rows(state, None, scenario)
-                against = lambda o: victim(net_params, o)  # noqa: E731
-                k_att = jax.random.fold_in(k, 1)
-                if single_target:
-                    i = jnp.argmax(state.attacked)
-                    one = attack.adaptive(scenario, k_att, rows[i][None], state.attacked[i][None],
-                                          scenario.attack_k, against, mask[i][None], i[None])
-                    rows = rows.at[i].set(one[0])
-                else:
-                    rows = attack.adaptive(scenario, k_att, rows, state.attacked,
-                                           scenario.attack_k, against, mask)
-                obs = observation.normalise(scenario, rows)
+            seen_obs = policy_input(k, obs, state, mask) if adaptive else obs
             if stateful:
-                actions, pcarry = act(net_params, k_act, obs, mask, state, pcarry)
+                actions, pcarry = act(net_params, k_act, seen_obs, mask, state, pcarry)
             else:
-                actions = act(net_params, k_act, obs, mask)
-            obs2, state2, _, done, info = merge.step(k_env, state, actions, scenario)
+                actions = act(net_params, k_act, seen_obs, mask)
+            state2, _, done, info, seen = merge.transition(k_env, state, actions, scenario)
+            obs2 = observe(k_env, state2, seen)
             live = alive.astype(jnp.float32)
             ret = ret + live * info["mean_reward"]
             speed = speed + live * info["mean_speed"]
             length = length + alive.astype(jnp.int32)
             crashed = crashed | (alive & info["terminated"])
             success = success | (alive & info["success"])
-            step_out = ({"state": state2, "obs": obs2, "actions": actions, "alive": alive}
+            step_out = ({"state": state2, "actions": actions, "alive": alive,
+                         "obs": observation.normalise(scenario, obs2) if adaptive else obs2}
                         if record else None)
             alive = alive & ~done
             return (obs2, state2, info["action_mask"], pcarry, alive, ret, speed, length,
@@ -124,7 +140,8 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                   "crashed": crashed.astype(jnp.float32),
                   "success": success.astype(jnp.float32)}
         if record:
-            result["trace"] = dict(steps, state0=state, obs0=obs)
+            result["trace"] = dict(steps, state0=state,
+                                   obs0=observation.normalise(scenario, obs) if adaptive else obs)
         return result
 
     on_keys = jax.jit(jax.vmap(one_episode, in_axes=(0, None, None)))
@@ -192,6 +209,15 @@ def check_attack(attack_kind: str, k: float, scenarios=PAPER_SCENARIOS) -> None:
 SINGLE_TARGET = ("attack-first", "attack-second", "attack-random")  # one AV attacked
 
 
+def eval_scenario(base: Scenario, name: str, k: float, attack_kind: str = "gaussian") -> Scenario:
+    """``base`` as the test scenario ``name`` at noise intensity K under ``attack_kind``
+    (validated; the ideal scenario attacks nobody)."""
+    check_attack(attack_kind, k, (name,))
+    ideal = name == "ideal"
+    return base.replace(attack_k=0.0 if ideal else float(k), attack_target=SCENARIOS[name],
+                        attack_kind="gaussian" if ideal else attack_kind)
+
+
 def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: int,
                        scenarios=PAPER_SCENARIOS, attack_kind: str = "gaussian",
                        single_evaluator=None) -> dict[str, dict[str, float]]:
@@ -201,9 +227,7 @@ def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: in
     results = {}
     for name in scenarios:
         run = single_evaluator if single_evaluator and name in SINGLE_TARGET else evaluator
-        ideal = name == "ideal"
-        sc = base.replace(attack_k=0.0 if ideal else float(k), attack_target=SCENARIOS[name],
-                          attack_kind="gaussian" if ideal else attack_kind)
+        sc = eval_scenario(base, name, k, attack_kind)
         key = jax.random.fold_in(eval_key(seed), list(SCENARIOS).index(name))
         results[name] = summarize(jax.device_get(run(key, net_params, sc)))
     return results

@@ -71,16 +71,6 @@ def record_episode(net, params, sc: Scenario, key, greedy: bool = False):
     return np.stack(frames), outcome
 
 
-def scenario_for(base: Scenario, scenario: str, k: float) -> Scenario:
-    """``base`` in one of the three test scenarios at noise intensity ``k`` (validated)."""
-    if scenario not in ev.SCENARIOS:
-        raise ScenarioError(f"scenario={scenario!r} is invalid: allowed {', '.join(ev.SCENARIOS)}")
-    if not (np.isfinite(k) and k >= 0):
-        raise ScenarioError(f"k={k!r} is invalid: noise intensity must be a finite number >= 0")
-    return base.replace(attack_k=float(k) if scenario != "ideal" else 0.0,
-                        attack_target=ev.SCENARIOS[scenario])
-
-
 def render_run(run_dir: str, out: str, scenario: str = "ideal", k: float = 1.0, seed: int = 0,
                greedy: bool = False, fps: int = 5) -> dict:
     """Write the GIF (or MP4, with imageio-ffmpeg installed) of one evaluation episode."""
@@ -91,9 +81,9 @@ def render_run(run_dir: str, out: str, scenario: str = "ideal", k: float = 1.0, 
     ext = os.path.splitext(out)[1].lower()
     if ext not in FORMATS:
         raise ScenarioError(f"out={out!r} is invalid: the file must end in {' or '.join(FORMATS)}")
-    scenario_for(Scenario(), scenario, k)  # bad input fails before the run is loaded
+    ev.eval_scenario(Scenario(), scenario, k)  # bad input fails before the run is loaded
     net, params, conf = load_policy(run_dir)
-    sc = scenario_for(ev.scenario_of(conf), scenario, k)
+    sc = ev.eval_scenario(ev.scenario_of(conf), scenario, k)
     frames, outcome = record_episode(net, params, sc, jax.random.fold_in(ev.eval_key(seed), 99),
                                      greedy)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)

@@ -265,7 +265,8 @@ def plot_speed_trajectories(trials, path: str, k: float) -> bool:
     import matplotlib.pyplot as plt
 
     from camappo.experiments import evaluate as ev
-    from camappo.experiments.render import episode_trace, scenario_for
+    from camappo.experiments.evaluate import eval_scenario
+    from camappo.experiments.render import episode_trace
     from camappo.experiments.train import load_policy
 
     runs = [t for t in trials if t["conf"]["train"]["algo"] in ("mappo", "ca-mappo")
@@ -280,7 +281,7 @@ def plot_speed_trajectories(trials, path: str, k: float) -> bool:
     key = jax.random.fold_in(ev.eval_key(0), 5)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4), sharey=True)
     for ax, name in zip(axes, SCENARIO_ORDER):
-        sc = scenario_for(base, name, k)
+        sc = eval_scenario(base, name, k)
         trace, outcome = episode_trace(net, params, sc, key)
         speeds = np.array([np.asarray(s.traffic.speed)[: sc.max_avs] for s, _ in trace])
         present = np.asarray(trace[0][0].traffic.present)[: sc.max_avs]

@@ -22,15 +22,14 @@ from collections import defaultdict
 from typing import Any
 
 from camappo import stats
-from camappo.scenario import PAPER_TRAIN_ATTACK, ScenarioError
+from camappo.scenario import ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, ScenarioError
 from camappo.util import atomic_write_text
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
 PAPER_TABLE = {1.0: "table3_k1", 3.0: "table4_k3", 5.0: "table5_k5"}
 ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
-SCENARIO_ORDER = ("ideal", "attack-first", "attack-second", "attack-random", "attack-all")
-TARGET_OF = {"ideal": "none", "attack-first": "first-straight",
-             "attack-second": "second-straight", "attack-random": "random", "attack-all": "all"}
+SCENARIO_ORDER = tuple(TEST_SCENARIOS)
+TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()}  # ideal: none
 
 
 _EVALUATORS: dict[tuple, Any] = {}
@@ -90,9 +89,10 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
                       overrides: dict[str, Any] | None = None, progress=None) -> dict[str, Any]:
     """A trained policy on both backends from the same initial states (episode i of either
     starts from the same spawn; ``envs.single.run_episodes``), in one scenario: per metric the
-    two means with t intervals and Welch's interval of their difference (policy transfer from
-    the fast backend, where it was trained, to highway-env). Drawn attacks only: the adaptive
-    ones need the jitted evaluation."""
+    two means with their intervals (``fidelity.agreement``: Wilson for the rates, t for the
+    others) and Welch's interval of their difference (policy transfer from the fast backend,
+    where it was trained, to highway-env). Drawn attacks only: the adaptive ones need the
+    jitted evaluation."""
     from camappo.algos.ppo import numpy_policy
     from camappo.envs import single
     from camappo.experiments import evaluate as ev
@@ -106,10 +106,8 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
                             "adaptive attacks run in the fast backend's jitted evaluation; "
                             "allowed: gaussian, uniform")
     net, params, conf = load_policy(run_dir)
-    base = ev.scenario_of(conf).with_overrides(**(overrides or {}))
-    ideal = scenario == "ideal"
-    sc = base.replace(attack_k=0.0 if ideal else float(k), attack_kind=attack,
-                      attack_target=ev.SCENARIOS[scenario])
+    sc = ev.eval_scenario(ev.scenario_of(conf).with_overrides(**(overrides or {})), scenario, k,
+                          attack)
     play = numpy_policy(net, params, policy == "greedy")
     # evaluation seeds: the stream's seed shifted past anything training draws from
     per = {b: single.run_episodes(b, sc, play, episodes, ev.EVAL_STREAM + seed, progress)

@@ -349,9 +349,8 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
         # absent from the run's record means that default (of the scenario, the learner's
         # config and TrainConfig).
         learner = "acktr" if cfg.algo == "maacktr" else "ppo"
-        fresh = dataclasses.replace(cfg, **{learner: type(getattr(cfg, learner))()})
-        defaults = _as_json(config_record(
-            TrainConfig(algo=cfg.algo, k_target=cfg.k_target, **{learner: getattr(fresh, learner)}),
+        defaults = _as_json(config_record(TrainConfig(
+            algo=cfg.algo, k_target=cfg.k_target, **{learner: type(getattr(cfg, learner))()}),
             Scenario()))
         train = {**defaults["train"], **stored["train"]}
         if isinstance(stored["train"].get(learner), dict):

@@ -31,7 +31,8 @@ from camappo.scenario import (
 )
 from camappo.sim.observation import normalise
 
-# victim(obs_normalised [A, N, 5]) -> (logits [A, 5], values [A])
+# victim(obs_normalised [A, N, 5]) -> (masked logits [A, 5], values [A]): impossible actions
+# carry the policy's large negative logit, so they get no probability
 Victim = Callable[[jnp.ndarray], tuple[jnp.ndarray, jnp.ndarray]]
 
 
@@ -117,7 +118,8 @@ def perturb(sc: Scenario, key, obs, attacked, k, target=None):
 
 
 def kl(logits_p, logits_q, mask):
-    """[A] KL(p || q) of two masked categorical distributions (impossible actions excluded)."""
+    """[A] KL(p || q) of two categorical distributions given by masked logits, summed over the
+    possible actions (``mask``)."""
     lp, lq = jax.nn.log_softmax(logits_p), jax.nn.log_softmax(logits_q)
     return jnp.sum(jnp.where(mask, jnp.exp(lp) * (lp - lq), 0.0), axis=-1)
 
@@ -126,10 +128,9 @@ def objective(sc: Scenario, kind: str, victim: Victim, obs, mask):
     """f(perturbed physical obs) -> [A], what the adaptive attack ``kind`` maximises per AV:
     mad, the KL between the victim's clean and perturbed action distributions; critic, minus the
     victim's value."""
-    masked = lambda logits: jnp.where(mask, logits, -1e9)
     if kind == "mad":
-        clean = jax.lax.stop_gradient(masked(victim(normalise(sc, obs))[0]))
-        return lambda o: kl(clean, masked(victim(normalise(sc, o))[0]), mask)
+        clean = jax.lax.stop_gradient(victim(normalise(sc, obs))[0])
+        return lambda o: kl(clean, victim(normalise(sc, o))[0], mask)
     if kind == "critic":
         return lambda o: -victim(normalise(sc, o))[1]
     raise ValueError(f"attack_kind={kind!r} is not adaptive; adaptive: {ADAPTIVE_ATTACKS}")
@@ -144,16 +145,14 @@ def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None):
     AV's perturbation is the same whether the rows of the others are given or not. Returns
     delta [A, N, 4] (zero outside the attacked rows)."""
     alpha = 2.5 * box(sc, k, obs.dtype) / steps
-    total = lambda d: jnp.sum(jnp.where(attacked, f(apply(obs, d)), 0.0))
-    value_and_grad = jax.value_and_grad(total)
+    grad = jax.grad(lambda d: jnp.sum(jnp.where(attacked, f(apply(obs, d)), 0.0)))
 
     def per_av(d):
         return jnp.where(attacked, f(apply(obs, d)), -jnp.inf)
 
     def body(carry, _):
         d, best_d, best_v = carry
-        _, g = value_and_grad(d)
-        d = project(sc, d + alpha * jnp.sign(g), obs, attacked, k)
+        d = project(sc, d + alpha * jnp.sign(grad(d)), obs, attacked, k)
         v = per_av(d)
         better = v > best_v
         return (d, jnp.where(better[:, None, None], d, best_d), jnp.maximum(v, best_v)), None
@@ -169,13 +168,8 @@ def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None):
 def adaptive(sc: Scenario, key, obs, attacked, k, victim: Victim, mask, index=None):
     """The observation [A, N, 5] (physical units) under the scenario's adaptive attack.
 
-    ``victim`` maps a normalised observation to the victim's (logits, values); ``mask`` [A, 5]
-    are the actions available now; ``index``: the AV slots of the rows (see ``pgd``)."""
+    ``victim`` maps a normalised observation to the victim's (masked logits, values); ``mask``
+    [A, 5] are the actions available now; ``index``: the AV slots of the rows (see ``pgd``).
+    Rows nobody attacks, and K = 0, get a zero perturbation (the box and the rows mask it)."""
     f = objective(sc, sc.attack_kind, victim, obs, mask)
-    active = jnp.any(attacked) & (k > 0)
-    return jax.lax.cond(
-        active,
-        lambda o: apply(o, pgd(sc, key, o, attacked, k, f, sc.attack_steps, index)),
-        lambda o: o,
-        obs,
-    )
+    return apply(obs, pgd(sc, key, obs, attacked, k, f, sc.attack_steps, index))
