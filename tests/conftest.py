@@ -1,7 +1,7 @@
 import os
 
-# Tests run tiny programs, so XLA's compile time dominates them: the lowest LLVM optimisation
-# level compiles ~40% faster (measured on the training tests) and runs them no slower to notice.
+# Tests run tiny programs, so XLA's compile time dominates them: at the lowest LLVM optimisation
+# level the training tests took 200 s instead of 329 s (compiling and running, one core).
 # Set before JAX starts; the spawned workers of the reproduction tests inherit it.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
