@@ -78,6 +78,18 @@ def test_curriculum_rule():
         CurriculumConfig(k_step=-1.0)
 
 
+def test_default_curriculum_reaches_k_target_in_five_raises_from_zero():
+    from camappo.algos.curriculum import default_curriculum
+
+    for k_target in (1.0, 3.0, 5.0):
+        c = Curriculum(default_curriculum(k_target))
+        assert c.k == 0.0  # noise-free at first, so even K_target 1 is a curriculum
+        ks = [c.update(float(r)) for r in range(6)]
+        # 3 / 5 added five times is 2.9999999999999996 in floating point: K_target is reached
+        assert ks[4] == ks[5] == k_target and ks[3] < k_target
+        assert ks[0] == pytest.approx(k_target / 5)
+
+
 def test_config_is_validated():
     with pytest.raises(ScenarioError, match="num_minibatches"):
         ppo.PPOConfig(num_envs=6, num_minibatches=4)

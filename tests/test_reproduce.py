@@ -128,39 +128,6 @@ def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, m
                       for r in records]
 
 
-def test_ca_mappo_with_k0_at_k_target_is_a_copy_of_its_identical_ad_mappo_twin(tmp_path):
-    from camappo.experiments.summary import rows_of, timing_table
-    from camappo.experiments.train import Run
-
-    pair = rp.dataclasses.replace(TINY, algos=("ad-mappo", "ca-mappo"))
-    ca = rp.Trial("ca-mappo", 1.0, 0)
-    assert rp.ad_twin(ca, pair) == rp.Trial("ad-mappo", 1.0, 0)
-    assert rp.ad_twin(rp.Trial("ca-mappo", 3.0, 0), pair) is None  # K0 = 1 < 3: a curriculum
-    assert rp.ad_twin(rp.Trial("ad-mappo", 1.0, 0), pair) is None
-    assert rp.ad_twin(ca, rp.PRESETS["results"]) is None  # no Ad-MAPPO in that grid
-    root = str(tmp_path / "grid")
-    rp.run_trial(ca, root, pair, progress=False)  # trains the twin first, then copies it
-    run = os.path.join(root, "trials", ca.name)
-    twin = os.path.join(root, "trials", "ad-mappo_k1_s0")
-    assert os.path.exists(os.path.join(twin, "done.json"))
-    cfg = json.load(open(os.path.join(run, "config.json")))
-    assert cfg["same_as"] == "ad-mappo_k1_s0" and cfg["train"]["algo"] == "ca-mappo"
-    assert cfg["train"]["curriculum"]["k0"] == cfg["train"]["curriculum"]["k_target"] == 1.0
-    # the claim behind the copy: training CA-MAPPO for real gives the same policy, bit for bit
-    real = str(tmp_path / "real")
-    Run(rp.train_config(ca, pair), real, progress=False).train()
-    policy = open(os.path.join(run, "policy.msgpack"), "rb").read()
-    assert open(os.path.join(real, "policy.msgpack"), "rb").read() == policy
-    drop = ("wall_s", "steps_per_s", "test_reward")
-    lines = [[{k: v for k, v in json.loads(l).items() if k not in drop} for l in open(p)]
-             for p in (os.path.join(run, "metrics.jsonl"), os.path.join(real, "metrics.jsonl"))]
-    assert lines[0] == lines[1]
-    ev = json.load(open(os.path.join(run, "eval_k1_sample.json")))
-    rows = rows_of(run, ev)
-    assert {r["algo"] for r in rows} == {"ca-mappo"} and rows[0]["train_wall_s"] is None
-    assert "not trained: a copy of ad-mappo_k1_s0" in timing_table(rows)
-
-
 def test_invocation_time_is_kept_between_trials_too(tmp_path):
     invocation = rp._Invocation(str(tmp_path), trials=3, jobs=2, heartbeat_s=0.05)
     time.sleep(0.5)  # a long trial, with no trial finishing
@@ -374,3 +341,22 @@ def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     assert {(r["attack"], r["target"]) for r in rows} >= {
         ("mad", "all"), ("mad", "first-straight"), ("gaussian", "none"), ("gaussian", "all")}
     assert "## Robustness: success rate under each attack" in open(tmp_path / "REPORT.md").read()
+
+
+def test_an_archived_copy_of_an_identical_run_reports_no_training_time(tmp_path):
+    # grids made before K0 = 0 hold CA-MAPPO runs copied from their identical Ad-MAPPO twin
+    from camappo.experiments.summary import rows_of, timing_table
+
+    run = tmp_path / "ca-mappo_k1_s0"
+    run.mkdir()
+    train = {"algo": "ca-mappo", "k_target": 1.0, "seed": 0, "train_attack": "first-straight"}
+    (run / "config.json").write_text(json.dumps({"train": train, "same_as": "ad-mappo_k1_s0"}))
+    (run / "metrics.jsonl").write_text(json.dumps(
+        {"env_steps": 4096, "wall_s": 12.5, "steps_per_s": 327.7}) + "\n")
+    evaluation = {"k": 1.0, "policy": "sample",
+                  "results": {"ideal": {"episodes": 10, "success_rate": 0.7}}}
+    rows = rows_of(str(run), evaluation)
+    assert rows[0]["train_wall_s"] is None and rows[0]["same_as"] == "ad-mappo_k1_s0"
+    assert rows[0]["success_rate"] == 0.7 and rows[0]["train_env_steps"] == 4096
+    assert timing_table(rows).splitlines()[-1] == (
+        "| ca-mappo_k1_s0 | 4,096 | not trained: a copy of ad-mappo_k1_s0 (identical) | – |")

@@ -59,9 +59,9 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
     assert updates == [1, 2, 3, 4, 5] and last["update"] == 5
     # the curriculum tested at updates 2 and 4 and K never left [K0, K_target]
     ks = [l["k"] for l in lines(f"{out}/metrics.jsonl")]
-    assert all(1.0 <= k <= 3.0 for k in ks)
-    # the first test is always a new best: the updates after it train at K0 + dK = 2
-    assert ks[:3] == [1.0, 1.0, 2.0] and ks[3] == 2.0
+    assert all(0.0 <= k <= 3.0 for k in ks)
+    # the first test is always a new best: the updates after it train at K0 + dK = 0 + 3 / 5
+    assert ks[:4] == pytest.approx([0.0, 0.0, 0.6, 0.6])  # K is logged as float32
     assert [l["test_reward"] is not None for l in lines(f"{out}/metrics.jsonl")] == [
         False, True, False, True, False]
 
@@ -287,7 +287,9 @@ def test_curriculum_settings_from_the_command_line():
     assert (c.curriculum_config().k0, c.curriculum_config().k_step) == (0.0, 0.5)
     assert c.curriculum_config().k_target == 5.0
     assert (c.test_every, c.test_policy) == (20, "sample")
-    assert config_from_args("ca-mappo", 5.0).curriculum_config().k0 == 1.0
+    # the default: K0 = 0 and five raises of dK = K_target / 5, so K_target 1 moves too
+    default = config_from_args("ca-mappo", 1.0).curriculum_config()
+    assert (default.k0, default.k_step, default.k_target) == (0.0, 0.2, 1.0)
     with pytest.raises(ScenarioError, match="k_stp"):
         config_from_args("ca-mappo", 5.0, curriculum=["k_stp=1"])
     with pytest.raises(ScenarioError, match="only ca-mappo"):
@@ -302,7 +304,7 @@ def test_config_json_records_the_curriculum_in_force():
     # the defaults are written out resolved, so a later change of defaults cannot reinterpret
     # an old run; an override shows up as given; other algorithms record none
     assert TrainConfig(algo="ca-mappo", k_target=5.0).to_dict()["curriculum"] == {
-        "k0": 1.0, "k_step": 1.0, "k_target": 5.0}
+        "k0": 0.0, "k_step": 1.0, "k_target": 5.0}
     c = config_from_args("ca-mappo", 3.0, curriculum=["k0=0.5", "k_step=0.5"])
     assert c.to_dict()["curriculum"] == {"k0": 0.5, "k_step": 0.5, "k_target": 3.0}
     assert TrainConfig(algo="ad-mappo", k_target=3.0).to_dict()["curriculum"] is None

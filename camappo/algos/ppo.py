@@ -57,6 +57,11 @@ class PPOConfig(RolloutConfig):
     default: relative speeds reach the network divided by 80 m/s, and with standardised inputs
     CA-MAPPO K_target 5 keeps 0.83 / 0.78 / 0.72 success where it kept 0.72 / 0.70 / 0.64 without
     (README, "Standardised network inputs"). MAACKTR keeps False (K-FAC registers dense layers)."""
+    value_norm: bool = True
+    """The critic learns standardised returns (RolloutConfig.value_norm, Yu et al. 2022's
+    ValueNorm). On by default: over three seeds MAPPO's noise-free success rose from 0.930 to
+    0.942 sampled and 0.950 greedy, and 0.05-0.07 under attack (docs/experiments.md,
+    2026-12-16 evening). MAACKTR keeps False (K-FAC registers dense layers only)."""
     learning_rate: float = 5e-4
     """Adam step size (at the start; see anneal_lr)."""
     anneal_lr: bool = True

@@ -6,8 +6,7 @@ the three test scenarios at every evaluation K (cached next to the run) and, wit
 written atomically, is marked finished by ``DIR/trials/<name>/done.json``. Rerunning the same
 command skips finished trials and resumes the interrupted one; a trial that fails is recorded in
 ``DIR/failures.json`` and the others go on. At the end ``report`` rebuilds ``DIR/summary.json``,
-``DIR/REPORT.md`` and the figures from the run directories alone. A CA-MAPPO trial whose
-curriculum cannot move (K0 = K_target) is a copy of its Ad-MAPPO twin's run (``ad_twin``).
+``DIR/REPORT.md`` and the figures from the run directories alone.
 
 The grid (``paper``): MAPPO and MAACKTR without noise, Ad-MAPPO and CA-MAPPO at K_target in
 {1, 3, 5}, three seeds; evaluations at K in {1, 3, 5}; the observation-size sweep of Fig. 3
@@ -45,7 +44,7 @@ import traceback
 from typing import Any
 
 from camappo.scenario import PAPER_TRAIN_ATTACK, Scenario, ScenarioError
-from camappo.util import atomic_write_bytes, atomic_write_text
+from camappo.util import atomic_write_text
 
 EXECUTORS = ("local", "ray")
 
@@ -171,40 +170,6 @@ def trial_scenario(trial: Trial):
     return Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
 
 
-def ad_twin(trial: Trial, preset: Preset) -> Trial | None:
-    """The Ad-MAPPO trial of the grid that this CA-MAPPO trial is identical to, if any.
-
-    With K0 = K_target (the default K0 is min(1, K_target), so at K_target 1) Algorithm 1 cannot
-    move K, and CA-MAPPO trains exactly as Ad-MAPPO of the same seed: the same training stream
-    at K_target throughout (its curriculum tests draw from their own keys and change nothing).
-    The grid then copies the Ad-MAPPO run instead of training it again (tested: the copy's
-    policy is bit-identical to a trained one)."""
-    if trial.algo != "ca-mappo" or trial.sweep or "ad-mappo" not in preset.algos:
-        return None
-    cur = train_config(trial, preset).curriculum_config()
-    if cur.k0 < cur.k_target:
-        return None
-    return dataclasses.replace(trial, algo="ad-mappo")
-
-
-def _copy_twin(trial: Trial, twin: Trial, root: str, preset: Preset, progress: bool) -> None:
-    """Make ``trial``'s run directory from its finished Ad-MAPPO twin's (see ``ad_twin``)."""
-    twin_dir = os.path.join(root, "trials", twin.name)
-    if not os.path.exists(os.path.join(twin_dir, "done.json")):
-        run_trial(twin, root, preset, progress)  # one after another: train the twin first
-    run_dir = os.path.join(root, "trials", trial.name)
-    with open(os.path.join(twin_dir, "config.json")) as f:
-        scenario = json.load(f)["scenario"]
-    config = {"train": train_config(trial, preset).to_dict(), "scenario": scenario,
-              "same_as": twin.name}
-    atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(config, indent=2) + "\n")
-    for name in ("metrics.jsonl", "policy.msgpack"):  # the policy last: it marks "trained"
-        with open(os.path.join(twin_dir, name), "rb") as f:
-            atomic_write_bytes(os.path.join(run_dir, name), f.read())
-    if progress:
-        print(f"  {trial.name}: K0 = K_target, identical to {twin.name}: copied", flush=True)
-
-
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and evaluate one trial; returns its done.json record."""
     from camappo.experiments.evaluate import PAPER_SCENARIOS
@@ -215,14 +180,10 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     done_path = os.path.join(run_dir, "done.json")
     finished = os.path.exists(done_path)  # perhaps by another preset sharing the trial
     t0 = time.perf_counter()
-    twin = ad_twin(trial, preset)
     if not finished and not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
-        if twin is not None:
-            _copy_twin(trial, twin, root, preset, progress)
-        else:
-            resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
-            Run(train_config(trial, preset), run_dir, trial_scenario(trial), resume=resume,
-                progress=progress).train()
+        resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
+        Run(train_config(trial, preset), run_dir, trial_scenario(trial), resume=resume,
+            progress=progress).train()
     for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
         for policy in preset.policies:
             evaluate_run(run_dir, k, preset.episodes, policy,
@@ -249,20 +210,6 @@ def _unfinished(trials: list[Trial], root: str, preset: Preset) -> list[Trial]:
         else:
             todo.append(t)
     return todo
-
-
-def _split_copies(trials: list[Trial], preset: Preset) -> tuple[list[Trial], dict[str, list]]:
-    """(trials that can start now, {twin name: copies that must wait for that twin}): a copy
-    (``ad_twin``) whose twin is among ``trials`` must not start before the twin has finished,
-    or two workers would train the twin into the same directory."""
-    names, first, waiting = {t.name for t in trials}, [], {}
-    for t in trials:
-        twin = ad_twin(t, preset)
-        if twin is not None and twin.name in names:
-            waiting.setdefault(twin.name, []).append(t)
-        else:
-            first.append(t)
-    return first, waiting
 
 
 def _cpus() -> list[int] | None:
@@ -337,9 +284,8 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
     def submit(t: Trial) -> None:
         futures[pool.submit(_pool_trial, dataclasses.asdict(t), root, pdict)] = t
 
-    first, waiting = _split_copies(trials, preset)
     try:
-        for t in first:  # in grid order (hardest level first); copies wait for their twin
+        for t in trials:  # in grid order (hardest level first)
             submit(t)
         n = 0
         while futures:
@@ -356,12 +302,6 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
                     failures[trial.name] = f"{type(err).__name__}: {err}"
                     if progress:
                         _say(f"[{n}/{len(trials)}] {trial.name} failed: {failures[trial.name]}")
-                for copy in waiting.pop(trial.name, []):
-                    if trial.name in failures:
-                        failures[copy.name] = f"RuntimeError: its Ad-MAPPO twin {trial.name} failed"
-                        n += 1
-                    else:
-                        submit(copy)
                 invocation.record(len(failures))
     finally:  # on an interrupt, don't wait for queued trials (the running ones resume later)
         pool.shutdown(wait=True, cancel_futures=True)
@@ -390,7 +330,7 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
         raise ScenarioError("executor='ray' needs Ray Tune: pip install 'camappo[ray]' "
                             "(or pip install 'ray[tune]')") from None
     root = os.path.abspath(out)
-    todo, waiting = _split_copies(_unfinished(trials, root, preset), preset)
+    todo = _unfinished(trials, root, preset)
     if not todo:
         return {}
     if not ray.is_initialized():  # RAY_ADDRESS (if set) names a cluster; else a local Ray
@@ -409,14 +349,6 @@ def _run_with_ray(trials: list[Trial], out: str, preset: Preset, progress: bool,
         if result.error is not None:
             name = Trial(**result.config["trial"]).name
             failures[name] = f"{type(result.error).__name__}: {result.error}"
-    for twin, copies in waiting.items():  # after their twins: copies take seconds, done here
-        for copy in copies:
-            try:
-                if twin in failures:
-                    raise RuntimeError(f"its Ad-MAPPO twin {twin} failed")
-                run_trial(copy, root, preset, progress=False)
-            except TRIAL_ERRORS as err:
-                failures[copy.name] = f"{type(err).__name__}: {err}"
     return failures
 
 

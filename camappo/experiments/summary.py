@@ -153,7 +153,8 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
         config = json.load(f)
     train = config["train"]
     timing = training_time(run_dir)
-    if config.get("same_as"):  # a copy of an identical run (reproduce.ad_twin): not trained
+    if config.get("same_as"):  # grids made before K0 = 0 copied a CA-MAPPO run that could not
+        # move its curriculum (K0 = K_target) from its identical Ad-MAPPO twin: not trained
         timing.update(train_wall_s=None, train_steps_per_s=None, same_as=config["same_as"])
     rows = []
     for scenario, r in evaluation["results"].items():

@@ -30,7 +30,7 @@ from flax import serialization
 
 from camappo.algos import acktr, ppo
 from camappo.algos.actor_critic import RunnerState, make_network
-from camappo.algos.curriculum import Curriculum, CurriculumConfig
+from camappo.algos.curriculum import Curriculum, CurriculumConfig, default_curriculum
 from camappo.experiments import evaluate as ev
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS,
@@ -101,8 +101,7 @@ class TrainConfig:
         require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
     def curriculum_config(self) -> CurriculumConfig:
-        base = self.curriculum or CurriculumConfig(k0=min(1.0, self.k_target), k_step=1.0,
-                                                   k_target=self.k_target)
+        base = self.curriculum or default_curriculum(self.k_target)
         return dataclasses.replace(base, k_target=float(self.k_target))
 
     @property
