@@ -343,7 +343,7 @@ def _report(args) -> int:
 
 
 def _summarize(args) -> int:
-    from camappo.experiments.summary import summarize
+    from camappo.experiments.report import summarize
 
     rows = summarize(args.run_dirs, args.k, args.out, args.episodes, tuple(args.policy))
     print(f"wrote {len(rows)} per-seed rows to {args.out}/runs.json, the cells over seeds to "

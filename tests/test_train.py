@@ -120,7 +120,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
             assert cli.main(["evaluate", out] + argv) == 2
             assert message in capsys.readouterr().err
     # summary rows in the results format, the table beside the paper
-    from camappo.experiments.summary import summarize
+    from camappo.experiments.report import summarize
 
     rows = summarize([out, str(tmp_path / "unfinished")], 2.0, str(tmp_path / "res"), episodes=3,
                      policies=("sample",), progress=False)
@@ -136,8 +136,10 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     assert len(cells) == 3 and all(c["seeds"] == [0] and c["success_rate_ci95"] is None
                                    for c in cells)
     md = open(tmp_path / "res" / "summary.md").read()
-    assert "| 2 | mappo | - | ideal | sample | 1 | " in md and "env steps/s" in md
-    assert "± " not in md.split("| 2 | mappo | - | ideal | sample | 1 | ")[1].split("\n")[0]
+    # the same tables as REPORT.md: K = 2 is none of the paper's, so a table of its own
+    assert "## K = 2 (actions sampled from the policy)" in md and "env steps/s" in md
+    row = md.split("| mappo | ideal | 1 | ")[1].split("\n")[0]
+    assert "± " not in row and float(row.split(" ")[0]) == round(rows[0]["success_rate"], 2)
     # an animation of one attacked episode: one frame per decision (plus the start), all one size
     from PIL import Image
 

@@ -30,7 +30,7 @@ import numpy as np
 from camappo import stats
 from camappo.experiments.summary import (
     ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, group, load_paper,
-    rows_of, timing_table, trained_against,
+    evaluate_run, rows_of, timing_table, trained_against,
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
@@ -370,6 +370,64 @@ def curriculum_lines(trials) -> list[str]:
     return lines + [""]
 
 
+def tables_lines(rows, paper: dict[str, Any], ceiling: dict[str, Any] | None = None
+                 ) -> list[str]:
+    """Markdown lines: Table 2 and Tables 3-5 (the four algorithms at each K the rows have, beside
+    the paper's numbers; any other K as a table of its own), per action choice in the rows."""
+    ks = sorted({r["k"] for r in rows})
+    lines: list[str] = []
+    policies = [p for p in ("sample", "greedy") if any(r.get("policy", "sample") == p
+                                                       for r in rows)]
+    how = {"sample": "actions sampled from the policy", "greedy": "greedy actions (argmax)"}
+    for policy in policies:
+        suffix = f" ({how[policy]})"
+        if 1.0 in ks:
+            lines += ["## Table 2: MAPPO trained without noise, tested at K = 1" + suffix, "",
+                      table(rows, 1.0, [("mappo", None)], paper.get("table2_k1", {}), policy,
+                            ceiling), ""]
+        for name, k in PAPER_TABLES.items():
+            if name == "table2_k1" or k not in ks:
+                continue
+            algos = [("mappo", None), ("maacktr", None), ("ad-mappo", k), ("ca-mappo", k)]
+            lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}" + suffix, "",
+                      table(rows, k, algos, paper.get(name, {}), policy, ceiling), ""]
+        for k in ks:
+            if k not in PAPER_TABLES.values():
+                algos = [(a, kt) for a in ALGO_ORDER for kt in sorted(
+                    {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
+                lines += [f"## K = {k:g}" + suffix, "", table(rows, k, algos, {}, policy,
+                                                             ceiling), ""]
+    return lines
+
+
+def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
+              policies: tuple[str, ...] = ("sample", "greedy"), progress: bool = True
+              ) -> list[dict[str, Any]]:
+    """Evaluate finished run directories (any, not only a reproduction's) at K and write
+    ``out/runs.json`` (per seed), ``out/summary.json`` (cells over seeds) and ``out/summary.md``
+    (the same tables as REPORT.md, and the training times)."""
+    rows: list[dict[str, Any]] = []
+    for run_dir in run_dirs:
+        if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
+            if progress:
+                print(f"skip {run_dir}: not finished (no policy.msgpack)")
+            continue
+        for policy in policies:
+            evaluation = evaluate_run(run_dir, k, episodes, policy)
+            rows.extend(rows_of(run_dir, evaluation))
+            if progress:
+                print(f"{run_dir} ({policy}): " + ", ".join(
+                    f"{s} {r['success_rate']:.3f}" for s, r in evaluation["results"].items()))
+    os.makedirs(out, exist_ok=True)
+    atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")
+    lines = ["Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where one "
+             "seed gives no spread), then the paper's number.", ""]
+    lines += tables_lines(rows, load_paper()) + ["## Time", "", timing_table(rows), ""]
+    atomic_write_text(os.path.join(out, "summary.md"), "\n".join(lines))
+    return rows
+
+
 def report(out: str, progress: bool = True) -> str:
     trials = load_trials(out)
     paper = load_paper()
@@ -409,27 +467,7 @@ def report(out: str, progress: bool = True) -> str:
                  "the ceiling: it acts on the true state, so the attacks do not reach it."
                  if os.path.exists(os.path.join(out, "mpc.json")) else ""), ""]
     ks = sorted({r["k"] for r in rows})
-    policies = [p for p in ("sample", "greedy") if any(r.get("policy", "sample") == p
-                                                       for r in rows)]
-    how = {"sample": "actions sampled from the policy", "greedy": "greedy actions (argmax)"}
-    for policy in policies:
-        suffix = f" ({how[policy]})"
-        if 1.0 in ks:
-            lines += ["## Table 2: MAPPO trained without noise, tested at K = 1" + suffix, "",
-                      table(rows, 1.0, [("mappo", None)], paper.get("table2_k1", {}), policy,
-                            ceiling), ""]
-        for name, k in PAPER_TABLES.items():
-            if name == "table2_k1" or k not in ks:
-                continue
-            algos = [("mappo", None), ("maacktr", None), ("ad-mappo", k), ("ca-mappo", k)]
-            lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}" + suffix, "",
-                      table(rows, k, algos, paper.get(name, {}), policy, ceiling), ""]
-        for k in ks:
-            if k not in PAPER_TABLES.values():
-                algos = [(a, kt) for a in ALGO_ORDER for kt in sorted(
-                    {r["k_target"] for r in rows if r["algo"] == a}, key=lambda v: v or 0)]
-                lines += [f"## K = {k:g}" + suffix, "", table(rows, k, algos, {}, policy,
-                                                             ceiling), ""]
+    lines += tables_lines(rows, paper, ceiling)
     lines += robustness_tables(rows)
     lines += robustness_check(rows)
     lines += curriculum_lines(trials)

@@ -1,16 +1,16 @@
-"""Results from run directories: per-seed rows, cells over seeds, a markdown table.
+"""Results from run directories: evaluations cached per run, per-seed rows, cells over seeds.
 
-``camappo summarize RUN_DIR [RUN_DIR ...] --k K --out DIR`` evaluates every finished run that
-has no evaluation at K yet (``camappo evaluate``'s protocol, written into the run directory),
-then writes
+- ``evaluate_run``: one run's evaluation at K (``camappo evaluate``'s protocol), written into the
+  run directory and reused;
+- ``rows_of``: one row per run and scenario (algo, k_target, train_attack, seed, scenario, k,
+  episodes, policy, success_rate, avg_speed, avg_reward, collision_rate, episode_length, each
+  with its within-seed 95% interval: Wilson for rates, t for means) and the training time;
+- ``cells``: the rows of ``summary.json``, one per cell (algo, k_target, train_attack, k,
+  scenario, policy): each metric's mean over seeds with its Student-t 95% interval across seeds
+  (``*_ci95``; null for one seed) and the per-seed values.
 
-- ``DIR/runs.json``: one row per run and scenario (algo, k_target, train_attack, seed,
-  scenario, k, episodes, policy, success_rate, avg_speed, avg_reward, collision_rate,
-  episode_length, each with its within-seed 95% interval: Wilson for rates, t for means);
-- ``DIR/summary.json``: one row per cell (algo, k_target, train_attack, k, scenario, policy),
-  each metric's mean over seeds with its Student-t 95% interval across seeds (``*_ci95``;
-  null for one seed) and the per-seed values;
-- ``DIR/summary.md``: the cells as a table beside the paper's numbers (``paper_tables.json``).
+The markdown tables are written by ``camappo.experiments.report`` only (``report`` for a
+reproduction, ``summarize`` for any run directories).
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from camappo.scenario import ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS,
 from camappo.util import atomic_write_text
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
-PAPER_TABLE = {1.0: "table3_k1", 3.0: "table4_k3", 5.0: "table5_k5"}
 ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
 SCENARIO_ORDER = tuple(TEST_SCENARIOS)
 TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()}  # ideal: none
@@ -234,36 +233,6 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown(rows: list[dict[str, Any]], paper: dict[str, Any]) -> str:
-    """Mean over seeds ± 95% interval across seeds, the paper's number in brackets."""
-
-    def order(key):
-        algo, kt, atk, k, sc = key
-        return (k, ALGO_ORDER.index(algo) if algo in ALGO_ORDER else 99, kt or 0.0, atk or "",
-                SCENARIO_ORDER.index(sc))
-
-    lines = ["| eval K | algorithm | K_target | scenario | actions | seeds | success rate | "
-             "avg. speed [m/s] | avg. reward | collision rate |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for policy in ("sample", "greedy"):
-        groups = group(rows, policy)
-        for key in sorted(groups, key=order):
-            algo, kt, atk, k, sc = key
-            g = groups[key]
-            ref = {} if trained_against(atk) else \
-                paper.get(PAPER_TABLE.get(float(k), ""), {}).get(algo, {}).get(sc, {})
-            values = [cell([r[name] for r in g], ref.get(name)) for name in FIELDS]
-            kt_s = "-" if kt is None else f"{kt:g}{trained_against(atk)}"
-            lines.append(f"| {k:g} | {algo} | {kt_s} | {sc} | {policy} | {len(g)} | "
-                         + " | ".join(values) + " |")
-    lines.append("")
-    lines.append("Mean over seeds ± 95% Student-t interval across seeds (\"—\": one seed, no "
-                 "spread); the paper's number as \"(paper ...)\" (its Tables 3-5, where it has "
-                 "the cell).")
-    lines += ["", timing_table(rows)]
-    return "\n".join(lines) + "\n"
-
-
 def timing_table(rows: list[dict[str, Any]]) -> str:
     lines = ["| run | env steps | training wall time [s] | env steps/s |", "|---|---|---|---|"]
     seen = set()
@@ -280,26 +249,3 @@ def timing_table(rows: list[dict[str, Any]]) -> str:
         lines.append(f"| {r['run']} | {r['train_env_steps']:,} | {r['train_wall_s']:.0f} | "
                      f"{r['train_steps_per_s']:,.0f} |")
     return "\n".join(lines)
-
-
-def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
-              policies: tuple[str, ...] = ("sample", "greedy"), paper_path: str | None = None,
-              progress: bool = True) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
-    for run_dir in run_dirs:
-        if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
-            if progress:
-                print(f"skip {run_dir}: not finished (no policy.msgpack)")
-            continue
-        for policy in policies:
-            evaluation = evaluate_run(run_dir, k, episodes, policy)
-            rows.extend(rows_of(run_dir, evaluation))
-            if progress:
-                best = evaluation["results"]
-                print(f"{run_dir} ({policy}): " + ", ".join(
-                    f"{s} {r['success_rate']:.3f}" for s, r in best.items()))
-    os.makedirs(out, exist_ok=True)
-    atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
-    atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")
-    atomic_write_text(os.path.join(out, "summary.md"), markdown(rows, load_paper(paper_path)))
-    return rows
