@@ -46,8 +46,10 @@ class PPOConfig(RolloutConfig):
     """Environments stepped in parallel (vmapped)."""
     num_steps: int = 64
     """Decisions per environment per rollout (8,192 decisions per update with num_envs)."""
-    total_env_steps: int = 4_000_000
-    """Training budget in environment decisions (about 7 minutes on 2 CPU cores)."""
+    total_env_steps: int = 3_200_000
+    """Training budget in environment decisions: under 10 minutes on one CPU core (MAPPO
+    ~520 s pinned to one core, two runs side by side). 4M gave 0.942 against 0.925 success
+    (one seed, within the seeds' spread) but 615-740 s (docs/experiments.md, 2026-12-16 night)."""
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of the actor and of the critic. 64 x 64 trains 1.6x faster on 2
     cores and is as good for MAPPO, but CA-MAPPO loses ~0.06 success with it (README,

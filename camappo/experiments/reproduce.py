@@ -77,8 +77,8 @@ class Preset:
     attack_targets: tuple[str, ...] = ()
     """Test scenarios of the robustness table (attack-first, attack-second, attack-random,
     attack-all); the Gaussian attack is evaluated in them too."""
-    ppo_steps: int = 4_000_000
-    """Training budget of the PPO family (env decisions)."""
+    ppo_steps: int = 3_200_000
+    """Training budget of the PPO family (env decisions; PPOConfig.total_env_steps)."""
     acktr_steps: int = 2_000_000
     """Training budget of MAACKTR."""
     obs_sweep: tuple[int, ...] = (4, 5, 6, 7, 8, 9, 10)

@@ -1,0 +1,120 @@
+"""A learned adversary against a frozen victim policy (the ``learned`` attack).
+
+PA-AD's split (Sun et al. 2022, "Who Is the Strongest Enemy?"): a *director* learned by RL
+chooses, per attacked AV and decision, the action the victim should be pushed to; an *actor*
+finds the perturbation that does it, by projected gradient ascent of the victim's
+log-probability of that action inside the same box K·σ as every other attack
+(``attack.objective(kind="learned")``, ``attack.pgd``). The director sees what the attacked AV
+sees (its clean observation) and is the project's actor-critic, trained with the project's PPO
+(``ppo.make_update`` with the rollout below) on the negated team reward: it learns which wrong
+action, pushed where, costs the team most. The victim's parameters are fixed; its actions are
+sampled from its policy, as in the evaluations.
+
+``camappo attack RUN_DIR --target T --k K`` trains one director per victim run, target and K
+into ``RUN_DIR/adversary/<target>_k<K>`` (a run directory: config.json, metrics.jsonl,
+checkpoints, policy.msgpack; resumable); ``camappo evaluate RUN_DIR --attack learned`` uses it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from camappo.algos.actor_critic import (
+    ActorCritic, Rollout, RolloutConfig, RunnerState, Transition, gae, log_prob, masked_logits,
+    training_scenario,
+)
+from camappo.envs import wrappers
+from camappo.scenario import Scenario
+from camappo.sim import attack
+from camappo.sim.observation import normalise
+
+
+def goal_actions(director: ActorCritic, director_params, sc: Scenario, rows, mask, key=None):
+    """[.., A] the actions the director pushes the victim to, from the clean physical ``rows``
+    [.., A, N, 5] and the victim's available actions ``mask``: sampled with ``key``, else its
+    most likely choice (the evaluations)."""
+    logits = masked_logits(director.apply(director_params, normalise(sc, rows))[0], mask)
+    return jnp.argmax(logits, -1) if key is None else jax.random.categorical(key, logits)
+
+
+def perturbed(sc: Scenario, key, rows, attacked, mask, goal, victim):
+    """One environment's observation [A, N, 5] (physical units) under the learned attack: the
+    attacked AVs' rows pushed toward ``goal`` [A]. ``victim(obs_normalised) -> (masked logits,
+    values)``."""
+    f = attack.objective(sc, "learned", victim, rows, mask, goal)
+    return attack.apply(rows, attack.pgd(sc, key, rows, attacked, sc.attack_k, f,
+                                         sc.attack_steps))
+
+
+def rollout_against(victim_net: ActorCritic, victim_params):
+    """``rollout_of`` for ``ppo.make_update``: the director's experience against the frozen
+    victim. The director's agents are the attacked AV slots (``Transition.agent``: attacked and
+    present); each is rewarded with minus the team's mean reward of the decision (the
+    learner's training scenario, so its collision weight). The scenario's ``attack_target``
+    and ``attack_k`` say whom it attacks and the box."""
+
+    def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
+        n_av = env_params.max_avs
+        v_reset = jax.vmap(lambda k, p: wrappers.reset(k, p, rows=True), in_axes=(0, None))
+        v_step = jax.vmap(lambda k, s, a, p: wrappers.step(k, s, a, p, rows=True),
+                          in_axes=(0, 0, 0, None))
+        v_mask = jax.vmap(wrappers.action_mask, in_axes=(0, None))
+
+        def agents(env_state):
+            return env_state.env.traffic.present[:, :n_av] & env_state.env.attacked
+
+        def reset(key, params, opt_state) -> RunnerState:
+            sc = training_scenario(cfg, env_params)
+            k_env, k_run = jax.random.split(key)
+            rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
+            return RunnerState(params, opt_state, env_state, rows, v_mask(env_state, sc),
+                               agents(env_state), k_run, jnp.zeros((), jnp.int32))
+
+        def rollout(runner: RunnerState, scenario: Scenario):
+            sc = training_scenario(cfg, scenario)
+
+            def victim(mask):
+                def apply(o):
+                    logits, value = victim_net.apply(victim_params, o)
+                    return masked_logits(logits, mask), value
+                return apply
+
+            def push(key, rows, attacked, mask, goal):
+                return perturbed(sc, key, rows, attacked, mask, goal, victim(mask))
+
+            def env_step(r: RunnerState, _):
+                key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
+                clean = normalise(sc, r.obs)  # r.obs: the clean rows in physical units
+                logits, value = net.apply(r.params, clean)
+                logits = masked_logits(logits, r.mask)
+                goal = jax.random.categorical(k_goal, logits)
+                seen = jax.vmap(push)(jax.random.split(k_pgd, cfg.num_envs), r.obs,
+                                      r.env_state.env.attacked, r.mask, goal)
+                v_logits, _ = victim_net.apply(victim_params, normalise(sc, seen))
+                action = jax.random.categorical(k_act, masked_logits(v_logits, r.mask))
+                rows, env_state, _, done, info = v_step(
+                    jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
+                _, final_value = net.apply(r.params, normalise(sc, info["final_obs"]))
+                reward = -jnp.broadcast_to(info["mean_reward"][:, None], goal.shape)
+                t = Transition(
+                    obs=clean, mask=r.mask, agent=r.agent, action=goal,
+                    logp=log_prob(logits, goal), value=value, reward=reward / cfg.reward_scale,
+                    done=done.astype(jnp.float32), trunc=info["truncated"].astype(jnp.float32),
+                    final_value=final_value, episode=info["episode"],
+                )
+                r = r._replace(env_state=env_state, obs=rows, mask=info["action_mask"],
+                               agent=agents(env_state), key=key)
+                return r, t
+
+            runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
+            _, last_value = net.apply(runner.params, normalise(sc, runner.obs))
+            next_values = jnp.concatenate([traj.value[1:], last_value[None]], axis=0)
+            adv, targets = gae(traj.reward, traj.value, next_values, traj.done[..., None],
+                               traj.final_value, traj.trunc[..., None], cfg.gamma,
+                               cfg.gae_lambda)
+            return runner, Rollout(traj, adv, targets)
+
+        return reset, rollout
+
+    return rollout_of
