@@ -34,9 +34,9 @@ test-all: $(VENV)/.installed-test
 bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json
 
-# What results/ holds: MAPPO, MAACKTR and CA-MAPPO (K_target 5), 3 seeds, evaluated at K = 5
-# and CA-MAPPO trained against the second straight (60-80 minutes on 2 cores, two trials at a
-# time, one core each; rerun to resume). The run directories stay in runs/results.
+# What results/ holds: MAPPO, MAACKTR, Ad-MAPPO and CA-MAPPO (K_target 5), 3 seeds, evaluated
+# at K = 5, and CA-MAPPO trained against the second straight (about 75 minutes on 2 cores, two
+# trials at a time, one core each; rerun to resume). The run directories stay in runs/results.
 results: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset results --out runs/results --jobs 2
 	mkdir -p results
@@ -45,8 +45,8 @@ results: $(VENV)/.installed
 
 # What results/robustness holds: the four learners at K_target 5 under every attack kind and
 # target at K = 5 (the robustness preset restricted to K = 5; without --eval-k also K = 3 and 1).
-# Its trials are the results preset's runs plus Ad-MAPPO: copy runs/results/trials/* into
-# runs/robustness/trials/ first to reuse them.
+# Its trials are the results preset's: copy runs/results/trials/* into runs/robustness/trials/
+# first to reuse them.
 robustness: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset robustness --out runs/robustness --eval-k 5
 	mkdir -p results/robustness

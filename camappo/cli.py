@@ -1,11 +1,12 @@
 """The ``camappo`` command line.
 
     camappo run                  the main job: the quick reproduction into runs/quick
-    camappo simulate [...]       random-policy rollouts: outcomes and throughput
+    camappo simulate [...]       random-policy episodes: outcomes and throughput
     camappo bench [...]          policy steps per second at several batch sizes
     camappo fidelity [...]       does the fast backend match highway-env?
     camappo train --algo A --out DIR [...]   train MAPPO / Ad-MAPPO / CA-MAPPO / MAACKTR
     camappo evaluate RUN_DIR [--k K]         the paper's three test scenarios
+    camappo attack RUN_DIR --target T --k K  train a learned adversary against a run
     camappo summarize RUN_DIR... [--k K]     evaluate runs; results/summary.json and .md
     camappo render RUN_DIR --out ep.gif      an animation of one episode
     camappo reproduce --preset quick|paper   the paper's grid, evaluated, with REPORT.md
@@ -26,6 +27,8 @@ from camappo.scenario import (
     ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
     ScenarioError,
 )
+
+ADVERSARY_STEPS = 1_000_000  # camappo attack's default budget (env decisions)
 
 # camappo evaluate --target: the attacked AV(s), and the test scenario that attacks them
 EVAL_TARGETS = {ATTACK_TARGETS[code]: name for name, code in TEST_SCENARIOS.items()
@@ -55,9 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("run", help="the main job: the quick reproduction (reproduce --preset quick)")
 
-    p_sim = sub.add_parser("simulate", help="random-policy rollouts: outcomes and throughput")
-    p_sim.add_argument("--batch", type=_positive_int, default=256, help="parallel environments")
-    p_sim.add_argument("--steps", type=_positive_int, default=400, help="decisions per env")
+    p_sim = sub.add_parser("simulate", help="random-policy episodes: outcomes and throughput")
+    p_sim.add_argument("--episodes", type=_positive_int, default=1000,
+                       help="episodes played (default 1000)")
     p_sim.add_argument("--seed", type=int, default=0)
     p_sim.add_argument("--json", metavar="PATH", help="also write the statistics as JSON")
     _add_scenario(p_sim)
@@ -102,6 +105,18 @@ def build_parser() -> argparse.ArgumentParser:
                          help="override a field of the learner's config: PPOConfig, or "
                               "ACKTRConfig for maacktr (repeatable)")
     _add_scenario(p_train)
+
+    p_att = sub.add_parser("attack", help="train a learned adversary against a trained run")
+    p_att.add_argument("run_dir", help="the victim's run directory")
+    p_att.add_argument("--target", default="first-straight", metavar="T",
+                       help=f"attacked AV(s): {', '.join(EVAL_TARGETS)}")
+    p_att.add_argument("--k", type=float, default=5.0, help="K of the box K·σ (default 5)")
+    p_att.add_argument("--seed", type=int, default=0)
+    p_att.add_argument("--total-env-steps", type=_positive_int, default=ADVERSARY_STEPS,
+                       help=f"training budget in env decisions (default {ADVERSARY_STEPS:,})")
+    p_att.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p_att.add_argument("--hp", dest="hp_overrides", action="append", default=[],
+                       metavar="FIELD=VALUE", help="override a PPOConfig field (repeatable)")
 
     p_render = sub.add_parser("render", help="a GIF/MP4 of one episode of a trained policy")
     p_render.add_argument("run_dir")
@@ -187,14 +202,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _simulate(args, batch: int, steps: int, seed: int, json_path: str | None) -> int:
+def _simulate(args, episodes: int, seed: int, json_path: str | None) -> int:
     import json
 
     from camappo.experiments.simulate import SimulateConfig, format_report, simulate
     from camappo.util import atomic_write_text, scenario_from_overrides
 
     params = scenario_from_overrides(args.overrides)
-    stats = simulate(params, SimulateConfig(batch=batch, steps=steps, seed=seed))
+    stats = simulate(params, SimulateConfig(episodes=episodes, seed=seed))
     print(format_report(stats))
     if json_path:
         atomic_write_text(json_path, json.dumps(stats, indent=2) + "\n")
@@ -212,6 +227,29 @@ def _train(args) -> int:
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "
           f"K {last.get('k', 0.0):.2f}; policy in {args.out}/policy.msgpack")
+    return 0
+
+
+def _attack(args) -> int:
+    from camappo.experiments import evaluate as ev
+    from camappo.experiments.summary import adversary_dir
+    from camappo.experiments.train import Run, config_from_args, load_policy
+
+    if args.target not in EVAL_TARGETS:
+        raise ScenarioError(f"target={args.target!r} is invalid: allowed {', '.join(EVAL_TARGETS)}")
+    conf = load_policy(args.run_dir)[2]  # a clear error for a missing or unfinished victim
+    if conf["train"]["algo"] == "adversary":
+        raise ScenarioError(f"run_dir={args.run_dir!r} is invalid: it is an adversary; name the "
+                            "victim's run directory")
+    cfg = config_from_args("adversary", args.k, args.seed, args.total_env_steps,
+                           args.hp_overrides, args.target, victim=os.path.abspath(args.run_dir))
+    out = adversary_dir(args.run_dir, args.target, args.k)
+    last = Run(cfg, out, ev.scenario_of(conf), resume=args.resume).train()
+    print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
+          f"team success under the attack in the last rollout "
+          f"{last.get('episode_success', float('nan')):.2f}; adversary in {out}; evaluate with "
+          f"camappo evaluate {args.run_dir} --attack learned --target {args.target} "
+          f"--k {args.k:g}")
     return 0
 
 
@@ -405,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
             args.preset, args.out, args.executor = "quick", "runs/quick", "local"
             return _reproduce(args)
         if args.command == "simulate":
-            return _simulate(args, args.batch, args.steps, args.seed, args.json)
+            return _simulate(args, args.episodes, args.seed, args.json)
         if args.command == "bench":
             devices = args.devices or sorted({1, os.cpu_count() or 1})
             if max(devices) > 1:
@@ -443,7 +481,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         handlers = {"fidelity": _fidelity, "train": _train, "evaluate": _evaluate,
                     "summarize": _summarize, "render": _render, "reproduce": _reproduce,
-                    "report": _report, "plan": _plan}
+                    "report": _report, "plan": _plan, "attack": _attack}
         if args.command in handlers:
             return handlers[args.command](args)
     except ScenarioError as err:

@@ -38,8 +38,9 @@ TEST_SCENARIOS: dict[str, int] = {"ideal": ATTACK_NONE, "attack-first": ATTACK_F
                                   "attack-second": ATTACK_SECOND, "attack-random": ATTACK_RANDOM,
                                   "attack-all": ATTACK_ALL}
 # Attack kinds (camappo.sim.attack): drawn from a key alone, or adaptive (need the victim).
-ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic")
-ADAPTIVE_ATTACKS: tuple[str, ...] = ("mad", "critic")
+# learned: a trained adversary (camappo.algos.adversary) chooses the action to push the victim to.
+ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic", "learned")
+ADAPTIVE_ATTACKS: tuple[str, ...] = ("mad", "critic", "learned")
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")

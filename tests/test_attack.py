@@ -105,14 +105,17 @@ def _physical_obs(sc, seed):
     return _merge.physical_rows(state, None, sc), _merge.action_mask(state, sc)
 
 
-def _delta(sc, kind, key, obs, attacked, k, mask):
+def _delta(sc, kind, key, obs, attacked, k, mask, goal=None):
     s = sc.replace(attack_kind=kind)
-    if kind in ("mad", "critic"):
-        return attack.adaptive(s, key, obs, attacked, k, _masked(_victim(sc), mask), mask) - obs
+    if kind == "learned" and goal is None:  # any possible action as the adversary's choice
+        goal = jax.random.categorical(jax.random.fold_in(key, 9), jnp.where(mask, 0.0, -1e9))
+    if kind in ("mad", "critic", "learned"):
+        return attack.adaptive(s, key, obs, attacked, k, _masked(_victim(sc), mask), mask,
+                               goal=goal) - obs
     return attack.perturb(s, key, obs, attacked, k) - obs
 
 
-@pytest.mark.parametrize("kind", ["uniform", "mad", "critic"])
+@pytest.mark.parametrize("kind", ["uniform", "mad", "critic", "learned"])
 def test_bounded_attacks_stay_in_their_box(sc, kind):
     """Over random spawns, attacked AVs and K: |delta| <= K sigma per feature, presence, the
     padding rows and the unattacked AVs untouched."""
@@ -159,6 +162,26 @@ def test_critic_attack_lowers_the_value_below_uniform(sc):
     assert v_critic < v_uniform
 
 
+def test_learned_attack_pushes_the_victim_to_the_adversarys_action(sc):
+    # per AV the action the clean victim finds least likely among the possible ones: the
+    # perturbation raises its probability far more than uniform noise in the same box does
+    victim = _victim(sc)
+    gains = {"uniform": [], "learned": []}
+    for seed in range(4):
+        obs, mask = _physical_obs(sc, seed)
+        attacked = obs[:, 0, 0] > 0
+        logp = lambda o: jax.nn.log_softmax(jnp.where(
+            mask, victim(_merge.observation.normalise(sc, o))[0], -1e9))
+        goal = jnp.argmin(jnp.where(mask, logp(obs), jnp.inf), -1)
+        for kind in gains:
+            d = _delta(sc, kind, jax.random.key(seed), obs, attacked, 2.0, mask, goal)
+            up = jnp.take_along_axis(logp(obs + d) - logp(obs), goal[:, None], -1)[:, 0]
+            gains[kind].append(float(jnp.sum(jnp.where(attacked, up, 0.0))))
+    assert np.mean(gains["learned"]) > max(0.1, 10 * abs(np.mean(gains["uniform"])))
+    with pytest.raises(ValueError, match="goal"):
+        attack.objective(sc, "learned", victim, obs, mask)
+
+
 def test_kl_of_hand_computed_distributions():
     # the third action is impossible: a masked logit of -1e9, excluded from the sum
     p = jnp.array([[np.log(0.5), np.log(0.5), -1e9]])
@@ -171,7 +194,8 @@ def test_kl_of_hand_computed_distributions():
 def test_bad_attack_settings_are_named(sc):
     from camappo.experiments import evaluate as ev
 
-    with pytest.raises(ScenarioError, match="attack_kind='pgd'.*gaussian, uniform, mad, critic"):
+    with pytest.raises(ScenarioError,
+                       match="attack_kind='pgd'.*gaussian, uniform, mad, critic, learned"):
         sc.replace(attack_kind="pgd")
     with pytest.raises(ScenarioError, match="attack_steps=0"):
         sc.replace(attack_steps=0)

@@ -22,12 +22,14 @@ def test_bench_writes_json(tmp_path, capsys):
 
 def test_simulate_reports_outcomes(tmp_path, capsys):
     path = tmp_path / "sim.json"
-    rc = cli.main(["simulate", "--batch", "4", "--steps", "60", "--json", str(path),
-                   "--set", "av_count=(4, 4)"])
+    rc = cli.main(["simulate", "--episodes", "16", "--json", str(path),
+                   "--set", "av_count=(4, 4)", "--set", "horizon=40"])
     assert rc == 0
     stats = json.loads(path.read_text())
-    assert stats["episodes"] >= 4  # random policies crash often: several episodes per env
-    assert stats["crashed"] > 0.5  # random lane changes and speeds crash most episodes
+    assert stats["episodes"] == 16
+    assert stats["collision_rate"] > 0.5  # random lane changes and speeds crash most episodes
+    # an episode ends at its collision: the decisions taken are fewer than 16 full episodes
+    assert stats["decisions"] < 16 * 40 and stats["episode_length"] < 40
     assert "success rate" in capsys.readouterr().out
 
 

@@ -163,8 +163,12 @@ def test_paper_grid_runs_the_hardest_level_first():
     same = rp.dataclasses.replace(rp.PRESETS["paper"], sweep_steps=rp.PRESETS["paper"].ppo_steps)
     assert [t.obs_vehicles for t in rp.grid(same) if t.sweep] == [4, 5, 6, 7, 9, 10]
     # the results preset's trials are the paper's (shared run directories are reused)
-    shared = {t.name for t in rp.grid(rp.PRESETS["results"]) if t.train_attack == "first-straight"}
-    assert len(shared) == 9 and shared <= {t.name for t in first}
+    results = rp.grid(rp.PRESETS["results"])
+    shared = {t.name for t in results if t.train_attack == "first-straight"}
+    assert len(shared) == 12 and shared == {t.name for t in first}
+    # trained against the second straight too: CA-MAPPO only (variant_algos)
+    assert {t.name for t in results} - shared == {
+        f"ca-mappo_k5_vs-second-straight_s{s}" for s in (0, 1, 2)}
 
 
 def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_path):

@@ -333,13 +333,20 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
             return r, t
 
         runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
-        _, last_value = net.apply(runner.params, runner.obs)
-        next_values = jnp.concatenate([traj.value[1:], last_value[None]], axis=0)
-        adv, targets = gae(traj.reward, traj.value, next_values, traj.done[..., None],
-                           traj.final_value, traj.trunc[..., None], cfg.gamma, cfg.gae_lambda)
-        return runner, Rollout(traj, adv, targets)
+        return runner, with_advantages(cfg, net, runner.params, traj, runner.obs)
 
     return reset, rollout
+
+
+def with_advantages(cfg: RolloutConfig, net: ActorCritic, params, traj: Transition, last_obs
+                    ) -> Rollout:
+    """The rollout with its GAE advantages and value targets, bootstrapped from the value of
+    the observation after its last step."""
+    _, last_value = net.apply(params, last_obs)
+    next_values = jnp.concatenate([traj.value[1:], last_value[None]], axis=0)
+    adv, targets = gae(traj.reward, traj.value, next_values, traj.done[..., None],
+                       traj.final_value, traj.trunc[..., None], cfg.gamma, cfg.gae_lambda)
+    return Rollout(traj, adv, targets)
 
 
 def episode_metrics(traj: Transition, scenario: Scenario) -> dict[str, jnp.ndarray]:

@@ -21,21 +21,13 @@ import jax
 import jax.numpy as jnp
 
 from camappo.algos.actor_critic import (
-    ActorCritic, Rollout, RolloutConfig, RunnerState, Transition, gae, log_prob, masked_logits,
-    training_scenario,
+    ActorCritic, RolloutConfig, RunnerState, Transition, log_prob, masked_logits,
+    training_scenario, with_advantages,
 )
 from camappo.envs import wrappers
 from camappo.scenario import Scenario
 from camappo.sim import attack
 from camappo.sim.observation import normalise
-
-
-def goal_actions(director: ActorCritic, director_params, sc: Scenario, rows, mask, key=None):
-    """[.., A] the actions the director pushes the victim to, from the clean physical ``rows``
-    [.., A, N, 5] and the victim's available actions ``mask``: sampled with ``key``, else its
-    most likely choice (the evaluations)."""
-    logits = masked_logits(director.apply(director_params, normalise(sc, rows))[0], mask)
-    return jnp.argmax(logits, -1) if key is None else jax.random.categorical(key, logits)
 
 
 def perturbed(sc: Scenario, key, rows, attacked, mask, goal, victim):
@@ -108,12 +100,8 @@ def rollout_against(victim_net: ActorCritic, victim_params):
                 return r, t
 
             runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
-            _, last_value = net.apply(runner.params, normalise(sc, runner.obs))
-            next_values = jnp.concatenate([traj.value[1:], last_value[None]], axis=0)
-            adv, targets = gae(traj.reward, traj.value, next_values, traj.done[..., None],
-                               traj.final_value, traj.trunc[..., None], cfg.gamma,
-                               cfg.gae_lambda)
-            return runner, Rollout(traj, adv, targets)
+            return runner, with_advantages(cfg, net, runner.params, traj,
+                                           normalise(sc, runner.obs))
 
         return reset, rollout
 

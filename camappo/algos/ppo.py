@@ -156,11 +156,12 @@ def smoothness_penalty(sc: Scenario, logits_of, obs, logits, mask, weight, key, 
     return weighted_mean(kls, flat(weight))
 
 
-def make_update(cfg: PPOConfig, env_params: Scenario):
+def make_update(cfg: PPOConfig, env_params: Scenario, rollout_of=make_rollout):
     """(network, optimizer, init(key) -> RunnerState, update(runner, scenario) -> (runner, metrics)),
-    both jitted."""
+    both jitted. ``rollout_of(cfg, net, env_params) -> (reset, rollout)`` collects the experience
+    (``actor_critic.make_rollout``: the AVs driving; ``adversary`` passes its own)."""
     net = make_network(cfg)
-    reset, rollout = make_rollout(cfg, net, env_params)
+    reset, rollout = rollout_of(cfg, net, env_params)
 
     def lr_schedule(count):
         frac = 1.0 - (count // (cfg.update_epochs * cfg.num_minibatches)) / cfg.num_updates

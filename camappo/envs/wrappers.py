@@ -45,15 +45,22 @@ class AutoResetState:
     stats: EpisodeStats
 
 
-def reset(key, params: Scenario):
+def reset(key, params: Scenario, rows: bool = False):
+    """(obs, state); with ``rows`` the observation is the clean physical rows
+    (``merge.physical_rows``: for a caller that perturbs them itself)."""
     obs, env_state = merge.reset(key, params)
+    if rows:
+        obs = merge.physical_rows(env_state, None, params)
     return obs, AutoResetState(env_state, EpisodeStats.zeros())
 
 
-def step(key, state: AutoResetState, actions, params: Scenario):
+def step(key, state: AutoResetState, actions, params: Scenario, rows: bool = False):
     k_step, k_reset, k_obs = jax.random.split(key, 3)
     env_step, reward, done, info, seen = merge.transition(k_step, state.env, actions, params)
-    obs_step = merge.observation_of(k_step, env_step, seen, params)
+    if rows:
+        obs_step = merge.physical_rows(env_step, seen, params)
+    else:
+        obs_step = merge.observation_of(k_step, env_step, seen, params)
     env_reset = merge.reset_state(k_reset, params)
 
     def pick(fresh, cont):
@@ -62,7 +69,9 @@ def step(key, state: AutoResetState, actions, params: Scenario):
     # Select the state first and observe only what is kept (selecting observations would make
     # XLA fuse, and repeat, the whole reset into every observation entry).
     env_state = jax.tree_util.tree_map(pick, env_reset, env_step)
-    obs = pick(merge.observe(k_obs, env_state, params), obs_step)
+    fresh = (merge.physical_rows(env_state, None, params) if rows
+             else merge.observe(k_obs, env_state, params))
+    obs = pick(fresh, obs_step)
 
     s = state.stats
     ret = s.running_return + info["mean_reward"]

@@ -52,7 +52,8 @@ def scenario_of(conf: dict[str, Any]) -> Scenario:
 
 def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = None,
                    chunk: int | None = None, desc: str | None = None, record: bool = False,
-                   victim: Callable | None = None, single_target: bool = False):
+                   victim: Callable | None = None, single_target: bool = False,
+                   director: Callable | None = None):
     """A jitted (key, net_params, scenario) -> per-episode metrics: the one episode runner.
 
     ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy; with
@@ -68,7 +69,9 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
     critic) perturb the observation against; it is required for them. With ``single_target``
     (for scenarios where at most one AV is attacked, and a victim whose outputs for one AV
     depend on that AV's rows only) the adaptive attack runs on the attacked AV's rows alone:
-    the same perturbation at a fraction of the cost."""
+    the same perturbation at a fraction of the cost. ``director(net_params, obs) -> logits``
+    is the learned attack's adversary (``camappo.algos.adversary``), required for it: its most
+    likely action per attacked AV is what the perturbation pushes the victim to."""
     stateful = carry0 is not None
 
     def one_episode(key, net_params, scenario: Scenario):
@@ -77,6 +80,9 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             raise ScenarioError(f"attack_kind={scenario.attack_kind!r} needs the victim network: "
                                 "this policy has none (allowed here: "
                                 f"{', '.join(a for a in ATTACK_KINDS if a not in ADAPTIVE_ATTACKS)})")
+        if scenario.attack_kind == "learned" and director is None:
+            raise ScenarioError("attack_kind='learned' needs a trained adversary (camappo "
+                                "attack RUN_DIR)")
         k_reset, k_run = jax.random.split(key)
         obs, state = merge.reset(k_reset, scenario)
         mask = merge.action_mask(state, scenario)
@@ -92,21 +98,25 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             """The adaptive attack on the attacked AVs' rows, normalised."""
             k_att = jax.random.fold_in(k, 1)
 
-            def attacked_rows(rows, attacked, m, index):
+            def attacked_rows(rows, attacked, m, index, goal):
                 def against(o):
                     logits, values = victim(net_params, o)
                     return masked_logits(logits, m), values
 
                 return attack.adaptive(scenario, k_att, rows, attacked, scenario.attack_k,
-                                       against, m, index)
+                                       against, m, index, goal)
 
+            goal = None
+            if scenario.attack_kind == "learned":
+                logits = director(net_params, observation.normalise(scenario, rows))
+                goal = jnp.argmax(masked_logits(logits, mask), -1)
             if single_target:
                 i = jnp.argmax(state.attacked)
                 one = attacked_rows(rows[i][None], state.attacked[i][None], mask[i][None],
-                                    i[None])
+                                    i[None], None if goal is None else goal[i][None])
                 rows = rows.at[i].set(one[0])
             else:
-                rows = attacked_rows(rows, state.attacked, mask, None)
+                rows = attacked_rows(rows, state.attacked, mask, None, goal)
             return observation.normalise(scenario, rows)
 
         def body(carry, k):

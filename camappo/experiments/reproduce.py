@@ -58,6 +58,9 @@ class Preset:
     """Algorithms of the grid (Ad-/CA-MAPPO once per K_target and training attack)."""
     train_attacks: tuple[str, ...] = (PAPER_TRAIN_ATTACK,)
     """Whose observation Ad-/CA-MAPPO train against (the paper: the first straight)."""
+    variant_algos: tuple[str, ...] = ("ad-mappo", "ca-mappo")
+    """Which of Ad-/CA-MAPPO train against the other ``train_attacks`` too (the first is
+    trained by both)."""
     k_targets: tuple[float, ...] = (1.0, 3.0, 5.0)
     """K_target of Ad-MAPPO and CA-MAPPO."""
     eval_ks: tuple[float, ...] = (1.0, 3.0, 5.0)
@@ -93,9 +96,12 @@ class Preset:
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
-    # What results/ holds: the hardest level only.
-    "results": Preset("results", seeds=(0, 1, 2), algos=("mappo", "maacktr", "ca-mappo"),
+    # What results/ holds: the hardest level only; CA-MAPPO also trained against the second
+    # straight, and Ad-MAPPO beside it (does the curriculum help?).
+    "results": Preset("results", seeds=(0, 1, 2),
+                      algos=("mappo", "maacktr", "ad-mappo", "ca-mappo"),
                       train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
+                      variant_algos=("ca-mappo",),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), mpc_plans=64,
                       mpc_horizon=8),
     # The robustness table: the four learners at K_target 5 under every attack kind and target.
@@ -141,7 +147,8 @@ def grid(preset: Preset) -> list[Trial]:
                         trials.append(Trial(algo, None, seed))
                 else:
                     trials.extend(Trial(algo, k, seed, train_attack=a)
-                                  for a in preset.train_attacks)
+                                  for a in preset.train_attacks
+                                  if a == preset.train_attacks[0] or algo in preset.variant_algos)
     for n in preset.obs_sweep:
         # N = 8 is the main grid's MAPPO run, unless the sweep's budget differs from it: every
         # point of Fig. 3 is then trained with the sweep's budget

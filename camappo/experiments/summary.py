@@ -76,8 +76,23 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     evaluator = run_evaluator(net, policy, episodes, base.horizon)
     single = None if net.central_critic else run_evaluator(net, policy, episodes, base.horizon,
                                                            single_target=True)
-    out["results"].update(ev.evaluate_scenarios(evaluator, params, base, k, seed, todo, attack,
-                                                single))
+    if attack == "learned":  # each target has its own adversary; nobody attacks "ideal"
+        for name in todo:
+            target = TARGET_OF[name]
+            if target == "none":
+                out["results"].update(ev.evaluate_scenarios(evaluator, params, base, k, seed,
+                                                            (name,), "gaussian"))
+                continue
+            director, d_params, _ = load_adversary(run_dir, target, k)
+            both = {"policy": params, "director": d_params}
+            run = run_evaluator(net, policy, episodes, base.horizon, director=director)
+            one = None if net.central_critic else run_evaluator(
+                net, policy, episodes, base.horizon, single_target=True, director=director)
+            out["results"].update(ev.evaluate_scenarios(run, both, base, k, seed, (name,),
+                                                        attack, one))
+    else:
+        out["results"].update(ev.evaluate_scenarios(evaluator, params, base, k, seed, todo,
+                                                    attack, single))
     if not overrides:
         atomic_write_text(path, json.dumps(out, indent=2) + "\n")
     return out
@@ -118,19 +133,45 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
                         for m in single.METRICS}}
 
 
-def run_evaluator(net, policy: str, episodes: int, horizon: int, single_target: bool = False):
+def run_evaluator(net, policy: str, episodes: int, horizon: int, single_target: bool = False,
+                  director=None):
     """The compiled evaluator of a trained network: one per network shape, action choice and
     episode count (not per run, K or attack); ``single_target``: the cheaper one for the
-    scenarios that attack one AV (a network whose outputs per AV read that AV's rows only)."""
+    scenarios that attack one AV (a network whose outputs per AV read that AV's rows only).
+    With a learned adversary's network ``director`` it takes {"policy": the victim's
+    parameters, "director": the adversary's}."""
     from camappo.algos.actor_critic import policy_fn
     from camappo.experiments import evaluate as ev
 
-    key = (net, policy, episodes, horizon, single_target)
+    key = (net, policy, episodes, horizon, single_target, director)
     if key not in _EVALUATORS:
-        _EVALUATORS[key] = ev.make_evaluator(policy_fn(net, policy == "greedy"), episodes,
-                                             horizon, victim=net.apply,
-                                             single_target=single_target)
+        act = policy_fn(net, policy == "greedy")
+        if director is None:
+            _EVALUATORS[key] = ev.make_evaluator(act, episodes, horizon, victim=net.apply,
+                                                 single_target=single_target)
+        else:
+            _EVALUATORS[key] = ev.make_evaluator(
+                lambda p, *a: act(p["policy"], *a), episodes, horizon,
+                victim=lambda p, o: net.apply(p["policy"], o), single_target=single_target,
+                director=lambda p, o: director.apply(p["director"], o)[0])
     return _EVALUATORS[key]
+
+
+def adversary_dir(run_dir: str, target: str, k: float) -> str:
+    """Where ``camappo attack`` keeps the learned adversary of a run for a target and K."""
+    return os.path.join(run_dir, "adversary", f"{target}_k{k:g}")
+
+
+def load_adversary(run_dir: str, target: str, k: float):
+    """(net, params, config) of the learned adversary of ``run_dir`` for ``target`` at K."""
+    from camappo.experiments.train import CheckpointError, load_policy
+
+    path = adversary_dir(run_dir, target, k)
+    if not os.path.exists(os.path.join(path, "policy.msgpack")):
+        raise CheckpointError(f"{run_dir!r} has no learned adversary for target={target!r} at "
+                              f"K = {k:g} ({path}): train it with camappo attack {run_dir} "
+                              f"--target {target} --k {k:g}")
+    return load_policy(path)
 
 
 def training_time(run_dir: str) -> dict[str, float]:

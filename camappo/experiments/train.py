@@ -39,7 +39,7 @@ from camappo.scenario import (
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
 
-ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr")
+ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
@@ -51,9 +51,12 @@ class CheckpointError(RuntimeError):
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     algo: str = "mappo"
-    """mappo, maacktr (no noise), ad-mappo (attack at K_target throughout), ca-mappo (curriculum)."""
+    """mappo, maacktr (no noise), ad-mappo (attack at K_target throughout), ca-mappo (curriculum);
+    adversary: the learned attack's director against the frozen policy of ``victim``
+    (``camappo.algos.adversary``; ``camappo attack``)."""
     k_target: float | None = None
-    """Target noise intensity (required for ad-mappo and ca-mappo; None for mappo and maacktr)."""
+    """Target noise intensity (required for ad-mappo and ca-mappo; None for mappo and maacktr);
+    for adversary, the K of its box."""
     seed: int = 0
     """Seed of the training stream (network init, environments, sampling)."""
     ppo: ppo.PPOConfig = ppo.PPOConfig()
@@ -74,12 +77,14 @@ class TrainConfig:
     checkpoint_every: int = 10
     """Updates between checkpoints."""
     train_attack: str = PAPER_TRAIN_ATTACK
-    """Whose observation Ad-/CA-MAPPO's training attack perturbs: the paper trains against the
+    """Whose observation Ad-/CA-MAPPO's training attack (or the adversary) perturbs: the paper trains against the
     attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight",
     "either-straight" (AV 0 or AV 1, 1/2 each per episode), "random" (one present AV drawn
     per episode), "all" (every AV's observation attacked) and "all-or-none" (every AV in half of
     the episodes, nobody in the others) are the alternatives. The kind of
     the training attack is the scenario's ``attack_kind`` (gaussian, Eq. 13, or uniform)."""
+    victim: str | None = None
+    """The run directory of the policy an adversary attacks (algo adversary only)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -91,6 +96,9 @@ class TrainConfig:
             k = self.k_target
             if not isinstance(k, (int, float)) or not math.isfinite(k) or k < 0:
                 raise ScenarioError(f"k_target={k!r} is invalid: {self.algo} needs a finite K >= 0")
+        if (self.algo == "adversary") != (self.victim is not None):
+            raise ScenarioError(f"victim={self.victim!r} is invalid for algo={self.algo!r}: "
+                                "adversary needs the victim's run directory, the others none")
         if self.train_attack not in TRAIN_ATTACKS:
             raise ScenarioError(f"train_attack={self.train_attack!r} is invalid: allowed "
                                 f"{', '.join(TRAIN_ATTACKS)}")
@@ -109,9 +117,18 @@ class TrainConfig:
         """The active learner's hyperparameters."""
         return self.acktr if self.algo == "maacktr" else self.ppo
 
-    @property
-    def learner_module(self):
-        return acktr if self.algo == "maacktr" else ppo
+    def make_update(self, scenario: Scenario):
+        """The learner's (net, optimizer, init, update) in ``scenario``."""
+        if self.algo == "maacktr":
+            return acktr.make_update(self.acktr, scenario)
+        if self.algo == "adversary":
+            from camappo.algos.adversary import rollout_against
+
+            victim_net, victim_params, _ = load_policy(self.victim)
+            # its first episodes attacked too: it learns nothing where nobody is attacked
+            attacked = _training_scenario(self, scenario, float(self.k_target))
+            return ppo.make_update(self.ppo, attacked, rollout_against(victim_net, victim_params))
+        return ppo.make_update(self.ppo, scenario)
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -127,7 +144,7 @@ CURRICULUM_FIELDS = ("k0", "k_step", "test_every", "test_episodes", "test_av_cou
 
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
                      overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
-                     curriculum=()) -> TrainConfig:
+                     curriculum=(), victim: str | None = None) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
     Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
@@ -143,7 +160,7 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         raise ScenarioError(f"curriculum settings are invalid for algo={algo!r}: only ca-mappo "
                             "has a curriculum")
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
-                       **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
+                       victim=victim, **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
     steps = {n: cur[n] for n in ("k0", "k_step") if n in cur}
     if steps:  # on top of the default K0 / dK (curriculum_config)
         base = dataclasses.replace(
@@ -199,8 +216,7 @@ class Run:
         elif resume:  # a checkpoint of other settings would train on under the new ones, silently
             require_same_config(out, cfg, self.scenario)
         self.resume = resume
-        self.net, _, self._init, self._update = cfg.learner_module.make_update(cfg.learner,
-                                                                              self.scenario)
+        self.net, _, self._init, self._update = cfg.make_update(self.scenario)
         self.curriculum = Curriculum(cfg.curriculum_config()) if cfg.algo == "ca-mappo" else None
         self._testers = None
 

@@ -10,10 +10,13 @@ AVs' observations and all rewards use the true state. ``Scenario.attack_kind`` n
 - ``mad``: projected gradient ascent on the KL divergence between the victim's action
   distributions on the clean and the perturbed observation (maximal action difference, SA-PPO's
   MAD attack), inside the box;
-- ``critic``: the same, descending the victim critic's value of the perturbed observation.
+- ``critic``: the same, descending the victim critic's value of the perturbed observation;
+- ``learned``: the same, ascending the victim's log-probability of an action that a trained
+  adversary policy chooses per AV and decision (``camappo.algos.adversary``; PA-AD's split of
+  a learned "director" and a gradient "actor", Sun et al. 2022).
 
 sigma = (10 m, 1 m, 2 m/s, 0.2 m/s) for every kind, so K keeps its meaning across attacks. The
-first two are drawn from the key alone (``perturb``, applied by the environment); the last two
+first two are drawn from the key alone (``perturb``, applied by the environment); the others
 need the victim network (``adaptive``, applied by the evaluation, which knows the victim); with an
 adaptive kind the environment itself leaves the observation clean.
 """
@@ -124,15 +127,24 @@ def kl(logits_p, logits_q, mask):
     return jnp.sum(jnp.where(mask, jnp.exp(lp) * (lp - lq), 0.0), axis=-1)
 
 
-def objective(sc: Scenario, kind: str, victim: Victim, obs, mask):
+def objective(sc: Scenario, kind: str, victim: Victim, obs, mask, goal=None):
     """f(perturbed physical obs) -> [A], what the adaptive attack ``kind`` maximises per AV:
     mad, the KL between the victim's clean and perturbed action distributions; critic, minus the
-    victim's value."""
+    victim's value; learned, the victim's log-probability of the action ``goal`` [A] (int)."""
     if kind == "mad":
         clean = jax.lax.stop_gradient(victim(normalise(sc, obs))[0])
         return lambda o: kl(clean, victim(normalise(sc, o))[0], mask)
     if kind == "critic":
         return lambda o: -victim(normalise(sc, o))[1]
+    if kind == "learned":
+        if goal is None:
+            raise ValueError("attack_kind='learned' needs the adversary's goal actions")
+
+        def log_p(o):
+            logp = jax.nn.log_softmax(victim(normalise(sc, o))[0])
+            return jnp.take_along_axis(logp, goal[:, None], axis=-1)[:, 0]
+
+        return log_p
     raise ValueError(f"attack_kind={kind!r} is not adaptive; adaptive: {ADAPTIVE_ATTACKS}")
 
 
@@ -165,11 +177,12 @@ def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None):
     return best
 
 
-def adaptive(sc: Scenario, key, obs, attacked, k, victim: Victim, mask, index=None):
+def adaptive(sc: Scenario, key, obs, attacked, k, victim: Victim, mask, index=None, goal=None):
     """The observation [A, N, 5] (physical units) under the scenario's adaptive attack.
 
     ``victim`` maps a normalised observation to the victim's (masked logits, values); ``mask``
-    [A, 5] are the actions available now; ``index``: the AV slots of the rows (see ``pgd``).
-    Rows nobody attacks, and K = 0, get a zero perturbation (the box and the rows mask it)."""
-    f = objective(sc, sc.attack_kind, victim, obs, mask)
+    [A, 5] are the actions available now; ``index``: the AV slots of the rows (see ``pgd``);
+    ``goal`` [A]: the actions the learned attack pushes the victim to. Rows nobody attacks, and
+    K = 0, get a zero perturbation (the box and the rows mask it)."""
+    f = objective(sc, sc.attack_kind, victim, obs, mask, goal)
     return apply(obs, pgd(sc, key, obs, attacked, k, f, sc.attack_steps, index))

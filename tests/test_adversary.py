@@ -1,0 +1,99 @@
+"""The learned attack: an adversary trained with PPO against a frozen victim run."""
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from camappo import cli
+from camappo.algos import adversary, ppo
+from camappo.algos.ppo import PPOConfig
+from camappo.experiments.train import Run, TrainConfig, load_policy
+from camappo.scenario import Scenario, ScenarioError
+
+TINY = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 3, num_minibatches=2,
+                 update_epochs=1, hidden=(16, 16))
+TINY_HP = ["--hp", "num_envs=4", "--hp", "num_steps=16", "--hp", "num_minibatches=2",
+           "--hp", "update_epochs=1", "--hp", "hidden=(16, 16)"]
+
+
+@pytest.fixture(scope="module")
+def victim(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("victim") / "mappo")
+    Run(TrainConfig(algo="mappo", ppo=TINY), out, progress=False).train()
+    return out
+
+
+def test_rollout_rewards_the_attacked_avs_with_minus_the_team_reward(victim):
+    net_v, params_v, _ = load_policy(victim)
+    sc = Scenario().replace(attack_k=5.0, attack_target="second-straight")
+    rollout_of = adversary.rollout_against(net_v, params_v)
+    net = ppo.make_network(TINY)
+    reset, rollout = rollout_of(TINY, net, sc)
+    params = net.init(jax.random.key(0), ppo.init_obs(sc))
+    runner, ro = jax.jit(rollout)(reset(jax.random.key(1), params, None), sc)
+    t = ro.traj
+    # the director acts for the second-straight AV (slot 1) only
+    assert bool(jnp.all(t.agent[..., 1])) and not bool(jnp.any(t.agent[..., [0, 2, 3, 4, 5]]))
+    # every slot gets minus the team's mean reward (scaled), the same for all AVs
+    assert np.allclose(t.reward, t.reward[..., :1])
+    # its actions are the victim's possible actions, chosen by the director
+    assert bool(jnp.all(jnp.take_along_axis(t.mask, t.action[..., None], -1)))
+    # observations are the clean ones, normalised: what the attacked AV would see unattacked
+    assert float(jnp.max(jnp.abs(t.obs))) <= sc.obs_clip
+
+
+def test_attack_command_trains_resumes_and_evaluates(victim, capsys):
+    argv = ["attack", victim, "--target", "first-straight", "--k", "5",
+            "--total-env-steps", str(4 * 16 * 3)] + TINY_HP
+    assert cli.main(argv) == 0
+    out = os.path.join(victim, "adversary", "first-straight_k5")
+    conf = json.load(open(os.path.join(out, "config.json")))
+    assert conf["train"]["algo"] == "adversary" and conf["train"]["k_target"] == 5.0
+    assert conf["train"]["victim"] == os.path.abspath(victim)
+    assert conf["train"]["train_attack"] == "first-straight"
+    assert len(open(os.path.join(out, "metrics.jsonl")).readlines()) == 3
+    # a second training into the same folder must be asked for
+    assert cli.main(argv) == 2 and "--resume" in capsys.readouterr().err
+    # evaluation under the learned attack: the ideal scenario and the trained target
+    assert cli.main(["evaluate", victim, "--attack", "learned", "--target", "first-straight",
+                     "--k", "5", "--episodes", "3"]) == 0
+    table = capsys.readouterr().out
+    assert "| attack-first |" in table and "| ideal |" in table
+    # a target without an adversary: the message says how to train it
+    assert cli.main(["evaluate", victim, "--attack", "learned", "--target", "second-straight",
+                     "--k", "5", "--episodes", "3"]) == 2
+    assert "camappo attack" in capsys.readouterr().err
+
+
+def test_attack_command_names_bad_input(victim, tmp_path, capsys):
+    assert cli.main(["attack", victim, "--target", "third-straight"]) == 2
+    assert "target='third-straight'" in capsys.readouterr().err
+    assert cli.main(["attack", str(tmp_path / "nothing")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    with pytest.raises(ScenarioError, match="victim"):
+        TrainConfig(algo="adversary", k_target=5.0)
+    with pytest.raises(ScenarioError, match="victim"):
+        TrainConfig(algo="mappo", victim=victim)
+
+
+@pytest.mark.slow
+def test_adversary_training_lowers_the_team_reward(tmp_path):
+    # a victim that drives, then an adversary against it: the team's training return under
+    # the attack falls from the first updates to the last
+    victim = str(tmp_path / "mappo")
+    Run(TrainConfig(algo="mappo", ppo=dataclasses.replace(
+        TINY, num_envs=32, num_steps=64, total_env_steps=32 * 64 * 60, update_epochs=4,
+        hidden=(64, 64))), victim, progress=False).train()
+    assert cli.main(["attack", victim, "--target", "all", "--k", "5", "--total-env-steps",
+                     str(32 * 64 * 30), "--hp", "num_envs=32", "--hp", "num_steps=64",
+                     "--hp", "hidden=(64, 64)"]) == 0
+    m = [json.loads(l) for l in open(os.path.join(victim, "adversary", "all_k5",
+                                                  "metrics.jsonl"))]
+    first = np.mean([x["episode_return"] for x in m[:5]])
+    last = np.mean([x["episode_return"] for x in m[-5:]])
+    assert last < first
