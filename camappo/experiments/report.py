@@ -113,9 +113,10 @@ def robustness_tables(rows) -> list[str]:
              "K · σ per feature (σ = 10 m, 1 m, 2 m/s, 0.2 m/s); gaussian is the paper's Eq. 13 "
              "(unbounded). mad: projected sign-gradient ascent on the KL divergence between the "
              "victim's clean and attacked action distributions; critic: descent on the victim "
-             "critic's value. Cells: mean over seeds ± the 95% t interval across seeds. Worst "
-             "case: the lowest success over the kinds per seed, averaged, after the kind that is "
-             "worst on average. summary.json has the collision rates and speeds.", ""]
+             "critic's value; learned: a trained adversary's choice of action, reached by the same "
+             "ascent. Cells: mean over seeds ± the 95% t interval across seeds. Worst "
+             "case: the lowest success over the kinds evaluated (– : not evaluated) per seed, "
+             "averaged, after the kind that is worst on average. summary.json has the collision rates and speeds.", ""]
     targets = [s for s in SCENARIO_ORDER[1:] if any(r["scenario"] == s and r.get(
         "attack", "gaussian") != "gaussian" for r in rows)]
     learners = sorted({(r["algo"], r["k_target"], r.get("train_attack")) for r in rows},
@@ -138,13 +139,16 @@ def robustness_tables(rows) -> list[str]:
                                     by_kind[a].get((algo, kt, atk, k, sc), [])} for a in kinds}
                     if not any(per_kind.values()):
                         continue
+                    # over the kinds evaluated for this cell (a learned adversary may exist for
+                    # some runs and targets only), on the seeds that have all of them
+                    per_kind = {a: v for a, v in per_kind.items() if v}
                     seeds = sorted(set.intersection(*(set(v) for v in per_kind.values())))
                     worst = "–"
                     if seeds:
                         means = {a: np.mean([v[s] for s in seeds]) for a, v in per_kind.items()}
                         worst = f"{min(means, key=means.get)} " + stats.fmt_across(
                             [min(v[s] for v in per_kind.values()) for s in seeds])
-                    cells = [stats.fmt_across(list(per_kind[a].values())) if per_kind[a]
+                    cells = [stats.fmt_across(list(per_kind[a].values())) if a in per_kind
                              else "–" for a in kinds]
                     body.append(f"| {label} | {sc} | "
                                 + (stats.fmt_across([r["success_rate"] for r in ideal])
