@@ -57,8 +57,13 @@ def test_attack_command_trains_resumes_and_evaluates(victim, capsys):
     assert conf["train"]["victim"] == os.path.abspath(victim)
     assert conf["train"]["train_attack"] == "first-straight"
     assert len(open(os.path.join(out, "metrics.jsonl")).readlines()) == 3
-    # a second training into the same folder must be asked for
+    # a second training into the same folder must be asked for; --resume checks the recorded
+    # settings (victim included) and continues (here: nothing left to train)
     assert cli.main(argv) == 2 and "--resume" in capsys.readouterr().err
+    assert cli.main(argv + ["--resume"]) == 0
+    assert len(open(os.path.join(out, "metrics.jsonl")).readlines()) == 3
+    assert cli.main(argv[:-2] + ["--resume", "--hp", "hidden=(8,)"]) == 2  # other settings
+    assert "other settings" in capsys.readouterr().err
     # evaluation under the learned attack: the ideal scenario and the trained target
     assert cli.main(["evaluate", victim, "--attack", "learned", "--target", "first-straight",
                      "--k", "5", "--episodes", "3"]) == 0

@@ -325,6 +325,39 @@ def test_robustness_table_takes_the_worst_attack_per_seed():
     assert robustness_tables(rows[:6]) == []  # one attack kind: no robustness table
 
 
+def test_robustness_table_worst_case_covers_the_kinds_evaluated_for_the_cell():
+    from camappo.experiments.report import robustness_tables
+
+    def row(attack, sc, success, seed):
+        return {"algo": "mappo", "k_target": None, "train_attack": None, "k": 5.0, "seed": seed,
+                "scenario": sc, "attack": attack, "policy": "sample", "success_rate": success}
+
+    rows = [row("gaussian", sc, 0.8, s) for sc in ("attack-first", "attack-all") for s in (0, 1)]
+    rows += [row("mad", sc, 0.3, s) for sc in ("attack-first", "attack-all") for s in (0, 1)]
+    rows += [row("learned", "attack-first", 0.1, s) for s in (0, 1)]  # one target only
+    lines = robustness_tables(rows)
+    first = next(l for l in lines if l.startswith("| mappo | attack-first"))
+    every = next(l for l in lines if l.startswith("| mappo | attack-all"))
+    assert first.endswith("| 0.30 ± 0.00 | 0.10 ± 0.00 | learned 0.10 ± 0.00 |")
+    assert every.endswith("| 0.30 ± 0.00 | – | mad 0.30 ± 0.00 |")  # no learned cell there
+
+
+def test_curriculum_effect_is_the_paired_difference_per_seed():
+    from camappo.experiments.report import curriculum_effect_lines
+
+    def row(algo, success, seed):
+        return {"algo": algo, "k_target": 5.0, "train_attack": "first-straight", "k": 5.0,
+                "seed": seed, "scenario": "ideal", "policy": "sample",
+                "success_rate": success}
+
+    rows = [row("ca-mappo", v, s) for s, v in enumerate((0.90, 0.80, 0.70))]
+    rows += [row("ad-mappo", v, s) for s, v in enumerate((0.85, 0.80, 0.60))]
+    (line,) = [l for l in curriculum_effect_lines(rows) if l.startswith("| 5 |")]
+    # differences 0.05, 0.00, 0.10: mean 0.05, s = 0.05, half = 4.302653 * 0.05 / sqrt(3)
+    assert line == f"| 5 | 5 | ideal | sample | 3 | 0.050 ± {4.302653 * 0.05 / 3 ** 0.5:.3f} |"
+    assert curriculum_effect_lines(rows[:3]) == []  # no Ad-MAPPO: nothing to compare
+
+
 def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     few = rp.Preset("atk", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
                     ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW,

@@ -4,7 +4,7 @@ PA-AD's split (Sun et al. 2022, "Who Is the Strongest Enemy?"): a *director* lea
 chooses, per attacked AV and decision, the action the victim should be pushed to; an *actor*
 finds the perturbation that does it, by projected gradient ascent of the victim's
 log-probability of that action inside the same box K·σ as every other attack
-(``attack.objective(kind="learned")``, ``attack.pgd``). The director sees what the attacked AV
+(``attack.adaptive`` with ``attack_kind="learned"``). The director sees what the attacked AV
 sees (its clean observation) and is the project's actor-critic, trained with the project's PPO
 (``ppo.make_update`` with the rollout below) on the negated team reward: it learns which wrong
 action, pushed where, costs the team most. The victim's parameters are fixed; its actions are
@@ -28,15 +28,6 @@ from camappo.envs import wrappers
 from camappo.scenario import Scenario
 from camappo.sim import attack
 from camappo.sim.observation import normalise
-
-
-def perturbed(sc: Scenario, key, rows, attacked, mask, goal, victim):
-    """One environment's observation [A, N, 5] (physical units) under the learned attack: the
-    attacked AVs' rows pushed toward ``goal`` [A]. ``victim(obs_normalised) -> (masked logits,
-    values)``."""
-    f = attack.objective(sc, "learned", victim, rows, mask, goal)
-    return attack.apply(rows, attack.pgd(sc, key, rows, attacked, sc.attack_k, f,
-                                         sc.attack_steps))
 
 
 def rollout_against(victim_net: ActorCritic, victim_params):
@@ -72,8 +63,11 @@ def rollout_against(victim_net: ActorCritic, victim_params):
                     return masked_logits(logits, mask), value
                 return apply
 
-            def push(key, rows, attacked, mask, goal):
-                return perturbed(sc, key, rows, attacked, mask, goal, victim(mask))
+            learned = sc.replace(attack_kind="learned")
+
+            def push(key, rows, attacked, mask, goal):  # the evaluations' attack, exactly
+                return attack.adaptive(learned, key, rows, attacked, sc.attack_k, victim(mask),
+                                       mask, goal=goal)
 
             def env_step(r: RunnerState, _):
                 key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)

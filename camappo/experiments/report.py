@@ -37,6 +37,8 @@ from camappo.stats import fmt_rate
 from camappo.util import atomic_write_text
 
 PAPER_TABLES = {"table2_k1": 1.0, "table3_k1": 1.0, "table4_k3": 3.0, "table5_k5": 5.0}
+CELLS = ("Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where one "
+         "seed gives no spread), then the paper's number.")
 NAMES = {"success_rate": "success rate", "avg_speed": "avg. speed [m/s]",
          "avg_reward": "avg. reward", "collision_rate": "collision rate"}
 
@@ -113,10 +115,11 @@ def robustness_tables(rows) -> list[str]:
              "K · σ per feature (σ = 10 m, 1 m, 2 m/s, 0.2 m/s); gaussian is the paper's Eq. 13 "
              "(unbounded). mad: projected sign-gradient ascent on the KL divergence between the "
              "victim's clean and attacked action distributions; critic: descent on the victim "
-             "critic's value; learned: a trained adversary's choice of action, reached by the same "
-             "ascent. Cells: mean over seeds ± the 95% t interval across seeds. Worst "
-             "case: the lowest success over the kinds evaluated (– : not evaluated) per seed, "
-             "averaged, after the kind that is worst on average. summary.json has the collision rates and speeds.", ""]
+             "critic's value; learned: a trained adversary's choice of action, reached by the "
+             "same ascent. Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
+             "the lowest success over the kinds evaluated (–: not evaluated) per seed, averaged, "
+             "after the kind that is worst on average. summary.json has the collision rates and "
+             "speeds.", ""]
     targets = [s for s in SCENARIO_ORDER[1:] if any(r["scenario"] == s and r.get(
         "attack", "gaussian") != "gaussian" for r in rows)]
     learners = sorted({(r["algo"], r["k_target"], r.get("train_attack")) for r in rows},
@@ -374,6 +377,32 @@ def curriculum_lines(trials) -> list[str]:
     return lines + [""]
 
 
+def curriculum_effect_lines(rows) -> list[str]:
+    """Markdown lines: does the curriculum help? Per action choice, K_target, training attack,
+    K and scenario, CA-MAPPO's success minus Ad-MAPPO's of the same seed (the same training
+    stream and evaluation episodes: paired), mean ± the t interval across those seeds."""
+    out = []
+    for policy in ("sample", "greedy"):
+        groups = group(rows, policy)
+        for (algo, kt, atk, k, sc), ca in sorted(groups.items(), key=lambda kv: str(kv[0])):
+            ad = groups.get(("ad-mappo", kt, atk, k, sc))
+            if algo != "ca-mappo" or not ad:
+                continue
+            by_seed = {r["seed"]: r["success_rate"] for r in ad}
+            diff = [r["success_rate"] - by_seed[r["seed"]] for r in ca if r["seed"] in by_seed]
+            if diff:
+                label = f"{kt:g}{trained_against(atk)}"
+                out.append(f"| {label} | {k:g} | {sc} | {policy} | {len(diff)} | "
+                           f"{stats.fmt_across(diff, digits=3)} |")
+    if not out:
+        return []
+    return ["## Does the curriculum help? CA-MAPPO minus Ad-MAPPO", "",
+            "Success rate of CA-MAPPO minus Ad-MAPPO's of the same seed (paired), mean ± the "
+            "95% t interval across seeds.", "",
+            "| K_target | eval K | scenario | actions | seeds | CA-MAPPO − Ad-MAPPO |",
+            "|---|---|---|---|---|---|"] + out + [""]
+
+
 def tables_lines(rows, paper: dict[str, Any], ceiling: dict[str, Any] | None = None
                  ) -> list[str]:
     """Markdown lines: Table 2 and Tables 3-5 (the four algorithms at each K the rows have, beside
@@ -425,8 +454,7 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
     atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")
-    lines = ["Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where one "
-             "seed gives no spread), then the paper's number.", ""]
+    lines = [CELLS, ""]
     lines += tables_lines(rows, load_paper()) + ["## Time", "", timing_table(rows), ""]
     atomic_write_text(os.path.join(out, "summary.md"), "\n".join(lines))
     return rows
@@ -465,16 +493,16 @@ def report(out: str, progress: bool = True) -> str:
                   f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "
                   f"disjoint from training's), {preset['ppo_steps']:,} env steps (PPO family), "
                   f"{preset['acktr_steps']:,} (MAACKTR).", ""]
-    lines += ["Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where "
-              "one seed gives no spread), then the paper's number."
-              + (" The planner row (`camappo plan`, one evaluation stream, Wilson intervals) is "
-                 "the ceiling: it acts on the true state, so the attacks do not reach it."
-                 if os.path.exists(os.path.join(out, "mpc.json")) else ""), ""]
+    lines += [CELLS + (" The planner row (`camappo plan`, one evaluation stream, Wilson "
+                       "intervals) is the ceiling: it acts on the true state, so the attacks do "
+                       "not reach it." if os.path.exists(os.path.join(out, "mpc.json")) else ""),
+              ""]
     ks = sorted({r["k"] for r in rows})
     lines += tables_lines(rows, paper, ceiling)
     lines += robustness_tables(rows)
     lines += robustness_check(rows)
     lines += curriculum_lines(trials)
+    lines += curriculum_effect_lines(rows)
     figures = []
     if plot_curves(trials, "episode_return", "training episode reward",
                    os.path.join(out, "fig6_reward.png"), None):

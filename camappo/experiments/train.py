@@ -77,8 +77,9 @@ class TrainConfig:
     checkpoint_every: int = 10
     """Updates between checkpoints."""
     train_attack: str = PAPER_TRAIN_ATTACK
-    """Whose observation Ad-/CA-MAPPO's training attack (or the adversary) perturbs: the paper trains against the
-    attack that hurt its noise-free MAPPO most (Table 2: the first straight); "second-straight",
+    """Whose observation Ad-/CA-MAPPO's training attack (or the adversary) perturbs: the paper
+    trains against the attack that hurt its noise-free MAPPO most (Table 2: the first straight);
+    "second-straight",
     "either-straight" (AV 0 or AV 1, 1/2 each per episode), "random" (one present AV drawn
     per episode), "all" (every AV's observation attacked) and "all-or-none" (every AV in half of
     the episodes, nobody in the others) are the alternatives. The kind of
@@ -365,8 +366,8 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
         # config and TrainConfig).
         learner = "acktr" if cfg.algo == "maacktr" else "ppo"
         defaults = _as_json(config_record(TrainConfig(
-            algo=cfg.algo, k_target=cfg.k_target, **{learner: type(getattr(cfg, learner))()}),
-            Scenario()))
+            algo=cfg.algo, k_target=cfg.k_target, victim=cfg.victim,
+            **{learner: type(getattr(cfg, learner))()}), Scenario()))
         train = {**defaults["train"], **stored["train"]}
         if isinstance(stored["train"].get(learner), dict):
             train[learner] = {**defaults["train"][learner], **stored["train"][learner]}
