@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: run test test-all bench results robustness clean
+.PHONY: run test test-all bench results curriculum robustness clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,14 @@ results: $(VENV)/.installed
 	mkdir -p results
 	cp runs/results/REPORT.md runs/results/summary.json runs/results/runs.json \
 	   runs/results/curves.json runs/results/mpc.json runs/results/*.png results/
+
+# What results/curriculum holds: Ad-MAPPO and CA-MAPPO at K_target 3, 3 seeds, tested at K = 3
+# (K_target 5 is in results/; about 35 minutes on 2 cores, two trials at a time).
+curriculum: $(VENV)/.installed
+	$(BIN)/camappo reproduce --preset curriculum --out runs/curriculum --jobs 2
+	mkdir -p results/curriculum
+	cp runs/curriculum/REPORT.md runs/curriculum/summary.json runs/curriculum/runs.json \
+	   runs/curriculum/curves.json runs/curriculum/*.png results/curriculum/
 
 # What results/robustness holds: the four learners at K_target 5 under every attack kind and
 # target at K = 5 (the robustness preset restricted to K = 5; without --eval-k also K = 3 and 1).

@@ -129,10 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_render.add_argument("--out", default="episode.gif", help="output file (.gif or .mp4)")
 
     p_rep = sub.add_parser("reproduce", help="the paper's grid: train, evaluate, report")
-    p_rep.add_argument("--preset", choices=["quick", "paper", "results", "robustness"],
+    p_rep.add_argument("--preset", choices=["quick", "paper", "results", "curriculum", "robustness"],
                        default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
-                            "holds: MAPPO, MAACKTR, CA-MAPPO at K_target 5, 3 seeds, K = 5), "
+                            "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5), "
+                            "curriculum (Ad-/CA-MAPPO at K_target 3, tested at K = 3), "
                             "robustness (the four learners at K_target 5 under every attack "
                             "and target, K = 1, 3, 5)")
     p_rep.add_argument("--out", default=None, help="output folder (default runs/<preset>)")

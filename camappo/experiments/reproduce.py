@@ -104,6 +104,10 @@ PRESETS = {
                       variant_algos=("ca-mappo",),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), mpc_plans=64,
                       mpc_horizon=8),
+    # Does the curriculum help at K_target 3? Ad- and CA-MAPPO tested at K = 3 (Table 4's
+    # setting); K_target 5 is the results preset's.
+    "curriculum": Preset("curriculum", seeds=(0, 1, 2), algos=("ad-mappo", "ca-mappo"),
+                         k_targets=(3.0,), eval_ks=(3.0,), obs_sweep=(), mpc_plans=0),
     # The robustness table: the four learners at K_target 5 under every attack kind and target.
     "robustness": Preset("robustness", seeds=(0, 1, 2), k_targets=(5.0,), eval_ks=(5.0, 3.0, 1.0),
                          policies=("sample",), obs_sweep=(), mpc_plans=0,
