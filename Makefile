@@ -18,6 +18,13 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $@ $(VENV)/.installed
 
+# The trained policies of a reproduction (config.json + policy.msgpack of every trial, ~180 kB
+# each) into results/<name>/trials: run directories camappo evaluate / attack / render accept.
+define copy_policies
+	for d in runs/$(1)/trials/*/; do n=$$(basename $$d); mkdir -p $(2)/trials/$$n; \
+	  cp $$d/config.json $$d/policy.msgpack $(2)/trials/$$n/; done
+endef
+
 run: $(VENV)/.installed
 	$(BIN)/camappo run
 
@@ -42,6 +49,7 @@ results: $(VENV)/.installed
 	mkdir -p results
 	cp runs/results/REPORT.md runs/results/summary.json runs/results/runs.json \
 	   runs/results/curves.json runs/results/mpc.json runs/results/*.png results/
+	$(call copy_policies,results,results)
 
 # What results/curriculum holds: Ad-MAPPO and CA-MAPPO at K_target 3, 3 seeds, tested at K = 3
 # (K_target 5 is in results/; about 35 minutes on 2 cores, two trials at a time).
@@ -50,6 +58,7 @@ curriculum: $(VENV)/.installed
 	mkdir -p results/curriculum
 	cp runs/curriculum/REPORT.md runs/curriculum/summary.json runs/curriculum/runs.json \
 	   runs/curriculum/curves.json runs/curriculum/*.png results/curriculum/
+	$(call copy_policies,curriculum,results/curriculum)
 
 # What results/robustness holds: the four learners at K_target 5 under every attack kind and
 # target at K = 5 (the robustness preset restricted to K = 5; without --eval-k also K = 3 and 1).

@@ -28,7 +28,7 @@ from camappo.scenario import (
     ScenarioError,
 )
 
-ADVERSARY_STEPS = 1_000_000  # camappo attack's default budget (env decisions)
+from camappo.experiments.summary import ADVERSARY_STEPS
 
 # camappo evaluate --target: the attacked AV(s), and the test scenario that attacks them
 EVAL_TARGETS = {ATTACK_TARGETS[code]: name for name, code in TEST_SCENARIOS.items()
@@ -232,20 +232,13 @@ def _train(args) -> int:
 
 
 def _attack(args) -> int:
-    from camappo.experiments import evaluate as ev
-    from camappo.experiments.summary import adversary_dir
-    from camappo.experiments.train import Run, config_from_args, load_policy
+    from camappo.experiments.summary import adversary_dir, train_adversary
 
     if args.target not in EVAL_TARGETS:
         raise ScenarioError(f"target={args.target!r} is invalid: allowed {', '.join(EVAL_TARGETS)}")
-    conf = load_policy(args.run_dir)[2]  # a clear error for a missing or unfinished victim
-    if conf["train"]["algo"] == "adversary":
-        raise ScenarioError(f"run_dir={args.run_dir!r} is invalid: it is an adversary; name the "
-                            "victim's run directory")
-    cfg = config_from_args("adversary", args.k, args.seed, args.total_env_steps,
-                           args.hp_overrides, args.target, victim=os.path.abspath(args.run_dir))
+    last = train_adversary(args.run_dir, args.target, args.k, args.total_env_steps, args.seed,
+                           args.hp_overrides, resume=args.resume)
     out = adversary_dir(args.run_dir, args.target, args.k)
-    last = Run(cfg, out, ev.scenario_of(conf), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"team success under the attack in the last rollout "
           f"{last.get('episode_success', float('nan')):.2f}; adversary in {out}; evaluate with "

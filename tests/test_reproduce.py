@@ -380,6 +380,35 @@ def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     assert "## Robustness: success rate under each attack" in open(tmp_path / "REPORT.md").read()
 
 
+def test_robustness_preset_trains_a_learned_adversary_per_target_and_resumes_it(tmp_path):
+    few = rp.Preset("lrn", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
+                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
+                    attacks=("learned",), attack_targets=("attack-first", "attack-second"),
+                    adversary_steps=4 * 16 * 2)
+    trial = rp.Trial("mappo", None, 0)
+    run_dir = tmp_path / "trials" / trial.name
+    real = rp.run_trial
+    rp.run_trial(trial, str(tmp_path), rp.dataclasses.replace(few, attacks=()), progress=False)
+    # an adversary interrupted after its last checkpoint is resumed from it, not trained again
+    from camappo.experiments.summary import adversary_dir, train_adversary
+
+    first = adversary_dir(str(run_dir), "first-straight", 2.0)
+    train_adversary(str(run_dir), "first-straight", 2.0, few.adversary_steps,
+                    overrides=["num_envs=4", "num_steps=16"], progress=False)
+    before = open(os.path.join(first, "metrics.jsonl")).read()
+    os.remove(os.path.join(first, "policy.msgpack"))
+    real(trial, str(tmp_path), few, progress=False)
+    assert open(os.path.join(first, "metrics.jsonl")).read() == before
+    for target in ("first-straight", "second-straight"):
+        path = adversary_dir(str(run_dir), target, 2.0)
+        lines = open(os.path.join(path, "metrics.jsonl")).read().split("\n")
+        assert [json.loads(l)["update"] for l in lines if l] == [1, 2]
+        assert os.path.exists(os.path.join(path, "policy.msgpack"))
+    learned = json.load(open(run_dir / "eval_learned_k2_sample.json"))
+    assert learned["attack"] == "learned"
+    assert sorted(learned["results"]) == ["attack-first", "attack-second"]
+
+
 def test_an_archived_copy_of_an_identical_run_reports_no_training_time(tmp_path):
     # grids made before K0 = 0 hold CA-MAPPO runs copied from their identical Ad-MAPPO twin
     from camappo.experiments.summary import rows_of, timing_table

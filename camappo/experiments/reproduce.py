@@ -80,6 +80,9 @@ class Preset:
     attack_targets: tuple[str, ...] = ()
     """Test scenarios of the robustness table (attack-first, attack-second, attack-random,
     attack-all); the Gaussian attack is evaluated in them too."""
+    adversary_steps: int = 300_000
+    """Training budget (env decisions) of each learned adversary, one per run, attacked target
+    and K, where ``attacks`` has "learned" (~70 s each on one core)."""
     ppo_steps: int = 3_200_000
     """Training budget of the PPO family (env decisions; PPOConfig.total_env_steps)."""
     acktr_steps: int = 2_000_000
@@ -111,7 +114,7 @@ PRESETS = {
     # The robustness table: the four learners at K_target 5 under every attack kind and target.
     "robustness": Preset("robustness", seeds=(0, 1, 2), k_targets=(5.0,), eval_ks=(5.0, 3.0, 1.0),
                          policies=("sample",), obs_sweep=(), mpc_plans=0,
-                         attacks=("uniform", "mad", "critic"),
+                         attacks=("uniform", "mad", "critic", "learned"),
                          attack_targets=("attack-first", "attack-second", "attack-random",
                                          "attack-all")),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
@@ -167,13 +170,14 @@ def train_config(trial: Trial, preset: Preset):
     steps = preset.acktr_steps if trial.algo == "maacktr" else preset.ppo_steps
     if trial.sweep:
         steps = preset.sweep_steps
-    over = []
-    if preset.num_envs:
-        over.append(f"num_envs={preset.num_envs}")
-    if preset.num_steps:
-        over.append(f"num_steps={preset.num_steps}")
-    return config_from_args(trial.algo, trial.k_target, trial.seed, steps, over,
-                            trial.train_attack)
+    return config_from_args(trial.algo, trial.k_target, trial.seed, steps,
+                            _rollout_overrides(preset), trial.train_attack)
+
+
+def _rollout_overrides(preset: Preset) -> list[str]:
+    """The preset's num_envs / num_steps as learner overrides (victims' and adversaries')."""
+    return [f"{name}={getattr(preset, name)}" for name in ("num_envs", "num_steps")
+            if getattr(preset, name)]
 
 
 def trial_scenario(trial: Trial):
@@ -201,6 +205,8 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
                          scenarios=PAPER_SCENARIOS + tuple(
                              s for s in preset.attack_targets if s not in PAPER_SCENARIOS))
             for attack in preset.attacks:
+                if attack == "learned":
+                    _train_adversaries(run_dir, k, preset, progress)
                 evaluate_run(run_dir, k, preset.episodes, policy, attack=attack,
                              scenarios=preset.attack_targets)
     if finished:
@@ -210,6 +216,22 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
               "wall_s": time.perf_counter() - t0, "cpus": _cpus()}
     atomic_write_text(done_path, json.dumps(record, indent=2) + "\n")
     return record
+
+
+def _train_adversaries(run_dir: str, k: float, preset: Preset, progress: bool) -> None:
+    """The learned adversaries of one run at K the preset's targets lack (resuming any that an
+    interruption left unfinished); the victims are frozen, so MAACKTR gets one too."""
+    from camappo.experiments.summary import TARGET_OF, adversary_dir, train_adversary
+
+    for name in preset.attack_targets:
+        if TARGET_OF[name] == "none":  # nobody is attacked in "ideal"
+            continue
+        out = adversary_dir(run_dir, TARGET_OF[name], k)
+        if not os.path.exists(os.path.join(out, "policy.msgpack")):
+            train_adversary(run_dir, TARGET_OF[name], k, preset.adversary_steps,
+                            overrides=_rollout_overrides(preset), resume=os.path.exists(os.path.join(out, "checkpoints",
+                                                               "latest.msgpack")),
+                            progress=progress)
 
 
 def _unfinished(trials: list[Trial], root: str, preset: Preset) -> list[Trial]:

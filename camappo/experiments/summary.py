@@ -162,6 +162,32 @@ def adversary_dir(run_dir: str, target: str, k: float) -> str:
     return os.path.join(run_dir, "adversary", f"{target}_k{k:g}")
 
 
+ADVERSARY_STEPS = 1_000_000
+"""Default training budget of a learned adversary (env decisions; ``camappo attack``)."""
+
+
+def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_STEPS,
+                    seed: int = 0, overrides=(), resume: bool = False,
+                    progress: bool = True) -> dict[str, Any]:
+    """Train the learned adversary of ``run_dir`` (the frozen victim) for ``target`` at K into
+    ``adversary_dir``; returns its last metrics line."""
+    from camappo.experiments import evaluate as ev
+    from camappo.experiments.train import Run, config_from_args, load_policy
+
+    allowed = [t for t in TARGET_OF.values() if t != "none"]
+    if target not in allowed:
+        allowed = ", ".join(allowed)
+        raise ScenarioError(f"target={target!r} is invalid: allowed {allowed}")
+    conf = load_policy(run_dir)[2]  # a clear error for a missing or unfinished victim
+    if conf["train"]["algo"] == "adversary":
+        raise ScenarioError(f"run_dir={run_dir!r} is invalid: it is an adversary; name the "
+                            "victim's run directory")
+    cfg = config_from_args("adversary", k, seed, steps, list(overrides), target,
+                           victim=os.path.abspath(run_dir))
+    return Run(cfg, adversary_dir(run_dir, target, k), ev.scenario_of(conf), resume=resume,
+               progress=progress).train()
+
+
 def load_adversary(run_dir: str, target: str, k: float):
     """(net, params, config) of the learned adversary of ``run_dir`` for ``target`` at K."""
     from camappo.experiments.train import CheckpointError, load_policy
