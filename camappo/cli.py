@@ -23,12 +23,11 @@ import os
 import sys
 
 from camappo import stats
+from camappo.experiments.summary import ADVERSARY_STEPS
 from camappo.scenario import (
     ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
     ScenarioError,
 )
-
-from camappo.experiments.summary import ADVERSARY_STEPS
 
 # camappo evaluate --target: the attacked AV(s), and the test scenario that attacks them
 EVAL_TARGETS = {ATTACK_TARGETS[code]: name for name, code in TEST_SCENARIOS.items()
@@ -234,8 +233,7 @@ def _train(args) -> int:
 def _attack(args) -> int:
     from camappo.experiments.summary import adversary_dir, train_adversary
 
-    if args.target not in EVAL_TARGETS:
-        raise ScenarioError(f"target={args.target!r} is invalid: allowed {', '.join(EVAL_TARGETS)}")
+    # train_adversary names a bad target or victim run directory
     last = train_adversary(args.run_dir, args.target, args.k, args.total_env_steps, args.seed,
                            args.hp_overrides, resume=args.resume)
     out = adversary_dir(args.run_dir, args.target, args.k)

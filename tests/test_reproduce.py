@@ -387,7 +387,6 @@ def test_robustness_preset_trains_a_learned_adversary_per_target_and_resumes_it(
                     adversary_steps=4 * 16 * 2)
     trial = rp.Trial("mappo", None, 0)
     run_dir = tmp_path / "trials" / trial.name
-    real = rp.run_trial
     rp.run_trial(trial, str(tmp_path), rp.dataclasses.replace(few, attacks=()), progress=False)
     # an adversary interrupted after its last checkpoint is resumed from it, not trained again
     from camappo.experiments.summary import adversary_dir, train_adversary
@@ -397,7 +396,7 @@ def test_robustness_preset_trains_a_learned_adversary_per_target_and_resumes_it(
                     overrides=["num_envs=4", "num_steps=16"], progress=False)
     before = open(os.path.join(first, "metrics.jsonl")).read()
     os.remove(os.path.join(first, "policy.msgpack"))
-    real(trial, str(tmp_path), few, progress=False)
+    rp.run_trial(trial, str(tmp_path), few, progress=False)
     assert open(os.path.join(first, "metrics.jsonl")).read() == before
     for target in ("first-straight", "second-straight"):
         path = adversary_dir(str(run_dir), target, 2.0)

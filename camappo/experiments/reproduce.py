@@ -82,7 +82,7 @@ class Preset:
     attack-all); the Gaussian attack is evaluated in them too."""
     adversary_steps: int = 300_000
     """Training budget (env decisions) of each learned adversary, one per run, attacked target
-    and K, where ``attacks`` has "learned" (~70 s each on one core)."""
+    and K, where ``attacks`` has "learned" (~70-130 s each on one core)."""
     ppo_steps: int = 3_200_000
     """Training budget of the PPO family (env decisions; PPOConfig.total_env_steps)."""
     acktr_steps: int = 2_000_000
@@ -227,11 +227,12 @@ def _train_adversaries(run_dir: str, k: float, preset: Preset, progress: bool) -
         if TARGET_OF[name] == "none":  # nobody is attacked in "ideal"
             continue
         out = adversary_dir(run_dir, TARGET_OF[name], k)
-        if not os.path.exists(os.path.join(out, "policy.msgpack")):
-            train_adversary(run_dir, TARGET_OF[name], k, preset.adversary_steps,
-                            overrides=_rollout_overrides(preset), resume=os.path.exists(os.path.join(out, "checkpoints",
-                                                               "latest.msgpack")),
-                            progress=progress)
+        if os.path.exists(os.path.join(out, "policy.msgpack")):
+            continue
+        interrupted = os.path.exists(os.path.join(out, "checkpoints", "latest.msgpack"))
+        train_adversary(run_dir, TARGET_OF[name], k, preset.adversary_steps,
+                        overrides=_rollout_overrides(preset), resume=interrupted,
+                        progress=progress)
 
 
 def _unfinished(trials: list[Trial], root: str, preset: Preset) -> list[Trial]:

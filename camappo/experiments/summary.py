@@ -29,6 +29,7 @@ FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
 ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
 SCENARIO_ORDER = tuple(TEST_SCENARIOS)
 TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()}  # ideal: none
+ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (env decisions)
 
 
 _EVALUATORS: dict[tuple, Any] = {}
@@ -162,10 +163,6 @@ def adversary_dir(run_dir: str, target: str, k: float) -> str:
     return os.path.join(run_dir, "adversary", f"{target}_k{k:g}")
 
 
-ADVERSARY_STEPS = 1_000_000
-"""Default training budget of a learned adversary (env decisions; ``camappo attack``)."""
-
-
 def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_STEPS,
                     seed: int = 0, overrides=(), resume: bool = False,
                     progress: bool = True) -> dict[str, Any]:
@@ -176,8 +173,7 @@ def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_
 
     allowed = [t for t in TARGET_OF.values() if t != "none"]
     if target not in allowed:
-        allowed = ", ".join(allowed)
-        raise ScenarioError(f"target={target!r} is invalid: allowed {allowed}")
+        raise ScenarioError(f"target={target!r} is invalid: allowed {', '.join(allowed)}")
     conf = load_policy(run_dir)[2]  # a clear error for a missing or unfinished victim
     if conf["train"]["algo"] == "adversary":
         raise ScenarioError(f"run_dir={run_dir!r} is invalid: it is an adversary; name the "
