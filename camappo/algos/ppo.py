@@ -93,10 +93,16 @@ class PPOConfig(RolloutConfig):
     much."""
     smooth_k: float = 5.0
     """Noise intensity K of the box of the smoothness regulariser (eps = K sigma per feature)."""
+    distill_decisions: int = 0
+    """Planner distillation before PPO (an option, 0 = off as in the paper): the actor is first
+    trained by DAgger on this many decisions labelled with the planner's value of each first
+    action (``camappo.algos.distill``, its other settings DistillConfig's defaults), then PPO
+    trains on from it for ``total_env_steps``."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         require_ints(self, ("update_epochs", "num_minibatches"))
+        require_ints(self, ("distill_decisions",), minimum=0)
         if self.num_envs % self.num_minibatches:
             raise ScenarioError(
                 f"num_minibatches={self.num_minibatches} is invalid: must divide "

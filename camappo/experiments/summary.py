@@ -198,7 +198,8 @@ def load_adversary(run_dir: str, target: str, k: float):
 
 def training_time(run_dir: str) -> dict[str, float]:
     """Wall time, env steps and env steps/s of a run (its last metrics line; a resumed run's
-    wall time counts its last invocation only)."""
+    wall time counts its last invocation only); the wall time includes the planner
+    distillation before PPO, if the run had one (``distill.json``)."""
     last: dict[str, Any] = {}
     path = os.path.join(run_dir, "metrics.jsonl")
     if os.path.exists(path):
@@ -206,7 +207,12 @@ def training_time(run_dir: str) -> dict[str, float]:
             for line in f:
                 if line.strip():
                     last = json.loads(line)
-    return {"train_env_steps": last.get("env_steps"), "train_wall_s": last.get("wall_s"),
+    wall = last.get("wall_s")
+    distilled = os.path.join(run_dir, "distill.json")
+    if wall is not None and os.path.exists(distilled):
+        with open(distilled) as f:
+            wall += json.load(f)["wall_s"]
+    return {"train_env_steps": last.get("env_steps"), "train_wall_s": wall,
             "train_steps_per_s": last.get("steps_per_s")}
 
 

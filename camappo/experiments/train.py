@@ -106,6 +106,10 @@ class TrainConfig:
         if self.test_policy not in ("greedy", "sample"):
             raise ScenarioError(f"test_policy={self.test_policy!r} is invalid: allowed greedy, "
                                 "sample")
+        if self.algo in ("maacktr", "adversary") and self.ppo.distill_decisions:
+            raise ScenarioError(f"distill_decisions={self.ppo.distill_decisions} is invalid for "
+                                f"algo={self.algo!r}: planner distillation pre-trains the AVs' "
+                                "policy of mappo, ad-mappo and ca-mappo only")
         require_ints(self, ("seed",), minimum=0)
         require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
@@ -265,6 +269,29 @@ class Run:
             lines = [l for l in f if l.strip() and json.loads(l)["update"] <= upto]
         atomic_write_text(self.metrics_path, "".join(lines))
 
+    def _distilled(self, params):
+        """The network after planner distillation (``distill.pretrain``), kept in
+        ``distilled.msgpack`` so that a run restarted before its first checkpoint reuses it."""
+        from camappo.algos import distill
+
+        path = os.path.join(self.out, "distilled.msgpack")
+        if os.path.exists(path):
+            try:
+                with open(path, "rb") as f:
+                    return serialization.from_bytes(params, f.read())
+            except Exception as err:
+                raise CheckpointError(f"{path} is corrupt: {err}") from None
+        dcfg = distill.DistillConfig(decisions=self.cfg.ppo.distill_decisions)
+        t0 = time.perf_counter()
+        params, records = distill.pretrain(
+            dcfg, self.net, params, self.scenario,
+            jax.random.fold_in(ev.train_key(self.cfg.seed), 3_000_000), self.progress)
+        atomic_write_text(os.path.join(self.out, "distill.json"), json.dumps(
+            {"config": dataclasses.asdict(dcfg), "wall_s": time.perf_counter() - t0,
+             "iterations": records}, indent=1) + "\n")
+        atomic_write_bytes(path, serialization.to_bytes(jax.device_get(params)))
+        return params
+
     # -- curriculum tests ---------------------------------------------------------------------
     def _test_reward(self, params, k: float, index: int) -> float:
         if self._testers is None:
@@ -291,8 +318,11 @@ class Run:
         if self.resume:
             runner = self._load(runner)
             self._trim_metrics(int(runner.update))
-        elif os.path.exists(self.metrics_path):  # lines of a run killed before its checkpoint
-            os.remove(self.metrics_path)
+        else:
+            if os.path.exists(self.metrics_path):  # lines of a run killed before its checkpoint
+                os.remove(self.metrics_path)
+            if cfg.algo != "maacktr" and cfg.ppo.distill_decisions:
+                runner = runner._replace(params=self._distilled(runner.params))
         k = self.curriculum.k if self.curriculum else (cfg.k_target or 0.0)
         steps_per_update = cfg.learner.steps_per_update
         start, total = int(runner.update), cfg.learner.num_updates
