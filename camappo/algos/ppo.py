@@ -97,7 +97,9 @@ class PPOConfig(RolloutConfig):
     """Planner distillation before PPO (an option, 0 = off as in the paper): the actor is first
     trained by DAgger on this many decisions labelled with the planner's value of each first
     action (``camappo.algos.distill``, its other settings DistillConfig's defaults), then PPO
-    trains on from it for ``total_env_steps``."""
+    trains on from it for ``total_env_steps``. 60,000 took MAPPO from 20.8 to 24.4 m/s but from
+    0.925 to 0.887 success and 0.79 to 0.24 under attack, in twice the training time
+    (docs/experiments.md, 2026-12-17): off by default."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
