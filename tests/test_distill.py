@@ -99,3 +99,14 @@ def test_distillation_is_refused_where_it_has_no_policy_to_pretrain():
         TrainConfig(algo="maacktr", ppo=PPOConfig(distill_decisions=10))
     with pytest.raises(ScenarioError, match="distill_decisions"):
         PPOConfig(distill_decisions=-1)
+
+
+def test_training_time_includes_the_distillation(tmp_path):
+    from camappo.experiments.summary import training_time
+
+    (tmp_path / "metrics.jsonl").write_text(
+        json.dumps({"update": 1, "env_steps": 8192, "wall_s": 100.0, "steps_per_s": 81.92}) + "\n")
+    assert training_time(str(tmp_path))["train_wall_s"] == 100.0
+    (tmp_path / "distill.json").write_text(json.dumps({"wall_s": 250.5, "iterations": []}))
+    timing = training_time(str(tmp_path))
+    assert timing["train_wall_s"] == 350.5 and timing["train_steps_per_s"] == 81.92
