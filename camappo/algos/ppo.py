@@ -97,9 +97,10 @@ class PPOConfig(RolloutConfig):
     """Planner distillation before PPO (an option, 0 = off as in the paper): the actor is first
     trained by DAgger on this many decisions labelled with the planner's value of each first
     action (``camappo.algos.distill``, its other settings DistillConfig's defaults), then PPO
-    trains on from it for ``total_env_steps``. 60,000 took MAPPO from 20.8 to 24.4 m/s but from
-    0.925 to 0.887 success and 0.79 to 0.24 under attack, in twice the training time
-    (docs/experiments.md, 2026-12-17): off by default."""
+    trains on from it for ``total_env_steps``. With 60,000, in twice the training time
+    (results/distill): CA-MAPPO K_target 5 0.95 / 0.88 / 0.64 success (ideal / attack-first /
+    attack-second, +0.06 / +0.04 / -0.13) at 22.4 m/s; MAPPO 0.89 (-0.04) at 24.4 m/s, 0.24
+    under attack. Off by default: it changes the paper's method and helps unevenly."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
