@@ -83,6 +83,11 @@ def test_distilled_run_records_the_pretraining_and_reuses_it_when_restarted(tmp_
     os.remove(os.path.join(out, "checkpoints", "latest.msgpack"))
     Run(TrainConfig(algo="mappo", ppo=TINY), out, resume=True, progress=False).train()
     assert len(calls) == 1
+    # a fresh run of other settings in that folder (checkpoint removed again) must not take the
+    # leftover distilled network for its own
+    os.remove(os.path.join(out, "checkpoints", "latest.msgpack"))
+    Run(TrainConfig(algo="mappo", seed=1, ppo=TINY), out, progress=False).train()
+    assert len(calls) == 2
 
 
 @pytest.mark.parametrize("kw,field", [({"decisions": 0}, "decisions"),

@@ -49,7 +49,8 @@ class DistillConfig:
     """Decisions per environment per iteration (512 labelled decisions per iteration)."""
     n_plans: int = 32
     """Random joint plans scored per labelled decision (the planner's default is 128; 32 x 6
-    labels twice as fast as 64 x 8 and distilled as well: docs/experiments.md, 2026-12-17)."""
+    labels twice as fast as 64 x 8, whose student was no better per minute of labelling:
+    docs/experiments.md, 2026-12-17)."""
     horizon: int = 6
     """Decisions per plan (6 decisions = 1.2 s at 5 Hz)."""
     temperature: float = 1.0
@@ -135,7 +136,8 @@ def make_collect(cfg: DistillConfig, net, scenario: Scenario):
                               scenario)
             labels = soft_labels(values, mask, cfg.temperature)
             logits = masked_logits(net.apply(params, obs)[0], mask)
-            action = jnp.where(teacher_drives, jnp.argmax(jnp.where(mask, values, -jnp.inf), -1),
+            # values are -inf on unavailable actions: the teacher's argmax is an available one
+            action = jnp.where(teacher_drives, jnp.argmax(values, -1),
                                jax.random.categorical(k_act, logits))
             present = env_state.env.traffic.present[:, :n_av]
             nxt, env_state, _, _, info = v_step(jax.random.split(k_step, cfg.num_envs),

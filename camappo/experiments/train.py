@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from camappo.algos import acktr, ppo
+from camappo.algos import acktr, distill, ppo
 from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig, default_curriculum
 from camappo.experiments import evaluate as ev
@@ -206,6 +206,9 @@ class Run:
         self.metrics_path = os.path.join(out, "metrics.jsonl")
         if os.path.exists(out) and not os.path.isdir(out):
             raise ScenarioError(f"out={out!r} is invalid: it is a file, not a run directory")
+        # a planner distillation left in ``out`` is this run's only when its settings were
+        # checked: --resume of a run killed before its first checkpoint
+        self.reuse_distilled = False
         if resume and not os.path.exists(self.ckpt_path):
             if not os.path.exists(os.path.join(out, "config.json")):
                 raise CheckpointError(f"--resume: {out!r} holds no run (no config.json, no "
@@ -215,7 +218,7 @@ class Run:
             if progress:
                 print(f"--resume: {out!r} has no checkpoint yet (killed before the first); "
                       "starting it over")
-            resume = False
+            resume, self.reuse_distilled = False, True
         elif not resume and os.path.exists(self.ckpt_path):
             raise ScenarioError(f"out={out!r} already holds a run: pass --resume or a new folder")
         elif resume:  # a checkpoint of other settings would train on under the new ones, silently
@@ -271,11 +274,10 @@ class Run:
 
     def _distilled(self, params):
         """The network after planner distillation (``distill.pretrain``), kept in
-        ``distilled.msgpack`` so that a run restarted before its first checkpoint reuses it."""
-        from camappo.algos import distill
-
+        ``distilled.msgpack`` so that a run resumed before its first checkpoint reuses it (a
+        fresh run in the folder distils again and overwrites it)."""
         path = os.path.join(self.out, "distilled.msgpack")
-        if os.path.exists(path):
+        if self.reuse_distilled and os.path.exists(path):
             try:
                 with open(path, "rb") as f:
                     return serialization.from_bytes(params, f.read())
