@@ -425,3 +425,32 @@ def test_an_archived_copy_of_an_identical_run_reports_no_training_time(tmp_path)
     assert rows[0]["success_rate"] == 0.7 and rows[0]["train_env_steps"] == 4096
     assert timing_table(rows).splitlines()[-1] == (
         "| ca-mappo_k1_s0 | 4,096 | not trained: a copy of ad-mappo_k1_s0 (identical) | – |")
+
+
+def test_a_method_option_makes_another_learner_in_summary_and_tables(tmp_path):
+    # a distilled MAPPO run is not averaged with plain MAPPO runs, nor shown beside the paper
+    from camappo.experiments.report import table
+    from camappo.experiments.summary import cells, rows_of
+
+    rows = []
+    for name, distill, success in (("plain_s0", 0, 0.8), ("plain_s1", 0, 0.6),
+                                   ("dis_s0", 60000, 0.9)):
+        run = tmp_path / name
+        run.mkdir()
+        ppo = {"num_envs": 128} if name == "plain_s1" else {"distill_decisions": distill}
+        train = {"algo": "mappo", "k_target": None, "seed": int(name[-1]), "ppo": ppo}
+        (run / "config.json").write_text(json.dumps({"train": train}))
+        evaluation = {"k": 5.0, "policy": "sample", "results": {"ideal": {
+            "episodes": 10, "success_rate": success, "avg_speed": 20.0, "avg_reward": 1.0,
+            "collision_rate": 1 - success, "episode_length": 100.0}}}
+        rows += rows_of(str(run), evaluation)
+    assert [r["variant"] for r in rows] == ["", "", "distill_decisions=60000"]
+    by_variant = {c["variant"]: c for c in cells(rows)}
+    assert set(by_variant) == {"", "distill_decisions=60000"}
+    assert by_variant[""]["seeds"] == [0, 1] and by_variant[""]["success_rate"] == 0.7
+    assert by_variant["distill_decisions=60000"]["per_seed"]["success_rate"] == [0.9]
+    paper = {"mappo": {"ideal": {"success_rate": 0.72}}}
+    lines = table(rows, 5.0, [("mappo", None)], paper).splitlines()[2:]
+    assert lines[0].startswith("| mappo | ideal | 2 | 0.70 ± ") and "(paper 0.72)" in lines[0]
+    assert lines[1] == ("| mappo, distill_decisions=60000 | ideal | 1 | 0.90 (—) | 20.00 (—) | "
+                        "1.00 (—) | 0.10 (—) |")

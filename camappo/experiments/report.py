@@ -29,8 +29,8 @@ import numpy as np
 
 from camappo import stats
 from camappo.experiments.summary import (
-    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, group, load_paper,
-    evaluate_run, rows_of, timing_table, trained_against,
+    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, group, learner_label,
+    learner_suffix, load_paper, evaluate_run, rows_of, timing_table, trained_against, variant_of,
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
@@ -85,19 +85,20 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any], policy: str = "sam
                      + " | ".join(values) + " |")
     attacks = sorted({key[2] for key in groups if key[2] is not None}, key=lambda a: (
         a != PAPER_TRAIN_ATTACK, a))
+    variants = sorted({key[3] for key in groups})  # "" (the paper's learner) first
     for algo, kt in algos:
         for atk in ([None] if kt is None else attacks):
-            for sc in SCENARIO_ORDER[:3]:  # the paper's three test scenarios
-                g = groups.get((algo, kt, atk, k, sc))
-                if not g:
-                    continue
-                variant = trained_against(atk)
-                ref = {} if variant else paper_cells.get(algo, {}).get(sc, {})
-                cells = [cell([r[f] for r in g], ref.get(f)) for f in FIELDS]
-                label = algo if kt is None else f"{algo} (K_target {kt:g})"
-                if variant:
-                    label += f", trained{variant}"
-                lines.append(f"| {label} | {sc} | {len(g)} | " + " | ".join(cells) + " |")
+            for var in variants:
+                for sc in SCENARIO_ORDER[:3]:  # the paper's three test scenarios
+                    g = groups.get((algo, kt, atk, var, k, sc))
+                    if not g:
+                        continue
+                    # the paper's numbers stand beside the paper's learner only
+                    ref = ({} if trained_against(atk) or var
+                           else paper_cells.get(algo, {}).get(sc, {}))
+                    cells = [cell([r[f] for r in g], ref.get(f)) for f in FIELDS]
+                    lines.append(f"| {learner_label(algo, kt, atk, var)} | {sc} | {len(g)} | "
+                                 + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -122,24 +123,25 @@ def robustness_tables(rows) -> list[str]:
              "speeds.", ""]
     targets = [s for s in SCENARIO_ORDER[1:] if any(r["scenario"] == s and r.get(
         "attack", "gaussian") != "gaussian" for r in rows)]
-    learners = sorted({(r["algo"], r["k_target"], r.get("train_attack")) for r in rows},
+    learners = sorted({(r["algo"], r["k_target"], r.get("train_attack"), r.get("variant", ""))
+                       for r in rows},
                       key=lambda t: (ALGO_ORDER.index(t[0]) if t[0] in ALGO_ORDER else 99,
-                                     t[1] or 0.0, t[2] or ""))
+                                     t[1] or 0.0, t[2] or "", t[3]))
     for policy in ("sample", "greedy"):
         by_kind = {a: group(rows, policy, a) for a in kinds}
-        ks = sorted({key[3] for g in by_kind.values() for key in g}, reverse=True)
+        ks = sorted({key[4] for g in by_kind.values() for key in g}, reverse=True)
         for k in ks:
             head = ["| algorithm | scenario | ideal | " + " | ".join(kinds) + " | worst case |",
                     "|---|---|---|" + "---|" * (len(kinds) + 1)]
             body = []
-            for algo, kt, atk in learners:
-                label = algo if kt is None else f"{algo} (K_target {kt:g})"
-                label += f", trained{trained_against(atk)}" if trained_against(atk) else ""
-                ideal = by_kind["gaussian"].get((algo, kt, atk, k, "ideal"), []) \
+            for algo, kt, atk, var in learners:
+                label = learner_label(algo, kt, atk, var)
+                ideal = by_kind["gaussian"].get((algo, kt, atk, var, k, "ideal"), []) \
                     if "gaussian" in by_kind else []
                 for sc in targets:
                     per_kind = {a: {r["seed"]: r["success_rate"] for r in
-                                    by_kind[a].get((algo, kt, atk, k, sc), [])} for a in kinds}
+                                    by_kind[a].get((algo, kt, atk, var, k, sc), [])}
+                                for a in kinds}
                     if not any(per_kind.values()):
                         continue
                     # over the kinds evaluated for this cell (a learned adversary may exist for
@@ -173,6 +175,7 @@ def curves(trials, metric: str):
         label = tr["algo"]
         if tr["k_target"] is not None:
             label += trained_against(tr.get("train_attack"))
+        label += f", {variant_of(tr)}" if variant_of(tr) else ""
         out[(label, tr["k_target"])].append(
             (np.array([m["env_steps"] for m in t["metrics"]]),
              np.array([m[metric] for m in t["metrics"]])))
@@ -318,7 +321,7 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
     whose mean success rate over seeds is below ``threshold``, or a line saying none is."""
     groups = group(rows)
     short, cells, table_cells, table_short = [], 0, 0, 0
-    for (algo, kt, atk, k, sc), g in sorted(groups.items(), key=lambda kv: str(kv[0])):
+    for (algo, kt, atk, var, k, sc), g in sorted(groups.items(), key=lambda kv: str(kv[0])):
         if algo != "ca-mappo":
             continue
         cells += 1
@@ -327,7 +330,7 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
         mean = sum(r["success_rate"] for r in g) / len(g)
         if mean < threshold:
             table_short += in_table
-            who = f", trained{trained_against(atk)}" if trained_against(atk) else ""
+            who = learner_suffix(atk, var)
             where = " (a cell of the paper's tables)" if in_table else ""
             short.append(f"- K_target {kt:g}{who}, evaluated at K = {k:g}, {sc}: "
                          f"{mean:.2f} ({len(g)} seed{'' if len(g) == 1 else 's'}){where}")
@@ -358,15 +361,15 @@ def curriculum_lines(trials) -> list[str]:
         # the first update, which precedes the first test)
         k0 = (c.get("curriculum") or {}).get("k0", t["metrics"][0]["k"])
         reached = next((m["env_steps"] for m in t["metrics"] if m["k"] >= c["k_target"]), None)
-        groups[(c["k_target"], c.get("train_attack", PAPER_TRAIN_ATTACK))].append(
+        groups[(c["k_target"], c.get("train_attack", PAPER_TRAIN_ATTACK), variant_of(c))].append(
             (k0, reached, t["metrics"][-1]["env_steps"]))
     if not groups:
         return []
     lines = ["## CA-MAPPO's curriculum", "",
              "| K_target | seeds | K at the start | env steps until K = K_target (per seed) | note |",
              "|---|---|---|---|---|"]
-    for (kt, atk), runs in sorted(groups.items(), key=lambda kv: str(kv[0])):
-        label = f"{kt:g}{', trained' + trained_against(atk) if trained_against(atk) else ''}"
+    for (kt, atk, var), runs in sorted(groups.items(), key=lambda kv: str(kv[0])):
+        label = f"{kt:g}{learner_suffix(atk, var)}"
         steps = ", ".join("not reached" if r is None else f"{r:,}" for _, r, _ in runs)
         start = sorted({k0 for k0, _, _ in runs})
         note = ("K0 = K_target: the curriculum cannot move; each run trains exactly as "
@@ -384,14 +387,14 @@ def curriculum_effect_lines(rows) -> list[str]:
     out = []
     for policy in ("sample", "greedy"):
         groups = group(rows, policy)
-        for (algo, kt, atk, k, sc), ca in sorted(groups.items(), key=lambda kv: str(kv[0])):
-            ad = groups.get(("ad-mappo", kt, atk, k, sc))
+        for (algo, kt, atk, var, k, sc), ca in sorted(groups.items(), key=lambda kv: str(kv[0])):
+            ad = groups.get(("ad-mappo", kt, atk, var, k, sc))
             if algo != "ca-mappo" or not ad:
                 continue
             by_seed = {r["seed"]: r["success_rate"] for r in ad}
             diff = [r["success_rate"] - by_seed[r["seed"]] for r in ca if r["seed"] in by_seed]
             if diff:
-                label = f"{kt:g}{trained_against(atk)}"
+                label = f"{kt:g}{trained_against(atk)}" + (f", {var}" if var else "")
                 out.append(f"| {label} | {k:g} | {sc} | {policy} | {len(diff)} | "
                            f"{stats.fmt_across(diff, digits=3)} |")
     if not out:

@@ -2,11 +2,12 @@
 
 - ``evaluate_run``: one run's evaluation at K (``camappo evaluate``'s protocol), written into the
   run directory and reused;
-- ``rows_of``: one row per run and scenario (algo, k_target, train_attack, seed, scenario, k,
+- ``rows_of``: one row per run and scenario (algo, k_target, train_attack, variant, seed,
+  scenario, k,
   episodes, policy, success_rate, avg_speed, avg_reward, collision_rate, episode_length, each
   with its within-seed 95% interval: Wilson for rates, t for means) and the training time;
-- ``cells``: the rows of ``summary.json``, one per cell (algo, k_target, train_attack, k,
-  scenario, policy): each metric's mean over seeds with its Student-t 95% interval across seeds
+- ``cells``: the rows of ``summary.json``, one per cell (algo, k_target, train_attack, variant,
+  k, scenario, policy): each metric's mean over seeds with its Student-t 95% interval across seeds
   (``*_ci95``; null for one seed) and the per-seed values.
 
 The markdown tables are written by ``camappo.experiments.report`` only (``report`` for a
@@ -30,6 +31,10 @@ ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
 SCENARIO_ORDER = tuple(TEST_SCENARIOS)
 TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()}  # ideal: none
 ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (env decisions)
+# The learner options that add to the paper's method (a training stage or a loss term), with
+# their "off" value: a run with one of them on is another learner (``variant``), never averaged
+# with, or compared to the paper beside, the runs without.
+METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0}
 
 
 _EVALUATORS: dict[tuple, Any] = {}
@@ -216,6 +221,14 @@ def training_time(run_dir: str) -> dict[str, float]:
             "train_steps_per_s": last.get("steps_per_s")}
 
 
+def variant_of(train: dict[str, Any]) -> str:
+    """The method options a run's ``config.json`` ("train") turned on, as "field=value, ..."
+    ("" for the paper's learner; fields a config predates count as off)."""
+    learner = train.get("ppo") or {}
+    return ", ".join(f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
+                     if learner.get(name, off) != off)
+
+
 def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
     with open(os.path.join(run_dir, "config.json")) as f:
         config = json.load(f)
@@ -229,7 +242,8 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
                "train_attack": (train.get("train_attack", PAPER_TRAIN_ATTACK)
                                 if train["k_target"] is not None else None),
-               "scenario": scenario, "attack": evaluation.get("attack", "gaussian"),
+               "variant": variant_of(train), "scenario": scenario,
+               "attack": evaluation.get("attack", "gaussian"),
                "target": TARGET_OF[scenario], "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
         for name in FIELDS + ("episode_length",):
@@ -257,6 +271,19 @@ def cell(values, ref: float | None = None) -> str:
     return out if ref is None else out + f" (paper {ref:g})"
 
 
+def learner_label(algo: str, k_target: float | None, attack: str | None = None,
+                  variant: str = "") -> str:
+    """A learner's name in tables: "ca-mappo (K_target 5), trained vs all, distill_decisions=60000"."""
+    return (algo if k_target is None else f"{algo} (K_target {k_target:g})") \
+        + learner_suffix(attack, variant)
+
+
+def learner_suffix(attack: str | None = None, variant: str = "") -> str:
+    """What sets a learner apart from the paper's: ", trained vs all, distill_decisions=60000"."""
+    return (f", trained{trained_against(attack)}" if trained_against(attack) else "") \
+        + (f", {variant}" if variant else "")
+
+
 def trained_against(attack: str | None) -> str:
     """Label suffix of a training-attack variant: "" for the paper's (or no attack), else
     " vs <attack>". The paper's numbers apply only where this is ""."""
@@ -265,28 +292,28 @@ def trained_against(attack: str | None) -> str:
 
 def group(rows: list[dict[str, Any]], policy: str | None = "sample", attack: str = "gaussian"
           ) -> dict[tuple, list[dict[str, Any]]]:
-    """Per-seed rows by (algo, k_target, train_attack, k, scenario), of one action choice
-    (``policy``; None: all) and one attack kind."""
+    """Per-seed rows by (algo, k_target, train_attack, variant, k, scenario), of one action
+    choice (``policy``; None: all) and one attack kind."""
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         if (policy is None or r.get("policy", "sample") == policy) and \
                 r.get("attack", "gaussian") == attack:
-            groups[(r["algo"], r["k_target"], r.get("train_attack"), r["k"], r["scenario"])
-                   ].append(r)
+            groups[(r["algo"], r["k_target"], r.get("train_attack"), r.get("variant", ""),
+                    r["k"], r["scenario"])].append(r)
     return groups
 
 
 def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The rows of ``summary.json``: one per (algo, k_target, train_attack, k, scenario,
-    policy), each metric's mean over seeds with the 95% Student-t interval across seeds in
+    """The rows of ``summary.json``: one per (algo, k_target, train_attack, variant, k,
+    scenario, policy), each metric's mean over seeds with the 95% Student-t interval across seeds in
     ``*_ci95`` (None for one seed), the per-seed values in ``per_seed`` and the seeds' training
     times."""
     out = []
     for policy, attack in sorted({(r.get("policy", "sample"), r.get("attack", "gaussian"))
                                   for r in rows}):
-        for (algo, kt, atk, k, sc), g in group(rows, policy, attack).items():
+        for (algo, kt, atk, var, k, sc), g in group(rows, policy, attack).items():
             g = sorted(g, key=lambda r: r["seed"])
-            cell_row = {"algo": algo, "k_target": kt, "train_attack": atk, "k": k,
+            cell_row = {"algo": algo, "k_target": kt, "train_attack": atk, "variant": var, "k": k,
                         "scenario": sc, "attack": attack, "target": TARGET_OF[sc],
                         "policy": policy, "seeds": [r["seed"] for r in g],
                         "episodes_per_seed": sorted({r["episodes"] for r in g}),
