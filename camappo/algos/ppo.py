@@ -99,8 +99,10 @@ class PPOConfig(RolloutConfig):
     action (``camappo.algos.distill``, its other settings DistillConfig's defaults), then PPO
     trains on from it for ``total_env_steps``. With 60,000, in twice the training time
     (results/distill): CA-MAPPO K_target 5 0.95 / 0.88 / 0.64 success (ideal / attack-first /
-    attack-second, +0.06 / +0.04 / -0.13) at 22.4 m/s; MAPPO 0.89 (-0.04) at 24.4 m/s, 0.24
-    under attack. Off by default: it changes the paper's method and helps unevenly."""
+    attack-second, +0.06 / +0.04 / -0.13) at 22.4 m/s, trained against either straight 0.93 /
+    0.87 / 0.83 (+0.05 / +0.02 / +0.06) but 0.28 with every AV attacked (-0.16); MAPPO 0.89
+    (-0.04) at 24.4 m/s, 0.24 under attack. Off by default: it changes the paper's method and
+    helps unevenly."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
