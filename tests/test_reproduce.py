@@ -454,3 +454,21 @@ def test_a_method_option_makes_another_learner_in_summary_and_tables(tmp_path):
     assert lines[0].startswith("| mappo | ideal | 2 | 0.70 ± ") and "(paper 0.72)" in lines[0]
     assert lines[1] == ("| mappo, distill_decisions=60000 | ideal | 1 | 0.90 (—) | 20.00 (—) | "
                         "1.00 (—) | 0.10 (—) |")
+
+
+def test_learning_curves_keep_a_method_option_apart(tmp_path):
+    from camappo.experiments.report import curves, plot_curves
+
+    def trial(distill, seed, value):
+        ppo = {"distill_decisions": distill}
+        return {"conf": {"train": {"algo": "mappo", "k_target": None, "seed": seed,
+                                   "ppo": ppo}},
+                "metrics": [{"env_steps": 8 * i, "episode_return": value} for i in (1, 2, 3)],
+                "sweep": False}
+
+    trials = [trial(0, 0, 1.0), trial(0, 1, 3.0), trial(60000, 0, 10.0)]
+    data = curves(trials, "episode_return")
+    assert set(data) == {("mappo", None), ("mappo, distill_decisions=60000", None)}
+    assert data[("mappo", None)][1].mean() == 2.0
+    assert data[("mappo, distill_decisions=60000", None)][1].shape == (1, 3)
+    assert plot_curves(trials, "episode_return", "return", str(tmp_path / "c.png"), [None])

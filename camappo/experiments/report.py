@@ -206,7 +206,7 @@ def plot_curves(trials, metric: str, ylabel: str, path: str, k_targets) -> bool:
     fig, axes = plt.subplots(1, len(k_targets), figsize=(5 * len(k_targets), 3.6), squeeze=False)
     for ax, kt in zip(axes[0], k_targets):
         for (algo, akt), (x, ys) in sorted(data.items(), key=lambda kv: (
-                ALGO_ORDER.index(kv[0][0].split(" ")[0]), kv[0][0])):
+                ALGO_ORDER.index(re.split(r"[ ,]", kv[0][0])[0]), kv[0][0])):
             if akt not in (None, kt):
                 continue
             ys = smooth(ys)
