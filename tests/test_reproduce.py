@@ -472,3 +472,39 @@ def test_learning_curves_keep_a_method_option_apart(tmp_path):
     assert data[("mappo", None)][1].mean() == 2.0
     assert data[("mappo, distill_decisions=60000", None)][1].shape == (1, 3)
     assert plot_curves(trials, "episode_return", "return", str(tmp_path / "c.png"), [None])
+
+
+def test_summarize_takes_the_other_attack_kinds_kept_in_the_run(tmp_path):
+    from camappo.experiments.report import summarize
+
+    run = tmp_path / "ca_s0"
+    run.mkdir()
+    (run / "policy.msgpack").write_bytes(b"")  # finished; every evaluation below is cached
+    train = {"algo": "ca-mappo", "k_target": 5.0, "seed": 0, "train_attack": "first-straight"}
+    (run / "config.json").write_text(json.dumps({"train": train}))
+
+    def result(success):
+        return {"episodes": 10, "success_rate": success, "avg_speed": 20.0, "avg_reward": 1.0,
+                "collision_rate": 1 - success, "episode_length": 100.0}
+
+    for kind, values in (("gaussian", (0.9, 0.8, 0.7)), ("mad", (0.9, 0.5, 0.3))):
+        name = "eval_k5_sample.json" if kind == "gaussian" else f"eval_{kind}_k5_sample.json"
+        (run / name).write_text(json.dumps({
+            "k": 5.0, "episodes": 10, "policy": "sample", "seed": 0, "attack": kind,
+            "results": dict(zip(("ideal", "attack-first", "attack-second"),
+                                map(result, values)))}))
+    # a kept evaluation of another episode count is not mixed in
+    (run / "eval_uniform_k5_sample.json").write_text(json.dumps({
+        "k": 5.0, "episodes": 4, "policy": "sample", "seed": 0, "attack": "uniform",
+        "results": {"attack-first": result(0.1)}}))
+    out = tmp_path / "sum"
+    rows = summarize([str(run)], 5.0, str(out), episodes=10, policies=("sample",),
+                     progress=False)
+    assert sorted({r["attack"] for r in rows}) == ["gaussian", "mad"]
+    cells = json.load(open(out / "summary.json"))
+    mad = {c["scenario"]: c["success_rate"] for c in cells if c["attack"] == "mad"}
+    assert mad == {"ideal": 0.9, "attack-first": 0.5, "attack-second": 0.3}
+    text = open(out / "summary.md").read()
+    assert "## Robustness: success rate under each attack" in text
+    assert "| ca-mappo (K_target 5) | attack-second | 0.90 (—) | 0.70 (—) | 0.30 (—) | mad " \
+        "0.30 (—) |" in text

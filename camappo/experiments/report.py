@@ -29,8 +29,9 @@ import numpy as np
 
 from camappo import stats
 from camappo.experiments.summary import (
-    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, group, learner_label,
-    learner_suffix, load_paper, evaluate_run, rows_of, timing_table, trained_against, variant_of,
+    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, eval_path, group,
+    learner_label, learner_suffix, load_paper, evaluate_run, rows_of, timing_table,
+    trained_against, variant_of,
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
@@ -454,11 +455,21 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
             if progress:
                 print(f"{run_dir} ({policy}): " + ", ".join(
                     f"{s} {r['success_rate']:.3f}" for s, r in evaluation["results"].items()))
+            # evaluations under the other attack kinds kept in the run directory (camappo
+            # evaluate --attack KIND) are summarised too; they are never run here
+            for kind in (a for a in ATTACK_KINDS if a != "gaussian"):
+                path = eval_path(run_dir, k, policy, kind)
+                if os.path.exists(path):
+                    with open(path) as f:
+                        kept = json.load(f)
+                    if kept.get("episodes") == episodes:
+                        rows.extend(rows_of(run_dir, kept))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
     atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")
     lines = [CELLS, ""]
-    lines += tables_lines(rows, load_paper()) + ["## Time", "", timing_table(rows), ""]
+    lines += tables_lines(rows, load_paper()) + robustness_tables(rows) \
+        + ["## Time", "", timing_table(rows), ""]
     atomic_write_text(os.path.join(out, "summary.md"), "\n".join(lines))
     return rows
 
