@@ -124,8 +124,12 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
 
     rows = summarize([out, str(tmp_path / "unfinished")], 2.0, str(tmp_path / "res"), episodes=3,
                      policies=("sample",), progress=False)
-    assert len(rows) == 3 and {r["scenario"] for r in rows} == {"ideal", "attack-first",
-                                                                 "attack-second"}
+    gauss = [r for r in rows if r["attack"] == "gaussian"]
+    assert len(gauss) == 3 and {r["scenario"] for r in gauss} == {"ideal", "attack-first",
+                                                                  "attack-second"}
+    # the MAD evaluation kept in the run above (the same K and episodes) joins them
+    assert {r["scenario"] for r in rows if r["attack"] == "mad"} == (
+        {"ideal", "attack-all", "attack-random"} if obs_norm else set())
     for r in rows:
         assert {"algo", "k_target", "seed", "scenario", "k", "episodes", "success_rate",
                 "avg_speed", "avg_reward", "collision_rate"} <= set(r)
@@ -133,8 +137,8 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
         assert r["episodes"] == 3 and r["train_env_steps"] == 4 * 16 * 5
     assert json.load(open(tmp_path / "res" / "runs.json")) == rows
     cells = json.load(open(tmp_path / "res" / "summary.json"))  # one seed: no spread
-    assert len(cells) == 3 and all(c["seeds"] == [0] and c["success_rate_ci95"] is None
-                                   for c in cells)
+    assert len(cells) == (6 if obs_norm else 3) and all(
+        c["seeds"] == [0] and c["success_rate_ci95"] is None for c in cells)
     md = open(tmp_path / "res" / "summary.md").read()
     # the same tables as REPORT.md: K = 2 is none of the paper's, so a table of its own
     assert "## K = 2 (actions sampled from the policy)" in md and "env steps/s" in md
