@@ -130,6 +130,13 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     # the MAD evaluation kept in the run above (the same K and episodes) joins them
     assert {r["scenario"] for r in rows if r["attack"] == "mad"} == (
         {"ideal", "attack-all", "attack-random"} if obs_norm else set())
+    if obs_norm:  # ... but not when it was made from other initial states (another seed)
+        mad = json.load(open(f"{out}/eval_mad_k2_sample.json"))
+        json.dump({**mad, "seed": 1}, open(f"{out}/eval_mad_k2_sample.json", "w"))
+        other = summarize([out], 2.0, str(tmp_path / "res1"), episodes=3, policies=("sample",),
+                          progress=False)
+        assert {r["attack"] for r in other} == {"gaussian"}
+        json.dump(mad, open(f"{out}/eval_mad_k2_sample.json", "w"))
     for r in rows:
         assert {"algo", "k_target", "seed", "scenario", "k", "episodes", "success_rate",
                 "avg_speed", "avg_reward", "collision_rate"} <= set(r)

@@ -62,9 +62,14 @@ class RolloutConfig:
     mean and variance of the value targets (updated from each rollout before the epochs, stored
     with the parameters, no gradient), and its loss is computed on the standardised scale (Yu et
     al. 2022's ValueNorm)."""
+    obs_stack: int = 1
+    """Observations the networks read per AV: its last ``obs_stack`` observations, newest last,
+    stacked along the rows ([A, obs_stack * N, 5]); the older frames of a fresh episode repeat
+    its first observation. 1 is the paper's memoryless policy; more lets the policy average the
+    noise that an attack draws afresh at every decision (a method option, off by default)."""
 
     def __post_init__(self) -> None:
-        require_ints(self, ("num_envs", "num_steps", "total_env_steps"))
+        require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack"))
         for name in ("gamma", "gae_lambda"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -119,7 +124,8 @@ OBS_NORM_CLIP = 10.0  # standardised inputs are clipped to +-10 (CleanRL / gymna
 
 
 class ActorCritic(nn.Module):
-    """Actor logits [.., A, 5] and critic values [.., A] from the AVs' observations [.., A, N, 5].
+    """Actor logits [.., A, 5] and critic values [.., A] from the AVs' observations [.., A, N, 5]
+    (with ``obs_stack`` S > 1 the stacked last S of them, [.., A, S * N, 5]: ``advance_stack``).
 
     The actor reads each AV's own rows; the critic too, unless ``central_critic``, when every AV's
     value also sees the (flattened) observations of all A slots, its own first.
@@ -129,6 +135,7 @@ class ActorCritic(nn.Module):
     central_critic: bool = False
     obs_norm: bool = False
     value_norm: bool = False
+    obs_stack: int = 1
 
     @nn.compact
     def __call__(self, obs):
@@ -161,7 +168,25 @@ class ActorCritic(nn.Module):
 
 def make_network(cfg: RolloutConfig) -> ActorCritic:
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
-                       bool(cfg.value_norm))
+                       bool(cfg.value_norm), int(cfg.obs_stack))
+
+
+def stacked(obs, frames: int):
+    """A fresh episode's policy input: the observation [.., A, N, 5] repeated ``frames`` times
+    along the rows, [.., A, frames * N, 5]."""
+    return jnp.tile(obs, (1,) * (obs.ndim - 2) + (frames, 1))
+
+
+def advance_stack(stack, obs, fresh):
+    """The policy input after observing ``obs`` [.., A, N, 5]: ``stack`` [.., A, S * N, 5] (the
+    last S observations, newest last) shifted by one frame, or, where ``fresh`` [..] (a new
+    episode; broadcast over the leading axes of ``obs``), ``obs`` repeated S times. With S = 1
+    it is ``obs``: the memoryless policy's input, so callers need no special case."""
+    n = obs.shape[-2]
+    shifted = jnp.concatenate([stack[..., n:, :], obs], axis=-2)
+    fresh = jnp.asarray(fresh)
+    fresh = fresh.reshape(fresh.shape + (1,) * (obs.ndim - fresh.ndim))
+    return jnp.where(fresh, stacked(obs, stack.shape[-2] // n), shifted)
 
 
 def running_moments(mean, var, count, x, weight):
@@ -253,7 +278,7 @@ def gae(rewards, values, next_values, dones, truncated_values, truncs, gamma, la
 # Rollout
 # ---------------------------------------------------------------------------------------------
 class Transition(NamedTuple):
-    obs: jnp.ndarray  # [E, A, N, 5]
+    obs: jnp.ndarray  # [E, A, N, 5] the policy input ([E, A, S * N, 5] with obs_stack S)
     mask: jnp.ndarray  # [E, A, 5] action masks
     agent: jnp.ndarray  # [E, A] AV present
     action: jnp.ndarray  # [E, A]
@@ -306,8 +331,8 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         k_env, k_run = jax.random.split(key)
         obs, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), env_params)
         agent = env_state.env.traffic.present[:, :n_av]
-        return RunnerState(params, opt_state, env_state, obs, v_mask(env_state, env_params),
-                           agent, k_run, jnp.zeros((), jnp.int32))
+        return RunnerState(params, opt_state, env_state, stacked(obs, cfg.obs_stack),
+                           v_mask(env_state, env_params), agent, k_run, jnp.zeros((), jnp.int32))
 
     def rollout(runner: RunnerState, scenario: Scenario):
         scenario = training_scenario(cfg, scenario)
@@ -320,7 +345,9 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
             obs, env_state, reward, done, info = v_step(
                 jax.random.split(k_env, cfg.num_envs), r.env_state, action, scenario
             )
-            _, final_value = net.apply(r.params, info["final_obs"])
+            # r.obs is the policy input (the stacked frames); the final observation extends the
+            # finished episode's stack, a fresh episode starts its own
+            _, final_value = net.apply(r.params, advance_stack(r.obs, info["final_obs"], False))
             t = Transition(
                 obs=r.obs, mask=r.mask, agent=r.agent, action=action,
                 logp=log_prob(logits, action), value=value, reward=reward / cfg.reward_scale,
@@ -328,8 +355,8 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
                 final_value=final_value, episode=info["episode"],
             )
             agent = env_state.env.traffic.present[:, :n_av]
-            r = r._replace(env_state=env_state, obs=obs, mask=info["action_mask"], agent=agent,
-                           key=key)
+            r = r._replace(env_state=env_state, obs=advance_stack(r.obs, obs, done),
+                           mask=info["action_mask"], agent=agent, key=key)
             return r, t
 
         runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)

@@ -26,9 +26,9 @@ import numpy as np
 import optax
 
 from camappo.algos.actor_critic import (
-    ActorCritic, RolloutConfig, RunnerState, Transition, entropy, episode_metrics, gae,
-    log_prob, make_network, make_rollout, masked_logits, normalised, policy_fn, positive,
-    standardised_value, update_obs_stats, update_return_stats, weighted_mean,
+    ActorCritic, RolloutConfig, RunnerState, Transition, advance_stack, entropy, episode_metrics,
+    gae, log_prob, make_network, make_rollout, masked_logits, normalised, policy_fn, positive,
+    stacked, standardised_value, update_obs_stats, update_return_stats, weighted_mean,
 )
 from camappo.scenario import Scenario, ScenarioError, require_ints
 from camappo.sim import attack
@@ -118,6 +118,11 @@ class PPOConfig(RolloutConfig):
         positive(self, ("smooth_k",))
         if self.ent_coef_final is not None:
             positive(self, ("ent_coef_final",), allow_zero=True)
+        if self.obs_stack > 1:  # both perturb / label one observation, not a stack of them
+            for name, off in (("distill_decisions", 0), ("smooth_coef", 0.0)):
+                if getattr(self, name) != off:
+                    raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid with "
+                                        f"obs_stack={self.obs_stack}: allowed {off} (off)")
 
     def entropy_weight(self, update):
         """The entropy bonus weight at ``update`` (0-based) of ``num_updates``."""
@@ -183,7 +188,7 @@ def make_update(cfg: PPOConfig, env_params: Scenario, rollout_of=make_rollout):
 
     def init(key) -> RunnerState:
         k_net, k_run = jax.random.split(key)
-        params = net.init(k_net, init_obs(env_params))
+        params = net.init(k_net, init_obs(env_params, cfg.obs_stack))
         return reset(k_run, params, tx.init(params))
 
     def loss_fn(params, batch, ent_coef, key):
@@ -254,19 +259,26 @@ def make_update(cfg: PPOConfig, env_params: Scenario, rollout_of=make_rollout):
     return net, tx, jax.jit(init), jax.jit(update)
 
 
-def init_obs(env_params: Scenario):
-    """A zero observation [A, N, 5] of one environment, to initialise the network."""
-    return jnp.zeros((env_params.max_avs, env_params.obs_vehicles, 5), jnp.float32)
+def init_obs(env_params: Scenario, obs_stack: int = 1):
+    """A zero policy input [A, obs_stack * N, 5] of one environment, to initialise the network."""
+    return jnp.zeros((env_params.max_avs, obs_stack * env_params.obs_vehicles, 5), jnp.float32)
 
 
 def numpy_policy(net: ActorCritic, params, greedy: bool = False):
-    """A policy(t, obs, info, rng) for :func:`camappo.envs.single.run_episodes` (either backend)."""
+    """A policy(t, obs, info, rng) for :func:`camappo.envs.single.run_episodes` (either backend);
+    with ``net.obs_stack`` > 1 it keeps the stack of observations, fresh at t = 0."""
     act = jax.jit(policy_fn(net, greedy))
+    advance = jax.jit(advance_stack)
+    memory = {"stack": None}
 
     def policy(t, obs, info, rng):
         key = jax.random.key(int(rng.integers(2**31 - 1)))
         mask = jnp.asarray(info["action_mask"], bool)
-        return np.asarray(act(params, key, jnp.asarray(obs), mask), np.int32)
+        obs = jnp.asarray(obs, jnp.float32)
+        fresh = t == 0 or memory["stack"] is None
+        memory["stack"] = advance(stacked(obs, net.obs_stack) if fresh else memory["stack"],
+                                  obs, fresh)
+        return np.asarray(act(params, key, memory["stack"], mask), np.int32)
 
     return policy
 

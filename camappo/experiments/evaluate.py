@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from camappo import stats
-from camappo.algos.actor_critic import masked_logits
+from camappo.algos.actor_critic import advance_stack, masked_logits, stacked
 from camappo.envs import merge
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS, TEST_SCENARIOS, Scenario, ScenarioError,
@@ -53,7 +53,7 @@ def scenario_of(conf: dict[str, Any]) -> Scenario:
 def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = None,
                    chunk: int | None = None, desc: str | None = None, record: bool = False,
                    victim: Callable | None = None, single_target: bool = False,
-                   director: Callable | None = None):
+                   director: Callable | None = None, obs_stack: int = 1):
     """A jitted (key, net_params, scenario) -> per-episode metrics: the one episode runner.
 
     ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy; with
@@ -71,7 +71,10 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
     depend on that AV's rows only) the adaptive attack runs on the attacked AV's rows alone:
     the same perturbation at a fraction of the cost. ``director(net_params, obs) -> logits``
     is the learned attack's adversary (``camappo.algos.adversary``), required for it: its most
-    likely action per attacked AV is what the perturbation pushes the victim to."""
+    likely action per attacked AV is what the perturbation pushes the victim to. With
+    ``obs_stack`` S > 1 the policy (and the victim of an adaptive attack) reads the last S
+    observations it was given (``actor_critic.advance_stack``): an attack perturbs the newest,
+    the older ones stay as they were seen."""
     stateful = carry0 is not None
 
     def one_episode(key, net_params, scenario: Scenario):
@@ -94,13 +97,13 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                 return merge.physical_rows(state2, seen, scenario)
             return merge.observation_of(k_env, state2, seen, scenario)  # as merge.step does
 
-        def policy_input(k, rows, state, mask):
+        def policy_input(k, rows, state, mask, history, fresh):
             """The adaptive attack on the attacked AVs' rows, normalised."""
             k_att = jax.random.fold_in(k, 1)
 
-            def attacked_rows(rows, attacked, m, index, goal):
+            def attacked_rows(rows, attacked, m, index, goal, hist):
                 def against(o):
-                    logits, values = victim(net_params, o)
+                    logits, values = victim(net_params, advance_stack(hist, o, fresh))
                     return masked_logits(logits, m), values
 
                 return attack.adaptive(scenario, k_att, rows, attacked, scenario.attack_k,
@@ -113,20 +116,23 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             if single_target:
                 i = jnp.argmax(state.attacked)
                 one = attacked_rows(rows[i][None], state.attacked[i][None], mask[i][None],
-                                    i[None], None if goal is None else goal[i][None])
+                                    i[None], None if goal is None else goal[i][None],
+                                    history[i][None])
                 rows = rows.at[i].set(one[0])
             else:
-                rows = attacked_rows(rows, state.attacked, mask, None, goal)
+                rows = attacked_rows(rows, state.attacked, mask, None, goal, history)
             return observation.normalise(scenario, rows)
 
         def body(carry, k):
-            obs, state, mask, pcarry, alive, ret, speed, length, crashed, success = carry
+            obs, state, mask, pcarry, history, alive, ret, speed, length, crashed, success = carry
             k_act, k_env = jax.random.split(k)
-            seen_obs = policy_input(k, obs, state, mask) if adaptive else obs
+            fresh = length == 0
+            seen_obs = policy_input(k, obs, state, mask, history, fresh) if adaptive else obs
+            history = advance_stack(history, seen_obs, fresh)
             if stateful:
-                actions, pcarry = act(net_params, k_act, seen_obs, mask, state, pcarry)
+                actions, pcarry = act(net_params, k_act, history, mask, state, pcarry)
             else:
-                actions = act(net_params, k_act, seen_obs, mask)
+                actions = act(net_params, k_act, history, mask)
             state2, _, done, info, seen = merge.transition(k_env, state, actions, scenario)
             obs2 = observe(k_env, state2, seen)
             live = alive.astype(jnp.float32)
@@ -139,13 +145,14 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                          "obs": observation.normalise(scenario, obs2) if adaptive else obs2}
                         if record else None)
             alive = alive & ~done
-            return (obs2, state2, info["action_mask"], pcarry, alive, ret, speed, length,
+            return (obs2, state2, info["action_mask"], pcarry, history, alive, ret, speed, length,
                     crashed, success), step_out
 
-        init = (obs, state, mask, carry0 if stateful else jnp.zeros(()), jnp.array(True), 0.0,
-                0.0, jnp.int32(0), jnp.array(False), jnp.array(False))
+        init = (obs, state, mask, carry0 if stateful else jnp.zeros(()),
+                stacked(jnp.zeros_like(obs), obs_stack), jnp.array(True), 0.0, 0.0,
+                jnp.int32(0), jnp.array(False), jnp.array(False))
         out, steps = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
-        _, _, _, _, _, ret, speed, length, crashed, success = out
+        ret, speed, length, crashed, success = out[-5:]
         result = {"return": ret, "avg_speed": speed / jnp.maximum(length, 1), "length": length,
                   "crashed": crashed.astype(jnp.float32),
                   "success": success.astype(jnp.float32)}

@@ -395,7 +395,7 @@ def curriculum_effect_lines(rows) -> list[str]:
             by_seed = {r["seed"]: r["success_rate"] for r in ad}
             diff = [r["success_rate"] - by_seed[r["seed"]] for r in ca if r["seed"] in by_seed]
             if diff:
-                label = f"{kt:g}{trained_against(atk)}" + (f", {var}" if var else "")
+                label = f"{kt:g}{learner_suffix(atk, var)}"
                 out.append(f"| {label} | {k:g} | {sc} | {policy} | {len(diff)} | "
                            f"{stats.fmt_across(diff, digits=3)} |")
     if not out:
@@ -462,7 +462,8 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
                 if os.path.exists(path):
                     with open(path) as f:
                         kept = json.load(f)
-                    if kept.get("episodes") == episodes:
+                    # evaluate_run's own seed (0) and episodes: the same initial states
+                    if kept.get("episodes") == episodes and kept.get("seed", 0) == 0:
                         rows.extend(rows_of(run_dir, kept))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")

@@ -33,8 +33,8 @@ TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()
 ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (env decisions)
 # The learner options that add to the paper's method (a training stage or a loss term), with
 # their "off" value: a run with one of them on is another learner (``variant``), never averaged
-# with, or compared to the paper beside, the runs without.
-METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0}
+# with, or compared to the paper beside, the runs without. obs_stack changes the policy's input.
+METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1}
 
 
 _EVALUATORS: dict[tuple, Any] = {}
@@ -154,12 +154,14 @@ def run_evaluator(net, policy: str, episodes: int, horizon: int, single_target: 
         act = policy_fn(net, policy == "greedy")
         if director is None:
             _EVALUATORS[key] = ev.make_evaluator(act, episodes, horizon, victim=net.apply,
-                                                 single_target=single_target)
+                                                 single_target=single_target,
+                                                 obs_stack=net.obs_stack)
         else:
             _EVALUATORS[key] = ev.make_evaluator(
                 lambda p, *a: act(p["policy"], *a), episodes, horizon,
                 victim=lambda p, o: net.apply(p["policy"], o), single_target=single_target,
-                director=lambda p, o: director.apply(p["director"], o)[0])
+                director=lambda p, o: director.apply(p["director"], o)[0],
+                obs_stack=net.obs_stack)
     return _EVALUATORS[key]
 
 
@@ -183,6 +185,10 @@ def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_
     if conf["train"]["algo"] == "adversary":
         raise ScenarioError(f"run_dir={run_dir!r} is invalid: it is an adversary; name the "
                             "victim's run directory")
+    if conf["train"].get("ppo", {}).get("obs_stack", 1) != 1:
+        raise ScenarioError(f"run_dir={run_dir!r} is invalid: its policy reads a stack of "
+                            "observations (obs_stack), and the learned adversary attacks "
+                            "memoryless policies only; the other attacks apply to it")
     cfg = config_from_args("adversary", k, seed, steps, list(overrides), target,
                            victim=os.path.abspath(run_dir))
     return Run(cfg, adversary_dir(run_dir, target, k), ev.scenario_of(conf), resume=resume,
@@ -224,7 +230,7 @@ def training_time(run_dir: str) -> dict[str, float]:
 def variant_of(train: dict[str, Any]) -> str:
     """The method options a run's ``config.json`` ("train") turned on, as "field=value, ..."
     ("" for the paper's learner; fields a config predates count as off)."""
-    learner = train.get("ppo") or {}
+    learner = train.get("acktr" if train.get("algo") == "maacktr" else "ppo") or {}
     return ", ".join(f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
                      if learner.get(name, off) != off)
 

@@ -110,6 +110,10 @@ class TrainConfig:
             raise ScenarioError(f"distill_decisions={self.ppo.distill_decisions} is invalid for "
                                 f"algo={self.algo!r}: planner distillation pre-trains the AVs' "
                                 "policy of mappo, ad-mappo and ca-mappo only")
+        if self.algo == "adversary" and self.ppo.obs_stack != 1:
+            raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
+                                " the adversary reads the attacked AV's current observation; "
+                                "allowed 1")
         require_ints(self, ("seed",), minimum=0)
         require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
@@ -299,7 +303,8 @@ class Run:
         if self._testers is None:
             self._testers = {
                 n: ev.make_evaluator(ppo.policy_fn(self.net, self.cfg.test_policy == "greedy"),
-                                     self.cfg.test_episodes, self.scenario.horizon)
+                                     self.cfg.test_episodes, self.scenario.horizon,
+                                     obs_stack=self.net.obs_stack)
                 for n in self.cfg.test_av_counts
             }
         rewards = []
@@ -426,9 +431,10 @@ def load_policy(run_dir: str):
         net = make_network(ppo.PPOConfig(hidden=tuple(learner["hidden"]),
                                          central_critic=bool(learner.get("central_critic")),
                                          obs_norm=bool(learner.get("obs_norm")),
-                                         value_norm=bool(learner.get("value_norm"))))
+                                         value_norm=bool(learner.get("value_norm")),
+                                         obs_stack=int(learner.get("obs_stack", 1))))
         sc = conf["scenario"]
-        obs = jnp.zeros((sc["av_count"][1], sc["obs_vehicles"], 5))
+        obs = jnp.zeros((sc["av_count"][1], net.obs_stack * sc["obs_vehicles"], 5))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
     template = net.init(jax.random.key(0), obs)

@@ -1,0 +1,117 @@
+"""The obs_stack option: policies that read their last S observations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from camappo.algos import ppo
+from camappo.algos.actor_critic import advance_stack, make_network, make_rollout, stacked
+from camappo.scenario import IDLE, SLOWER, Scenario, ScenarioError
+
+
+def test_advance_stack_shifts_frames_and_restarts_fresh_episodes():
+    n = 2
+    frame = lambda v: jnp.full((3, n, 5), float(v))  # noqa: E731 [A, N, 5]
+    s = stacked(frame(1), 3)  # a fresh episode: its first observation three times
+    assert s.shape == (3, 3 * n, 5)
+    s = advance_stack(s, frame(2), False)
+    s = advance_stack(s, frame(3), False)
+    np.testing.assert_array_equal(s[0, :, 0], [1, 1, 2, 2, 3, 3])  # oldest first, newest last
+    s = advance_stack(s, frame(4), False)
+    np.testing.assert_array_equal(s[0, :, 0], [2, 2, 3, 3, 4, 4])
+    np.testing.assert_array_equal(advance_stack(s, frame(9), True)[0, :, 0], [9] * 6)
+    # per environment: only the one whose episode restarted forgets its frames
+    both = advance_stack(jnp.stack([s, s]), jnp.stack([frame(5), frame(5)]),
+                         jnp.array([True, False]))
+    np.testing.assert_array_equal(both[:, 0, :, 0], [[5] * 6, [3, 3, 4, 4, 5, 5]])
+    # one frame: the observation itself (the memoryless policy)
+    np.testing.assert_array_equal(advance_stack(frame(1), frame(2), False), frame(2))
+
+
+def test_rollout_feeds_the_learner_its_last_frames():
+    sc = Scenario()
+    n = sc.obs_vehicles
+    cfg = ppo.PPOConfig(num_envs=8, num_steps=40, hidden=(8,), obs_stack=3)
+    net = make_network(cfg)
+    reset, rollout = make_rollout(cfg, net, sc)
+    params = net.init(jax.random.key(0), ppo.init_obs(sc, 3))
+    _, ro = jax.jit(rollout)(reset(jax.random.key(1), params, None), sc)
+    obs, done = np.asarray(ro.traj.obs), np.asarray(ro.traj.done) > 0  # [T, E, A, 3N, 5], [T, E]
+    assert obs.shape[-2] == 3 * n and done.any() and (~done).any()
+    frames = obs.reshape(obs.shape[:3] + (3, n, 5))
+    np.testing.assert_array_equal(frames[0, :, :, 0], frames[0, :, :, 2])  # fresh at reset
+    later, earlier = frames[1:], frames[:-1]
+    cont = ~done[:-1]
+    # an episode that goes on: its frames move one back ...
+    np.testing.assert_array_equal(later[cont][:, :, :2], earlier[cont][:, :, 1:])
+    assert not np.array_equal(later[cont][:, :, 2], earlier[cont][:, :, 2])
+    # ... a fresh one repeats its first observation
+    restarted = later[done[:-1]]
+    np.testing.assert_array_equal(restarted[:, :, 0], restarted[:, :, 2])
+
+
+def test_evaluator_gives_policy_and_victim_the_stack():
+    from camappo.experiments import evaluate as ev
+
+    sc = Scenario(av_count=(3, 3))
+    n = sc.obs_vehicles
+
+    def act(params, key, obs, mask):  # IDLE while the oldest frame equals the newest
+        same = jnp.all(obs[:, :n] == obs[:, -n:], axis=(-1, -2))
+        return jnp.where(same, IDLE, SLOWER)
+
+    run = ev.make_evaluator(act, 2, 4, record=True, obs_stack=2)
+    actions = np.asarray(jax.device_get(run(jax.random.key(0), None, sc))["trace"]["actions"])
+    assert (actions[:, 0] == IDLE).all()  # first decision: a fresh stack
+    assert (actions[:, 1:] == SLOWER).all()  # afterwards the two frames differ
+    # the adaptive attacks call the victim on the stack too (a 2-frame network's input)
+    net = ppo.ActorCritic((8,), obs_stack=2)
+    params = net.init(jax.random.key(0), jnp.zeros((3, 2 * n, 5)))
+    mad = ev.make_evaluator(ppo.policy_fn(net), 2, 2, victim=net.apply, obs_stack=2)
+    out = jax.device_get(mad(jax.random.key(0), params, ev.eval_scenario(
+        sc.replace(attack_steps=1), "attack-second", 5.0, "mad")))
+    assert out["length"].shape == (2,) and (out["length"] >= 1).all()
+
+
+def test_numpy_policy_keeps_its_stack_per_episode():
+    from camappo.envs.single import make_core
+
+    sc = Scenario(av_count=(3, 3))
+    n = sc.obs_vehicles
+    net = ppo.ActorCritic((8,), obs_stack=2)
+    params = net.init(jax.random.key(0), jnp.zeros((3, 2 * n, 5)))
+    core = make_core("jax", sc)
+    obs0, _ = core.reset(seed=3)
+    obs1 = core.step(np.full(3, IDLE))[0]
+    mask = {"action_mask": np.ones((3, 5), bool)}
+
+    def expected(*frames):  # the greedy action of the network on a stack built by hand
+        stack = jnp.concatenate([jnp.asarray(f) for f in frames], axis=-2)
+        return np.argmax(np.asarray(net.apply(params, stack)[0]), -1)
+
+    greedy = ppo.numpy_policy(net, params, greedy=True)
+    rng = np.random.default_rng(0)
+    np.testing.assert_array_equal(greedy(0, obs0, mask, rng), expected(obs0, obs0))
+    np.testing.assert_array_equal(greedy(1, obs1, mask, rng), expected(obs0, obs1))
+    np.testing.assert_array_equal(greedy(0, obs1, mask, rng), expected(obs1, obs1))  # new episode
+    # the check bites: the network tells the two-frame inputs apart
+    assert not np.allclose(net.apply(params, jnp.concatenate([obs0, obs1], -2))[0],
+                           net.apply(params, jnp.concatenate([obs1, obs1], -2))[0])
+
+
+def test_obs_stack_settings_are_validated_and_name_the_variant():
+    from camappo.experiments.summary import variant_of
+    from camappo.experiments.train import config_from_args
+
+    with pytest.raises(ScenarioError, match="obs_stack=0"):
+        ppo.PPOConfig(obs_stack=0)
+    with pytest.raises(ScenarioError, match="distill_decisions=10 is invalid with obs_stack=2"):
+        ppo.PPOConfig(obs_stack=2, distill_decisions=10)
+    with pytest.raises(ScenarioError, match="smooth_coef=0.5 is invalid with obs_stack=2"):
+        ppo.PPOConfig(obs_stack=2, smooth_coef=0.5)
+    with pytest.raises(ScenarioError, match="obs_stack=2 is invalid for algo='adversary'"):
+        config_from_args("adversary", 5.0, overrides=["obs_stack=2"], victim="somewhere")
+    assert variant_of({"algo": "ca-mappo", "ppo": {"obs_stack": 4}}) == "obs_stack=4"
+    assert variant_of({"algo": "maacktr", "acktr": {"obs_stack": 2}}) == "obs_stack=2"
+    assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 1}}) == ""
