@@ -115,3 +115,21 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     assert variant_of({"algo": "ca-mappo", "ppo": {"obs_stack": 4}}) == "obs_stack=4"
     assert variant_of({"algo": "maacktr", "acktr": {"obs_stack": 2}}) == "obs_stack=2"
     assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 1}}) == ""
+
+
+def test_learned_adversary_trains_against_the_victims_stack():
+    from camappo.algos import adversary
+
+    sc = Scenario().replace(attack_k=5.0, attack_target="second-straight")
+    n = sc.obs_vehicles
+    victim = ppo.ActorCritic((8,), obs_stack=2)
+    v_params = victim.init(jax.random.key(0), ppo.init_obs(sc, 2))
+    cfg = ppo.PPOConfig(num_envs=4, num_steps=8, hidden=(8,), num_minibatches=2)
+    net = make_network(cfg)
+    reset, rollout = adversary.rollout_against(victim, v_params)(cfg, net, sc)
+    runner = reset(jax.random.key(1), net.init(jax.random.key(2), ppo.init_obs(sc)), None)
+    runner, ro = jax.jit(rollout)(runner, sc)
+    stack, fresh = jax.device_get(runner.memory)
+    assert stack.shape == (4, sc.max_avs, 2 * n, 5) and ro.traj.obs.shape[-2] == n
+    going = ~fresh  # the victim's two frames are two decisions of one episode
+    assert going.any() and not np.allclose(stack[going][..., :n, :], stack[going][..., n:, :])

@@ -300,6 +300,7 @@ class RunnerState(NamedTuple):
     agent: jnp.ndarray
     key: jnp.ndarray
     update: jnp.ndarray  # int, updates done
+    memory: Any = None  # the learned adversary's: the frozen victim's stack and fresh flags
 
 
 class Rollout(NamedTuple):

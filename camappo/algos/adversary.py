@@ -8,7 +8,8 @@ log-probability of that action inside the same box K·σ as every other attack
 sees (its clean observation) and is the project's actor-critic, trained with the project's PPO
 (``ppo.make_update`` with the rollout below) on the negated team reward: it learns which wrong
 action, pushed where, costs the team most. The victim's parameters are fixed; its actions are
-sampled from its policy, as in the evaluations.
+sampled from its policy, as in the evaluations. A victim with memory (``obs_stack``) keeps the
+stack of what it saw, perturbed frames included, exactly as in the evaluations.
 
 ``camappo attack RUN_DIR --target T --k K`` trains one director per victim run, target and K
 into ``RUN_DIR/adversary/<target>_k<K>`` (a run directory: config.json, metrics.jsonl,
@@ -21,8 +22,8 @@ import jax
 import jax.numpy as jnp
 
 from camappo.algos.actor_critic import (
-    ActorCritic, RolloutConfig, RunnerState, Transition, log_prob, masked_logits,
-    training_scenario, with_advantages,
+    ActorCritic, RolloutConfig, RunnerState, Transition, advance_stack, log_prob, masked_logits,
+    stacked, training_scenario, with_advantages,
 )
 from camappo.envs import wrappers
 from camappo.scenario import Scenario
@@ -51,23 +52,25 @@ def rollout_against(victim_net: ActorCritic, victim_params):
             sc = training_scenario(cfg, env_params)
             k_env, k_run = jax.random.split(key)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
+            memory = (stacked(normalise(sc, rows), victim_net.obs_stack),
+                      jnp.ones((cfg.num_envs,), bool))
             return RunnerState(params, opt_state, env_state, rows, v_mask(env_state, sc),
-                               agents(env_state), k_run, jnp.zeros((), jnp.int32))
+                               agents(env_state), k_run, jnp.zeros((), jnp.int32), memory)
 
         def rollout(runner: RunnerState, scenario: Scenario):
             sc = training_scenario(cfg, scenario)
 
-            def victim(mask):
+            def victim(mask, stack, fresh):  # the victim's view: its stack ending in o
                 def apply(o):
-                    logits, value = victim_net.apply(victim_params, o)
+                    logits, value = victim_net.apply(victim_params, advance_stack(stack, o, fresh))
                     return masked_logits(logits, mask), value
                 return apply
 
             learned = sc.replace(attack_kind="learned")
 
-            def push(key, rows, attacked, mask, goal):  # the evaluations' attack, exactly
-                return attack.adaptive(learned, key, rows, attacked, sc.attack_k, victim(mask),
-                                       mask, goal=goal)
+            def push(key, rows, attacked, mask, goal, stack, fresh):  # the evaluations' attack
+                return attack.adaptive(learned, key, rows, attacked, sc.attack_k,
+                                       victim(mask, stack, fresh), mask, goal=goal)
 
             def env_step(r: RunnerState, _):
                 key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
@@ -75,9 +78,11 @@ def rollout_against(victim_net: ActorCritic, victim_params):
                 logits, value = net.apply(r.params, clean)
                 logits = masked_logits(logits, r.mask)
                 goal = jax.random.categorical(k_goal, logits)
+                stack, fresh = r.memory
                 seen = jax.vmap(push)(jax.random.split(k_pgd, cfg.num_envs), r.obs,
-                                      r.env_state.env.attacked, r.mask, goal)
-                v_logits, _ = victim_net.apply(victim_params, normalise(sc, seen))
+                                      r.env_state.env.attacked, r.mask, goal, stack, fresh)
+                stack = advance_stack(stack, normalise(sc, seen), fresh)
+                v_logits, _ = victim_net.apply(victim_params, stack)
                 action = jax.random.categorical(k_act, masked_logits(v_logits, r.mask))
                 rows, env_state, _, done, info = v_step(
                     jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
@@ -90,7 +95,7 @@ def rollout_against(victim_net: ActorCritic, victim_params):
                     final_value=final_value, episode=info["episode"],
                 )
                 r = r._replace(env_state=env_state, obs=rows, mask=info["action_mask"],
-                               agent=agents(env_state), key=key)
+                               agent=agents(env_state), key=key, memory=(stack, done))
                 return r, t
 
             runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)

@@ -185,10 +185,6 @@ def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_
     if conf["train"]["algo"] == "adversary":
         raise ScenarioError(f"run_dir={run_dir!r} is invalid: it is an adversary; name the "
                             "victim's run directory")
-    if conf["train"].get("ppo", {}).get("obs_stack", 1) != 1:
-        raise ScenarioError(f"run_dir={run_dir!r} is invalid: its policy reads a stack of "
-                            "observations (obs_stack), and the learned adversary attacks "
-                            "memoryless policies only; the other attacks apply to it")
     cfg = config_from_args("adversary", k, seed, steps, list(overrides), target,
                            victim=os.path.abspath(run_dir))
     return Run(cfg, adversary_dir(run_dir, target, k), ev.scenario_of(conf), resume=resume,
