@@ -1,5 +1,6 @@
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -131,12 +132,13 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     assert {r["scenario"] for r in rows if r["attack"] == "mad"} == (
         {"ideal", "attack-all", "attack-random"} if obs_norm else set())
     if obs_norm:  # ... but not when it was made from other initial states (another seed)
-        mad = json.load(open(f"{out}/eval_mad_k2_sample.json"))
-        json.dump({**mad, "seed": 1}, open(f"{out}/eval_mad_k2_sample.json", "w"))
+        kept = Path(out) / "eval_mad_k2_sample.json"
+        mad = kept.read_text()
+        kept.write_text(json.dumps({**json.loads(mad), "seed": 1}))
         other = summarize([out], 2.0, str(tmp_path / "res1"), episodes=3, policies=("sample",),
                           progress=False)
         assert {r["attack"] for r in other} == {"gaussian"}
-        json.dump(mad, open(f"{out}/eval_mad_k2_sample.json", "w"))
+        kept.write_text(mad)
     for r in rows:
         assert {"algo", "k_target", "seed", "scenario", "k", "episodes", "success_rate",
                 "avg_speed", "avg_reward", "collision_rate"} <= set(r)

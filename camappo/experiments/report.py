@@ -30,8 +30,8 @@ import numpy as np
 from camappo import stats
 from camappo.experiments.summary import (
     ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, eval_path, group,
-    learner_label, learner_suffix, load_paper, evaluate_run, rows_of, timing_table,
-    trained_against, variant_of,
+    kept_evaluation, learner_label, learner_suffix, load_paper, evaluate_run, rows_of,
+    timing_table, trained_against, variant_of,
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
@@ -458,13 +458,10 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
             # evaluations under the other attack kinds kept in the run directory (camappo
             # evaluate --attack KIND) are summarised too; they are never run here
             for kind in (a for a in ATTACK_KINDS if a != "gaussian"):
-                path = eval_path(run_dir, k, policy, kind)
-                if os.path.exists(path):
-                    with open(path) as f:
-                        kept = json.load(f)
-                    # evaluate_run's own seed (0) and episodes: the same initial states
-                    if kept.get("episodes") == episodes and kept.get("seed", 0) == 0:
-                        rows.extend(rows_of(run_dir, kept))
+                # evaluate_run's own episodes and seed (0): the same initial states
+                kept = kept_evaluation(eval_path(run_dir, k, policy, kind), episodes)
+                if kept:
+                    rows.extend(rows_of(run_dir, kept))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
     atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")

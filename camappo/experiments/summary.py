@@ -67,11 +67,9 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     path = eval_path(run_dir, k, policy, attack)
     out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "attack": attack,
            "results": {}}
-    if not overrides and os.path.exists(path):
-        with open(path) as f:
-            kept = json.load(f)
-        if kept.get("episodes") == episodes and kept.get("seed", 0) == seed:
-            out["results"] = kept["results"]
+    kept = None if overrides else kept_evaluation(path, episodes, seed)
+    if kept:
+        out["results"] = kept["results"]
     todo = tuple(s for s in scenarios if not cache or s not in out["results"])
     if not todo:
         return out
@@ -102,6 +100,16 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     if not overrides:
         atomic_write_text(path, json.dumps(out, indent=2) + "\n")
     return out
+
+
+def kept_evaluation(path: str, episodes: int, seed: int = 0) -> dict[str, Any] | None:
+    """The evaluation stored at ``path`` if it was made with these episodes and evaluation
+    seed (the same initial states), else None."""
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        kept = json.load(f)
+    return kept if kept.get("episodes") == episodes and kept.get("seed", 0) == seed else None
 
 
 def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
