@@ -80,11 +80,16 @@ def build_parser() -> argparse.ArgumentParser:
     p_bench.add_argument("--json", metavar="PATH", help="write the results as JSON")
     _add_scenario(p_bench)
 
-    p_train = sub.add_parser("train", help="train MAPPO / Ad-MAPPO / CA-MAPPO / MAACKTR into a run dir")
+    p_train = sub.add_parser("train", help="train MAPPO / Ad-MAPPO / CA-MAPPO / MAACKTR into a run "
+                             "dir, or harden a trained policy (atla)")
     p_train.add_argument("--algo", required=True,
-                         choices=["mappo", "ad-mappo", "ca-mappo", "maacktr"])
+                         choices=["mappo", "ad-mappo", "ca-mappo", "maacktr", "atla"])
     p_train.add_argument("--k-target", type=float, default=None,
-                         help="target noise intensity (ad-mappo, ca-mappo)")
+                         help="target noise intensity (ad-mappo, ca-mappo); atla: K of the "
+                              "learned adversary's box")
+    p_train.add_argument("--victim", default=None, metavar="RUN_DIR",
+                         help="atla: the trained run whose policy is hardened against a learned "
+                              "adversary that trains beside it (its network is kept)")
     p_train.add_argument("--seed", type=int, default=0)
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
@@ -93,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--train-attack", default=PAPER_TRAIN_ATTACK,
                          choices=list(TRAIN_ATTACK_TARGETS),
                          help="whose observation the training attack of ad-mappo / ca-mappo "
-                              "perturbs (the paper: first-straight)")
+                              "(or atla's adversary) perturbs (the paper: first-straight)")
     p_train.add_argument("--curriculum", dest="curriculum", action="append", default=[],
                          metavar="FIELD=VALUE",
                          help="ca-mappo's Algorithm 1: k0, k_step, test_every (updates), "
@@ -222,7 +227,8 @@ def _train(args) -> int:
     from camappo.util import scenario_from_overrides
 
     cfg = config_from_args(args.algo, args.k_target, args.seed, args.total_env_steps,
-                           args.hp_overrides, args.train_attack, args.curriculum)
+                           args.hp_overrides, args.train_attack, args.curriculum,
+                           victim=os.path.abspath(args.victim) if args.victim else None)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "

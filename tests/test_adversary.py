@@ -102,3 +102,75 @@ def test_adversary_training_lowers_the_team_reward(tmp_path):
     first = np.mean([x["episode_return"] for x in m[:5]])
     last = np.mean([x["episode_return"] for x in m[-5:]])
     assert last < first
+
+
+def test_rollout_under_the_director_perturbs_only_the_attacked_avs_inside_the_box():
+    # the hardening rollout: the second-straight AV's newest frame is the clean one moved by at
+    # most K sigma per feature (presence untouched); every other AV sees the clean frame
+    sc = Scenario().replace(attack_k=2.0, attack_target="second-straight")
+    cfg = PPOConfig(num_envs=3, num_steps=6, hidden=(8,), num_minibatches=1)
+    director = ppo.make_network(TINY)
+    d_params = director.init(jax.random.key(0), ppo.init_obs(sc))
+    net = ppo.make_network(cfg)
+    runner_of = lambda key: ppo.RunnerState(d_params, None, None, None, None, None, key, 0)  # noqa: E731
+    reset, rollout = adversary.rollout_under(director, runner_of)(cfg, net, sc)
+    runner = reset(jax.random.key(1), net.init(jax.random.key(2), ppo.init_obs(sc)), None)
+    _, rows0, _ = runner.memory
+    runner1, ro = jax.jit(rollout)(runner, sc)
+    seen = np.asarray(ro.traj.obs[0])  # the first decision's inputs, normalised [E, A, N, 5]
+    clean = np.asarray(jax.device_get(adversary.normalise(sc, rows0)))
+    scale = np.asarray((1.0,) + tuple(sc.obs_range))
+    diff = (seen - clean) * scale  # back to physical units
+    others = [0, 2, 3, 4, 5]
+    assert np.allclose(diff[:, others], 0.0, atol=1e-4)
+    assert np.allclose(diff[..., 0], 0.0)  # presence
+    eps = np.asarray(sc.attack_sigma) * 2.0
+    assert np.all(np.abs(diff[:, 1, :, 1:]) <= eps + 1e-3)
+    present = clean[:, 1, :, 0] > 0
+    assert np.abs(diff[:, 1, :, 1:][present]).max() > 0.1 * eps.min()  # it does push
+    # the director's parameters ride along unchanged
+    assert jax.tree_util.tree_all(jax.tree_util.tree_map(
+        lambda a, b: bool(jnp.all(a == b)), runner1.memory[0].params, d_params))
+
+
+def test_atla_hardens_a_policy_keeps_its_network_and_resumes(victim, tmp_path, capsys):
+    out = str(tmp_path / "hardened")
+    argv = ["train", "--algo", "atla", "--victim", victim, "--k-target", "5",
+            "--train-attack", "second-straight", "--out", out,
+            "--total-env-steps", str(4 * 16 * 3), "--hp", "num_envs=4", "--hp", "num_steps=16",
+            "--hp", "num_minibatches=2", "--hp", "update_epochs=1"]
+    assert cli.main(argv) == 0
+    conf = json.load(open(os.path.join(out, "config.json")))["train"]
+    assert conf["algo"] == "atla" and conf["victim"] == os.path.abspath(victim)
+    assert conf["ppo"]["hidden"] == [16, 16]  # the victim's network, not the default 128 x 128
+    lines = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl"))]
+    assert len(lines) == 3 and all("adversary_episode_return" in l for l in lines)
+    # it started from the victim's policy and moved away from it
+    _, start, _ = load_policy(victim)
+    _, hardened, _ = load_policy(out)
+    moved = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))), start, hardened)
+    assert 0 < max(jax.tree_util.tree_leaves(moved["params"]["actor"])) < 1.0
+    # the checkpoint holds the director's runner too (its PRNG key included) and resumes
+    run = Run(TrainConfig(algo="atla", k_target=5.0, victim=os.path.abspath(victim),
+                          train_attack="second-straight", ppo=dataclasses.replace(
+                              TINY, update_epochs=1)), out, resume=True, progress=False)
+    template = run._init(jax.random.key(7))
+    loaded = run._load(template)
+    assert int(loaded.update) == 3 and int(loaded.memory[0].update) == 3
+    assert jax.dtypes.issubdtype(loaded.memory[0].key.dtype, jax.dtypes.prng_key)
+    assert cli.main(argv + ["--resume"]) == 0  # nothing left: no line added
+    assert len(open(os.path.join(out, "metrics.jsonl")).readlines()) == 3
+    # a network other than the victim's, an adversary as victim, no victim: named errors
+    capsys.readouterr()
+    assert cli.main(argv[:-8] + ["--out", str(tmp_path / "x"), "--hp", "hidden=(8,)"]) == 2
+    assert "hidden=(8,) (the victim's: (16, 16)) is invalid" in capsys.readouterr().err
+    adv_dir = os.path.join(victim, "adversary", "first-straight_k5")
+    if not os.path.exists(os.path.join(adv_dir, "policy.msgpack")):
+        Run(TrainConfig(algo="adversary", k_target=5.0, victim=os.path.abspath(victim),
+                        ppo=TINY), adv_dir, progress=False).train()
+    bad = argv.copy()
+    bad[bad.index(victim)] = adv_dir
+    assert cli.main(bad + ["--out", str(tmp_path / "y")]) == 2
+    assert "its algo is 'adversary'" in capsys.readouterr().err
+    with pytest.raises(ScenarioError, match="victim=None is invalid for algo='atla'"):
+        TrainConfig(algo="atla", k_target=5.0)

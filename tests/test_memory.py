@@ -129,7 +129,7 @@ def test_learned_adversary_trains_against_the_victims_stack():
     reset, rollout = adversary.rollout_against(victim, v_params)(cfg, net, sc)
     runner = reset(jax.random.key(1), net.init(jax.random.key(2), ppo.init_obs(sc)), None)
     runner, ro = jax.jit(rollout)(runner, sc)
-    stack, fresh = jax.device_get(runner.memory)
+    _, stack, fresh = jax.device_get(runner.memory)
     assert stack.shape == (4, sc.max_avs, 2 * n, 5) and ro.traj.obs.shape[-2] == n
     going = ~fresh  # the victim's two frames are two decisions of one episode
     assert going.any() and not np.allclose(stack[going][..., :n, :], stack[going][..., n:, :])

@@ -14,6 +14,14 @@ stack of what it saw, perturbed frames included, exactly as in the evaluations.
 ``camappo attack RUN_DIR --target T --k K`` trains one director per victim run, target and K
 into ``RUN_DIR/adversary/<target>_k<K>`` (a run directory: config.json, metrics.jsonl,
 checkpoints, policy.msgpack; resumable); ``camappo evaluate RUN_DIR --attack learned`` uses it.
+
+ATLA-style hardening (Zhang et al. 2021, "Robust Reinforcement Learning on State Observations
+with Learned Optimal Adversary"; ``make_atla_update``, ``camappo train --algo atla --victim
+RUN_DIR``): a trained policy goes on learning while a director learns against it. Each update
+is one PPO update of a fresh director against the current policy, then one PPO update of the
+policy on experience in which the attacked AVs see the director's perturbations
+(``rollout_under``). The policy keeps its network (memory included); the hardened run is a run
+directory like any other, to be attacked afresh (``camappo attack``) to measure it.
 """
 
 from __future__ import annotations
@@ -21,9 +29,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from camappo.algos import ppo
 from camappo.algos.actor_critic import (
-    ActorCritic, RolloutConfig, RunnerState, Transition, advance_stack, log_prob, masked_logits,
-    stacked, training_scenario, with_advantages,
+    ActorCritic, RolloutConfig, RunnerState, Transition, advance_stack, log_prob, make_network,
+    masked_logits, stacked, training_scenario, with_advantages,
 )
 from camappo.envs import wrappers
 from camappo.scenario import Scenario
@@ -31,12 +40,35 @@ from camappo.sim import attack
 from camappo.sim.observation import normalise
 
 
+def pushed_stack(sc: Scenario, key, victim_net: ActorCritic, victim_params, rows, attacked,
+                 mask, goal, stack, fresh):
+    """The victim's inputs [E, A, S * N, 5] after this decision's observation under the learned
+    attack (the evaluations' ``attack.adaptive``): the director's ``goal`` actions [E, A] pushed
+    by PGD on the clean physical ``rows`` [E, A, N, 5] of the ``attacked`` AVs, against the
+    victim's view of its previous ``stack`` extended by the perturbed frame (a fresh stack
+    where ``fresh`` [E])."""
+    learned = sc.replace(attack_kind="learned")
+
+    def push(key, rows, attacked, mask, goal, stack, fresh):  # one environment
+        def victim(o):  # the victim's view: its stack ending in o
+            logits, value = victim_net.apply(victim_params, advance_stack(stack, o, fresh))
+            return masked_logits(logits, mask), value
+
+        return attack.adaptive(learned, key, rows, attacked, sc.attack_k, victim, mask, goal=goal)
+
+    seen = jax.vmap(push)(jax.random.split(key, rows.shape[0]), rows, attacked, mask, goal, stack,
+                          fresh)
+    return advance_stack(stack, normalise(sc, seen), fresh)
+
+
 def rollout_against(victim_net: ActorCritic, victim_params):
     """``rollout_of`` for ``ppo.make_update``: the director's experience against the frozen
     victim. The director's agents are the attacked AV slots (``Transition.agent``: attacked and
     present); each is rewarded with minus the team's mean reward of the decision (the
     learner's training scenario, so its collision weight). The scenario's ``attack_target``
-    and ``attack_k`` say whom it attacks and the box."""
+    and ``attack_k`` say whom it attacks and the box. The victim's parameters travel in
+    ``RunnerState.memory`` (with its stack and fresh flags), ``victim_params`` from the reset
+    on: hardening (``make_atla_update``) replaces them before each update."""
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
@@ -52,7 +84,7 @@ def rollout_against(victim_net: ActorCritic, victim_params):
             sc = training_scenario(cfg, env_params)
             k_env, k_run = jax.random.split(key)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
-            memory = (stacked(normalise(sc, rows), victim_net.obs_stack),
+            memory = (victim_params, stacked(normalise(sc, rows), victim_net.obs_stack),
                       jnp.ones((cfg.num_envs,), bool))
             return RunnerState(params, opt_state, env_state, rows, v_mask(env_state, sc),
                                agents(env_state), k_run, jnp.zeros((), jnp.int32), memory)
@@ -60,28 +92,15 @@ def rollout_against(victim_net: ActorCritic, victim_params):
         def rollout(runner: RunnerState, scenario: Scenario):
             sc = training_scenario(cfg, scenario)
 
-            def victim(mask, stack, fresh):  # the victim's view: its stack ending in o
-                def apply(o):
-                    logits, value = victim_net.apply(victim_params, advance_stack(stack, o, fresh))
-                    return masked_logits(logits, mask), value
-                return apply
-
-            learned = sc.replace(attack_kind="learned")
-
-            def push(key, rows, attacked, mask, goal, stack, fresh):  # the evaluations' attack
-                return attack.adaptive(learned, key, rows, attacked, sc.attack_k,
-                                       victim(mask, stack, fresh), mask, goal=goal)
-
             def env_step(r: RunnerState, _):
                 key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
                 clean = normalise(sc, r.obs)  # r.obs: the clean rows in physical units
                 logits, value = net.apply(r.params, clean)
                 logits = masked_logits(logits, r.mask)
                 goal = jax.random.categorical(k_goal, logits)
-                stack, fresh = r.memory
-                seen = jax.vmap(push)(jax.random.split(k_pgd, cfg.num_envs), r.obs,
-                                      r.env_state.env.attacked, r.mask, goal, stack, fresh)
-                stack = advance_stack(stack, normalise(sc, seen), fresh)
+                victim_params, stack, fresh = r.memory
+                stack = pushed_stack(sc, k_pgd, victim_net, victim_params, r.obs,
+                                     r.env_state.env.attacked, r.mask, goal, stack, fresh)
                 v_logits, _ = victim_net.apply(victim_params, stack)
                 action = jax.random.categorical(k_act, masked_logits(v_logits, r.mask))
                 rows, env_state, _, done, info = v_step(
@@ -95,7 +114,8 @@ def rollout_against(victim_net: ActorCritic, victim_params):
                     final_value=final_value, episode=info["episode"],
                 )
                 r = r._replace(env_state=env_state, obs=rows, mask=info["action_mask"],
-                               agent=agents(env_state), key=key, memory=(stack, done))
+                               agent=agents(env_state), key=key,
+                               memory=(victim_params, stack, done))
                 return r, t
 
             runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
@@ -105,3 +125,107 @@ def rollout_against(victim_net: ActorCritic, victim_params):
         return reset, rollout
 
     return rollout_of
+
+
+def rollout_under(director_net: ActorCritic, director_init):
+    """``rollout_of`` for ``ppo.make_update``: the AVs' experience while the attacked AVs see
+    the learned attack of a director whose runner (``RunnerState`` of its own PPO) travels in
+    ``RunnerState.memory`` with the clean physical rows and the fresh flags; ``director_init``
+    (key -> that runner) makes it at the reset. ``RunnerState.obs`` is the policy's input of
+    the last decision (its stack); the director samples a goal per attacked AV from the clean
+    observation and PGD pushes the current policy to it, exactly as in the evaluations. The
+    value after the rollout bootstraps on the clean next observation."""
+
+    def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
+        n_av = env_params.max_avs
+        v_reset = jax.vmap(lambda k, p: wrappers.reset(k, p, rows=True), in_axes=(0, None))
+        v_step = jax.vmap(lambda k, s, a, p: wrappers.step(k, s, a, p, rows=True),
+                          in_axes=(0, 0, 0, None))
+        v_mask = jax.vmap(wrappers.action_mask, in_axes=(0, None))
+
+        def reset(key, params, opt_state) -> RunnerState:
+            sc = training_scenario(cfg, env_params)
+            k_env, k_dir, k_run = jax.random.split(key, 3)
+            rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
+            memory = (director_init(k_dir), rows, jnp.ones((cfg.num_envs,), bool))
+            return RunnerState(params, opt_state, env_state,
+                               stacked(normalise(sc, rows), net.obs_stack),
+                               v_mask(env_state, sc), env_state.env.traffic.present[:, :n_av],
+                               k_run, jnp.zeros((), jnp.int32), memory)
+
+        def rollout(runner: RunnerState, scenario: Scenario):
+            sc = training_scenario(cfg, scenario)
+
+            def env_step(r: RunnerState, _):
+                key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
+                director, rows, fresh = r.memory
+                d_logits, _ = director_net.apply(director.params, normalise(sc, rows))
+                goal = jax.random.categorical(k_goal, masked_logits(d_logits, r.mask))
+                obs = pushed_stack(sc, k_pgd, net, r.params, rows, r.env_state.env.attacked,
+                                   r.mask, goal, r.obs, fresh)
+                logits, value = net.apply(r.params, obs)
+                logits = masked_logits(logits, r.mask)
+                action = jax.random.categorical(k_act, logits)
+                rows, env_state, reward, done, info = v_step(
+                    jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
+                _, final_value = net.apply(
+                    r.params, advance_stack(obs, normalise(sc, info["final_obs"]), False))
+                t = Transition(
+                    obs=obs, mask=r.mask, agent=r.agent, action=action,
+                    logp=log_prob(logits, action), value=value, reward=reward / cfg.reward_scale,
+                    done=done.astype(jnp.float32), trunc=info["truncated"].astype(jnp.float32),
+                    final_value=final_value, episode=info["episode"],
+                )
+                r = r._replace(env_state=env_state, obs=obs, mask=info["action_mask"],
+                               agent=env_state.env.traffic.present[:, :n_av], key=key,
+                               memory=(director, rows, done))
+                return r, t
+
+            runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
+            _, rows, fresh = runner.memory
+            last = advance_stack(runner.obs, normalise(sc, rows), fresh)
+            return runner, with_advantages(cfg, net, runner.params, traj, last)
+
+        return reset, rollout
+
+    return rollout_of
+
+
+def director_config(cfg: ppo.PPOConfig) -> ppo.PPOConfig:
+    """The director's PPO settings while it hardens a policy of settings ``cfg``: the defaults
+    of ``camappo attack`` (a memoryless 128 x 128 actor-critic), with the policy's rollout
+    size and as many updates (its learning-rate and entropy schedules span the hardening)."""
+    return ppo.PPOConfig(num_envs=cfg.num_envs, num_steps=cfg.num_steps,
+                         num_minibatches=cfg.num_minibatches,
+                         total_env_steps=cfg.num_updates * cfg.steps_per_update)
+
+
+def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params):
+    """``ppo.make_update``'s (network, optimizer, init, update) for hardening the policy
+    ``start_params`` (a network of ``cfg``): each update is one director update against the
+    current policy, then one update of the policy under the director's attack.
+    ``env_params``: the training scenario (its attack target and K set the director's box and
+    whom it attacks). The director's runner lives in the policy runner's memory, so the
+    checkpoints of the run hold both and resume both."""
+    dcfg = director_config(cfg)
+    victim_net = make_network(cfg)
+    director_net = make_network(dcfg)
+    _, _, d_init, d_update = ppo.make_update(dcfg, env_params,
+                                             rollout_against(victim_net, start_params))
+    net, tx, v_init, v_update = ppo.make_update(cfg, env_params,
+                                                rollout_under(director_net, d_init))
+
+    def init(key):
+        runner = v_init(key)  # fresh network: replaced by the policy being hardened
+        return runner._replace(params=start_params, opt_state=tx.init(start_params))
+
+    def update(runner: RunnerState, scenario: Scenario):
+        director, rows, fresh = runner.memory
+        director = director._replace(memory=(runner.params,) + director.memory[1:])
+        director, d_metrics = d_update(director, scenario)
+        runner, metrics = v_update(runner._replace(memory=(director, rows, fresh)), scenario)
+        metrics.update({f"adversary_{name}": d_metrics[name]
+                        for name in ("episode_return", "episode_success")})
+        return runner, metrics
+
+    return net, tx, jax.jit(init), jax.jit(update)

@@ -27,7 +27,7 @@ from camappo.scenario import ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS,
 from camappo.util import atomic_write_text
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
-ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo")
+ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo", "atla")
 SCENARIO_ORDER = tuple(TEST_SCENARIOS)
 TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()}  # ideal: none
 ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (env decisions)

@@ -12,6 +12,9 @@ dropping metric lines written after it, so no finished work is lost or counted t
   number of AVs in ``test_av_counts`` at the current K, and K rises on a new best average reward.
 - MAACKTR trains without noise, with the K-FAC learner of ``camappo.algos.acktr``; everything
   else (run directory, metrics, checkpoints, resume, evaluation) is the same code.
+- ATLA (``--algo atla --victim RUN_DIR``, an option beyond the paper) hardens a trained PPO-family
+  policy: it trains on from that policy while a learned adversary trains against it, one update
+  each in turn (``camappo.algos.adversary.make_atla_update``).
 """
 
 from __future__ import annotations
@@ -39,7 +42,10 @@ from camappo.scenario import (
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
 
-ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary")
+ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
+PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
+# the PPOConfig fields that shape the network: a hardened policy keeps its victim's
+NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
@@ -53,10 +59,11 @@ class TrainConfig:
     algo: str = "mappo"
     """mappo, maacktr (no noise), ad-mappo (attack at K_target throughout), ca-mappo (curriculum);
     adversary: the learned attack's director against the frozen policy of ``victim``
-    (``camappo.algos.adversary``; ``camappo attack``)."""
+    (``camappo.algos.adversary``; ``camappo attack``); atla: the policy of ``victim`` trained
+    on against a director that learns beside it (ATLA-style hardening)."""
     k_target: float | None = None
     """Target noise intensity (required for ad-mappo and ca-mappo; None for mappo and maacktr);
-    for adversary, the K of its box."""
+    for adversary and atla, the K of the director's box."""
     seed: int = 0
     """Seed of the training stream (network init, environments, sampling)."""
     ppo: ppo.PPOConfig = ppo.PPOConfig()
@@ -85,7 +92,8 @@ class TrainConfig:
     the episodes, nobody in the others) are the alternatives. The kind of
     the training attack is the scenario's ``attack_kind`` (gaussian, Eq. 13, or uniform)."""
     victim: str | None = None
-    """The run directory of the policy an adversary attacks (algo adversary only)."""
+    """The run directory of the policy an adversary attacks, or that atla hardens (algos
+    adversary and atla only; atla starts from its policy.msgpack and keeps its network)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -97,16 +105,17 @@ class TrainConfig:
             k = self.k_target
             if not isinstance(k, (int, float)) or not math.isfinite(k) or k < 0:
                 raise ScenarioError(f"k_target={k!r} is invalid: {self.algo} needs a finite K >= 0")
-        if (self.algo == "adversary") != (self.victim is not None):
+        if (self.algo in ("adversary", "atla")) != (self.victim is not None):
             raise ScenarioError(f"victim={self.victim!r} is invalid for algo={self.algo!r}: "
-                                "adversary needs the victim's run directory, the others none")
+                                "adversary and atla need the victim's run directory, the "
+                                "others none")
         if self.train_attack not in TRAIN_ATTACKS:
             raise ScenarioError(f"train_attack={self.train_attack!r} is invalid: allowed "
                                 f"{', '.join(TRAIN_ATTACKS)}")
         if self.test_policy not in ("greedy", "sample"):
             raise ScenarioError(f"test_policy={self.test_policy!r} is invalid: allowed greedy, "
                                 "sample")
-        if self.algo in ("maacktr", "adversary") and self.ppo.distill_decisions:
+        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.distill_decisions:
             raise ScenarioError(f"distill_decisions={self.ppo.distill_decisions} is invalid for "
                                 f"algo={self.algo!r}: planner distillation pre-trains the AVs' "
                                 "policy of mappo, ad-mappo and ca-mappo only")
@@ -137,6 +146,19 @@ class TrainConfig:
             # its first episodes attacked too: it learns nothing where nobody is attacked
             attacked = _training_scenario(self, scenario, float(self.k_target))
             return ppo.make_update(self.ppo, attacked, rollout_against(victim_net, victim_params))
+        if self.algo == "atla":
+            from camappo.algos.adversary import make_atla_update
+
+            victim_net, victim_params, conf = load_policy(self.victim)
+            require_ppo_victim(self.victim, conf)
+            differ = [f"{n}={getattr(self.ppo, n)!r} (the victim's: {getattr(victim_net, n)!r})"
+                      for n in NETWORK_FIELDS
+                      if _as_json(getattr(self.ppo, n)) != _as_json(getattr(victim_net, n))]
+            if differ:
+                raise ScenarioError(f"{', '.join(differ)} is invalid for algo='atla': the "
+                                    "hardened policy keeps the victim's network")
+            attacked = _training_scenario(self, scenario, float(self.k_target))
+            return make_atla_update(self.ppo, attacked, victim_params)
         return ppo.make_update(self.ppo, scenario)
 
     def to_dict(self) -> dict[str, Any]:
@@ -170,6 +192,13 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
                             "has a curriculum")
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
                        victim=victim, **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
+    if algo == "atla":  # the network of the policy it hardens
+        conf = load_policy(victim)[2]
+        require_ppo_victim(victim, conf)
+        stored = conf["train"]["ppo"]
+        base = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, **{
+            n: tuple(stored[n]) if n == "hidden" else stored[n]
+            for n in NETWORK_FIELDS if n in stored}))
     steps = {n: cur[n] for n in ("k0", "k_step") if n in cur}
     if steps:  # on top of the default K0 / dK (curriculum_config)
         base = dataclasses.replace(
@@ -185,6 +214,14 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         over["total_env_steps"] = total_env_steps
     field = "acktr" if algo == "maacktr" else "ppo"
     return dataclasses.replace(base, **{field: dataclasses.replace(learner, **over)})
+
+
+def require_ppo_victim(run_dir: str, conf: dict[str, Any]) -> None:
+    """Fail unless the run of ``conf`` trained a PPO-family policy (what atla hardens)."""
+    algo = conf["train"]["algo"]
+    if algo not in PPO_FAMILY:
+        raise ScenarioError(f"victim={run_dir!r} is invalid for algo='atla': its algo is "
+                            f"{algo!r}; allowed: runs of {', '.join(PPO_FAMILY)}")
 
 
 def _training_scenario(cfg: TrainConfig, base: Scenario, k: float) -> Scenario:
@@ -234,9 +271,10 @@ class Run:
 
     # -- persistence ------------------------------------------------------------------------
     def _save(self, runner: RunnerState) -> None:
-        # The runner as its list of leaves (works for any optimizer state, kfac-jax's included);
-        # msgpack of arrays executes no code when loaded.
-        leaves = jax.tree_util.tree_leaves(runner._replace(key=jax.random.key_data(runner.key)))
+        # The runner as its list of leaves (works for any optimizer state, kfac-jax's included;
+        # PRNG keys as their data, wherever they are); msgpack executes no code when loaded.
+        leaves = [jax.random.key_data(leaf) if _is_key(leaf) else leaf
+                  for leaf in jax.tree_util.tree_leaves(runner)]
         state = {
             "leaves": {str(i): np.asarray(leaf) for i, leaf in enumerate(jax.device_get(leaves))},
             "curriculum": self.curriculum.state_dict() if self.curriculum else {},
@@ -244,8 +282,7 @@ class Run:
         atomic_write_bytes(self.ckpt_path, serialization.msgpack_serialize(state))
 
     def _load(self, template: RunnerState) -> RunnerState:
-        shaped = template._replace(key=jax.random.key_data(template.key))
-        t_leaves, treedef = jax.tree_util.tree_flatten(shaped)
+        t_leaves, treedef = jax.tree_util.tree_flatten(template)
         try:
             with open(self.ckpt_path, "rb") as f:
                 raw = serialization.msgpack_restore(f.read())
@@ -255,9 +292,12 @@ class Run:
             leaves = []
             for i, t in enumerate(t_leaves):
                 value = np.asarray(stored[str(i)])
-                if value.shape != np.shape(t):
-                    raise ValueError(f"array {i} has shape {value.shape}, expected {np.shape(t)}")
-                leaves.append(jnp.asarray(value, dtype=jnp.asarray(t).dtype))
+                data = jax.random.key_data(t) if _is_key(t) else t
+                if value.shape != np.shape(data):
+                    raise ValueError(f"array {i} has shape {value.shape}, expected "
+                                     f"{np.shape(data)}")
+                value = jnp.asarray(value, dtype=jnp.asarray(data).dtype)
+                leaves.append(jax.random.wrap_key_data(value) if _is_key(t) else value)
         except FileNotFoundError:
             raise CheckpointError(f"checkpoint {self.ckpt_path} is missing") from None
         except Exception as err:  # msgpack / structure errors: say which file and why
@@ -266,8 +306,7 @@ class Run:
             ) from None
         if self.curriculum and raw.get("curriculum"):
             self.curriculum.load_state_dict(raw["curriculum"])
-        runner = jax.tree_util.tree_unflatten(treedef, leaves)
-        return runner._replace(key=jax.random.wrap_key_data(runner.key))
+        return jax.tree_util.tree_unflatten(treedef, leaves)
 
     def _trim_metrics(self, upto: int) -> None:
         if not os.path.exists(self.metrics_path):
@@ -367,6 +406,11 @@ class Run:
         atomic_write_bytes(os.path.join(self.out, "policy.msgpack"),
                            serialization.to_bytes(jax.device_get(runner.params)))
         return last
+
+
+def _is_key(leaf) -> bool:
+    dtype = getattr(leaf, "dtype", None)
+    return dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
 
 
 def _as_json(value) -> Any:
