@@ -40,6 +40,26 @@ from camappo.sim import attack
 from camappo.sim.observation import normalise
 
 
+def row_envs():
+    """(reset, step, action_mask), vmapped over environments, of the auto-resetting
+    environments that observe the clean physical rows (the attack is applied by the caller)."""
+    return (jax.vmap(lambda k, p: wrappers.reset(k, p, rows=True), in_axes=(0, None)),
+            jax.vmap(lambda k, s, a, p: wrappers.step(k, s, a, p, rows=True),
+                     in_axes=(0, 0, 0, None)),
+            jax.vmap(wrappers.action_mask, in_axes=(0, None)))
+
+
+def transition(cfg: RolloutConfig, obs, r: RunnerState, action, logits, value, reward, done, info,
+               final_value) -> Transition:
+    """One decision of a learner's experience: its input ``obs``, ``action`` from the masked
+    ``logits``, the unscaled ``reward`` [E, A] and the step's ``done`` / ``info``."""
+    return Transition(
+        obs=obs, mask=r.mask, agent=r.agent, action=action, logp=log_prob(logits, action),
+        value=value, reward=reward / cfg.reward_scale, done=done.astype(jnp.float32),
+        trunc=info["truncated"].astype(jnp.float32), final_value=final_value,
+        episode=info["episode"])
+
+
 def pushed_stack(sc: Scenario, key, victim_net: ActorCritic, victim_params, rows, attacked,
                  mask, goal, stack, fresh):
     """The victim's inputs [E, A, S * N, 5] after this decision's observation under the learned
@@ -72,10 +92,7 @@ def rollout_against(victim_net: ActorCritic, victim_params):
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
-        v_reset = jax.vmap(lambda k, p: wrappers.reset(k, p, rows=True), in_axes=(0, None))
-        v_step = jax.vmap(lambda k, s, a, p: wrappers.step(k, s, a, p, rows=True),
-                          in_axes=(0, 0, 0, None))
-        v_mask = jax.vmap(wrappers.action_mask, in_axes=(0, None))
+        v_reset, v_step, v_mask = row_envs()
 
         def agents(env_state):
             return env_state.env.traffic.present[:, :n_av] & env_state.env.attacked
@@ -107,12 +124,8 @@ def rollout_against(victim_net: ActorCritic, victim_params):
                     jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
                 _, final_value = net.apply(r.params, normalise(sc, info["final_obs"]))
                 reward = -jnp.broadcast_to(info["mean_reward"][:, None], goal.shape)
-                t = Transition(
-                    obs=clean, mask=r.mask, agent=r.agent, action=goal,
-                    logp=log_prob(logits, goal), value=value, reward=reward / cfg.reward_scale,
-                    done=done.astype(jnp.float32), trunc=info["truncated"].astype(jnp.float32),
-                    final_value=final_value, episode=info["episode"],
-                )
+                t = transition(cfg, clean, r, goal, logits, value, reward, done, info,
+                               final_value)
                 r = r._replace(env_state=env_state, obs=rows, mask=info["action_mask"],
                                agent=agents(env_state), key=key,
                                memory=(victim_params, stack, done))
@@ -138,10 +151,7 @@ def rollout_under(director_net: ActorCritic, director_init):
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
-        v_reset = jax.vmap(lambda k, p: wrappers.reset(k, p, rows=True), in_axes=(0, None))
-        v_step = jax.vmap(lambda k, s, a, p: wrappers.step(k, s, a, p, rows=True),
-                          in_axes=(0, 0, 0, None))
-        v_mask = jax.vmap(wrappers.action_mask, in_axes=(0, None))
+        v_reset, v_step, v_mask = row_envs()
 
         def reset(key, params, opt_state) -> RunnerState:
             sc = training_scenario(cfg, env_params)
@@ -170,12 +180,8 @@ def rollout_under(director_net: ActorCritic, director_init):
                     jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
                 _, final_value = net.apply(
                     r.params, advance_stack(obs, normalise(sc, info["final_obs"]), False))
-                t = Transition(
-                    obs=obs, mask=r.mask, agent=r.agent, action=action,
-                    logp=log_prob(logits, action), value=value, reward=reward / cfg.reward_scale,
-                    done=done.astype(jnp.float32), trunc=info["truncated"].astype(jnp.float32),
-                    final_value=final_value, episode=info["episode"],
-                )
+                t = transition(cfg, obs, r, action, logits, value, reward, done, info,
+                               final_value)
                 r = r._replace(env_state=env_state, obs=obs, mask=info["action_mask"],
                                agent=env_state.env.traffic.present[:, :n_av], key=key,
                                memory=(director, rows, done))
