@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,9 @@ import pytest
 from camappo import cli
 from camappo.algos import adversary, ppo
 from camappo.algos.ppo import PPOConfig
-from camappo.experiments.train import Run, TrainConfig, load_policy
+from camappo.experiments.summary import variant_of
+from camappo.experiments.train import (Run, TrainConfig, config_from_args, load_policy,
+                                       require_same_config)
 from camappo.scenario import Scenario, ScenarioError
 
 TINY = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 3, num_minibatches=2,
@@ -54,7 +57,7 @@ def test_attack_command_trains_resumes_and_evaluates(victim, capsys):
     out = os.path.join(victim, "adversary", "first-straight_k5")
     conf = json.load(open(os.path.join(out, "config.json")))
     assert conf["train"]["algo"] == "adversary" and conf["train"]["k_target"] == 5.0
-    assert conf["train"]["victim"] == os.path.abspath(victim)
+    assert conf["train"]["victim"] == os.path.join("..", "..")  # relative: the folder can move
     assert conf["train"]["train_attack"] == "first-straight"
     assert len(open(os.path.join(out, "metrics.jsonl")).readlines()) == 3
     # a second training into the same folder must be asked for; --resume checks the recorded
@@ -141,7 +144,8 @@ def test_atla_hardens_a_policy_keeps_its_network_and_resumes(victim, tmp_path, c
             "--hp", "num_minibatches=2", "--hp", "update_epochs=1"]
     assert cli.main(argv) == 0
     conf = json.load(open(os.path.join(out, "config.json")))["train"]
-    assert conf["algo"] == "atla" and conf["victim"] == os.path.abspath(victim)
+    assert conf["algo"] == "atla" and conf["victim"] == os.path.relpath(victim, out)
+    assert conf["hardening_round"] == 1
     assert conf["ppo"]["hidden"] == [16, 16]  # the victim's network, not the default 128 x 128
     lines = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl"))]
     assert len(lines) == 3 and all("adversary_episode_return" in l for l in lines)
@@ -174,3 +178,20 @@ def test_atla_hardens_a_policy_keeps_its_network_and_resumes(victim, tmp_path, c
     assert "its algo is 'adversary'" in capsys.readouterr().err
     with pytest.raises(ScenarioError, match="victim=None is invalid for algo='atla'"):
         TrainConfig(algo="atla", k_target=5.0)
+    # hardening the hardened run is a second round, and summaries keep the rounds apart
+    again = TrainConfig(algo="atla", k_target=5.0, victim=out)
+    assert again.hardening_round == 2
+    assert variant_of(again.to_dict()) == "hardening_round=2"
+    assert variant_of(conf) == "hardening_round=1"
+    with pytest.raises(ScenarioError, match="hardening_round=1 is invalid for algo='mappo'"):
+        TrainConfig(algo="mappo", hardening_round=1)
+    # the run and its victim moved together still resume; another victim is refused
+    moved = str(tmp_path / "moved" / "a" / "hardened")  # as deep as out below their root
+    moved_victim = os.path.normpath(os.path.join(moved, conf["victim"]))
+    shutil.copytree(out, moved)
+    shutil.copytree(victim, moved_victim)
+    cfg = config_from_args("atla", 5.0, victim=moved_victim, overrides=argv[-7::2],
+                           total_env_steps=4 * 16 * 3, train_attack="second-straight")
+    require_same_config(moved, cfg, Scenario())
+    with pytest.raises(ScenarioError, match="victim: '.*' in the run"):
+        require_same_config(moved, dataclasses.replace(cfg, victim=victim), Scenario())

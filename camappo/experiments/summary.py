@@ -233,10 +233,14 @@ def training_time(run_dir: str) -> dict[str, float]:
 
 def variant_of(train: dict[str, Any]) -> str:
     """The method options a run's ``config.json`` ("train") turned on, as "field=value, ..."
-    ("" for the paper's learner; fields a config predates count as off)."""
+    ("" for the paper's learner; fields a config predates count as off), and a hardened run's
+    ATLA round."""
     learner = train.get("acktr" if train.get("algo") == "maacktr" else "ppo") or {}
-    return ", ".join(f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
-                     if learner.get(name, off) != off)
+    options = [f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
+               if learner.get(name, off) != off]
+    if train.get("algo") == "atla":  # a second round is another learner than the first
+        options.append(f"hardening_round={train.get('hardening_round', 1)}")
+    return ", ".join(options)
 
 
 def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:

@@ -93,7 +93,11 @@ class TrainConfig:
     the training attack is the scenario's ``attack_kind`` (gaussian, Eq. 13, or uniform)."""
     victim: str | None = None
     """The run directory of the policy an adversary attacks, or that atla hardens (algos
-    adversary and atla only; atla starts from its policy.msgpack and keeps its network)."""
+    adversary and atla only; atla starts from its policy.msgpack and keeps its network).
+    ``config.json`` records it relative to the run directory, so results stay valid when moved."""
+    hardening_round: int = 0
+    """atla only, derived from the victim when left 0: 1 for a hardened plain run, 1 + the
+    victim's round for a hardened atla run (summaries never average two rounds)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -123,7 +127,12 @@ class TrainConfig:
             raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
                                 " the adversary reads the attacked AV's current observation; "
                                 "allowed 1")
-        require_ints(self, ("seed",), minimum=0)
+        require_ints(self, ("seed", "hardening_round"), minimum=0)
+        if self.algo != "atla" and self.hardening_round:
+            raise ScenarioError(f"hardening_round={self.hardening_round!r} is invalid for "
+                                f"algo={self.algo!r}: only atla hardens; allowed 0")
+        if self.algo == "atla" and not self.hardening_round:
+            object.__setattr__(self, "hardening_round", _round_of(self.victim) + 1)
         require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
     def curriculum_config(self) -> CurriculumConfig:
@@ -214,6 +223,18 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         over["total_env_steps"] = total_env_steps
     field = "acktr" if algo == "maacktr" else "ppo"
     return dataclasses.replace(base, **{field: dataclasses.replace(learner, **over)})
+
+
+def _round_of(run_dir: str) -> int:
+    """How many ATLA rounds made the policy of ``run_dir`` (0 for a plain run; a run trained
+    before rounds were recorded counts as one round; an unreadable run as 0: loading its policy
+    names the problem)."""
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            train = json.load(f)["train"]
+        return int(train.get("hardening_round", train["algo"] == "atla"))
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
 
 
 def require_ppo_victim(run_dir: str, conf: dict[str, Any]) -> None:
@@ -358,7 +379,7 @@ class Run:
         cfg = self.cfg
         os.makedirs(self.out, exist_ok=True)
         atomic_write_text(os.path.join(self.out, "config.json"),
-                          json.dumps(config_record(cfg, self.scenario), indent=2,
+                          json.dumps(config_record(cfg, self.scenario, self.out), indent=2,
                                      default=str) + "\n")
         runner = self._init(ev.train_key(cfg.seed))
         if self.resume:
@@ -417,9 +438,20 @@ def _as_json(value) -> Any:
     return json.loads(json.dumps(value, default=str))
 
 
-def config_record(cfg: TrainConfig, scenario: Scenario) -> dict[str, Any]:
-    """What ``config.json`` holds for ``cfg`` trained in ``scenario``."""
-    return {"train": cfg.to_dict(), "scenario": dataclasses.asdict(scenario)}
+def config_record(cfg: TrainConfig, scenario: Scenario, run_dir: str | None = None
+                  ) -> dict[str, Any]:
+    """What ``config.json`` of ``run_dir`` holds for ``cfg`` trained in ``scenario`` (the
+    victim's path relative to ``run_dir``)."""
+    train = cfg.to_dict()
+    if cfg.victim is not None and run_dir is not None:
+        train["victim"] = os.path.relpath(os.path.abspath(cfg.victim), os.path.abspath(run_dir))
+    return {"train": train, "scenario": dataclasses.asdict(scenario)}
+
+
+def recorded_victim(run_dir: str, victim: str) -> str:
+    """The absolute path of a victim as ``run_dir/config.json`` records it (relative to the run
+    directory; runs trained before that recorded an absolute path)."""
+    return os.path.normpath(os.path.join(os.path.abspath(run_dir), victim))
 
 
 def _differences(stored, wanted, path: str = "") -> list[str]:
@@ -453,9 +485,14 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
         if isinstance(stored["train"].get(learner), dict):
             train[learner] = {**defaults["train"][learner], **stored["train"][learner]}
         stored = {"train": train, "scenario": {**defaults["scenario"], **stored["scenario"]}}
+        if train.get("victim") is not None:  # the same victim, however the path was written
+            train["victim"] = recorded_victim(run_dir, train["victim"])
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is corrupt: {err!r}") from None
-    diff = _differences(stored, _as_json(config_record(cfg, scenario)))
+    wanted = _as_json(config_record(cfg, scenario))
+    if cfg.victim is not None:
+        wanted["train"]["victim"] = os.path.normpath(os.path.abspath(cfg.victim))
+    diff = _differences(stored, wanted)
     if diff:
         shown = "; ".join(diff[:5]) + (f"; and {len(diff) - 5} more" if len(diff) > 5 else "")
         raise ScenarioError(f"{run_dir!r} was trained with other settings ({shown}): use the "
