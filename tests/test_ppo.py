@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import jax
@@ -100,6 +101,21 @@ def test_config_is_validated():
     from camappo.algos.acktr import ACKTRConfig
     with pytest.raises(ScenarioError, match="obs_norm=True is invalid for maacktr"):
         ACKTRConfig(obs_norm=True)
+    with pytest.raises(ScenarioError, match="ent_anneal_frac=0.0 is invalid"):
+        ppo.PPOConfig(ent_anneal_frac=0.0)
+
+
+def test_entropy_weight_falls_linearly_then_stays():
+    # 10 updates (num_envs 8 x num_steps 10 x 10): over the whole run 0.03 -> 0 at update 9;
+    # with ent_anneal_frac 0.5 the span is 4.5 updates, 0 from there on
+    cfg = ppo.PPOConfig(num_envs=8, num_steps=10, total_env_steps=800, num_minibatches=2)
+    assert cfg.num_updates == 10
+    assert [round(float(cfg.entropy_weight(u)), 6) for u in (0, 3, 9)] == [0.03, 0.02, 0.0]
+    half = dataclasses.replace(cfg, ent_anneal_frac=0.5)
+    assert [round(float(half.entropy_weight(u)), 6) for u in (0, 3, 4.5, 7, 9)] == \
+        [0.03, 0.01, 0.0, 0.0, 0.0]
+    constant = dataclasses.replace(cfg, ent_coef_final=None)
+    assert float(constant.entropy_weight(9)) == pytest.approx(0.03)
 
 
 def test_running_observation_statistics():

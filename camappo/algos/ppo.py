@@ -75,6 +75,10 @@ class PPOConfig(RolloutConfig):
     ent_coef_final: float | None = 0.0
     """Entropy weight at the end of training, reached linearly from ent_coef (None: constant):
     explore early, then let the policy sharpen (0.03 throughout leaves it dithering)."""
+    ent_anneal_frac: float = 1.0
+    """Share of training over which the entropy weight falls from ent_coef to ent_coef_final;
+    it stays there for the rest (1: the whole run). Below 1 the policy has the last part of
+    training to sharpen, which narrows the gap between sampled and greedy actions."""
     vf_coef: float = 0.5
     """Critic (Huber, Eq. 11) loss weight."""
     huber_delta: float = 1.0
@@ -118,6 +122,9 @@ class PPOConfig(RolloutConfig):
         positive(self, ("smooth_k",))
         if self.ent_coef_final is not None:
             positive(self, ("ent_coef_final",), allow_zero=True)
+        if not 0.0 < self.ent_anneal_frac <= 1.0:
+            raise ScenarioError(f"ent_anneal_frac={self.ent_anneal_frac!r} is invalid: allowed "
+                                "0 < ent_anneal_frac <= 1 (a share of training)")
         if self.obs_stack > 1:  # both perturb / label one observation, not a stack of them
             for name, off in (("distill_decisions", 0), ("smooth_coef", 0.0)):
                 if getattr(self, name) != off:
@@ -128,7 +135,8 @@ class PPOConfig(RolloutConfig):
         """The entropy bonus weight at ``update`` (0-based) of ``num_updates``."""
         if self.ent_coef_final is None:
             return jnp.asarray(self.ent_coef, jnp.float32)
-        frac = jnp.minimum(update / max(self.num_updates - 1, 1), 1.0)
+        span = max(self.ent_anneal_frac * (self.num_updates - 1), 1.0)
+        frac = jnp.minimum(update / span, 1.0)
         return self.ent_coef + frac * (self.ent_coef_final - self.ent_coef)
 
 
