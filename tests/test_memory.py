@@ -133,3 +133,25 @@ def test_learned_adversary_trains_against_the_victims_stack():
     assert stack.shape == (4, sc.max_avs, 2 * n, 5) and ro.traj.obs.shape[-2] == n
     going = ~fresh  # the victim's two frames are two decisions of one episode
     assert going.any() and not np.allclose(stack[going][..., :n, :], stack[going][..., n:, :])
+
+
+def test_summaries_keep_runs_of_other_settings_apart():
+    # three runs under one label: seeds 0 and 1 with the defaults (seed 1's config predates
+    # ent_anneal_frac), seed 0 again with another entropy schedule; the odd one gets its own
+    # variant, the seed never counts
+    from camappo.experiments.summary import tell_apart
+
+    def run(seed, **ppo):
+        train = {"algo": "mappo", "k_target": None, "seed": seed, "ppo": {"obs_stack": 4, **ppo}}
+        return train, [{"algo": "mappo", "k_target": None, "train_attack": None,
+                        "variant": "obs_stack=4"} for _ in range(2)]
+
+    runs = [run(0, ent_anneal_frac=1.0), run(1), run(0, ent_anneal_frac=0.6)]
+    tell_apart(runs)
+    assert [rows[0]["variant"] for _, rows in runs] == [
+        "obs_stack=4, ent_anneal_frac=1.0", "obs_stack=4, ent_anneal_frac=1.0",
+        "obs_stack=4, ent_anneal_frac=0.6"]
+    assert all(r["variant"] == rows[0]["variant"] for _, rows in runs for r in rows)
+    same = [run(0), run(1)]
+    tell_apart(same)
+    assert [rows[0]["variant"] for _, rows in same] == ["obs_stack=4", "obs_stack=4"]

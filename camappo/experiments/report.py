@@ -31,7 +31,7 @@ from camappo import stats
 from camappo.experiments.summary import (
     ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, eval_path, group,
     kept_evaluation, learner_label, learner_suffix, load_paper, evaluate_run, rows_of,
-    timing_table, trained_against, variant_of,
+    tell_apart, timing_table, trained_against, variant_of,
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
@@ -443,12 +443,15 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
     """Evaluate finished run directories (any, not only a reproduction's) at K and write
     ``out/runs.json`` (per seed), ``out/summary.json`` (cells over seeds) and ``out/summary.md``
     (the same tables as REPORT.md, and the training times)."""
-    rows: list[dict[str, Any]] = []
+    per_run: list[tuple[dict[str, Any], list[dict[str, Any]]]] = []
     for run_dir in run_dirs:
         if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
             if progress:
                 print(f"skip {run_dir}: not finished (no policy.msgpack)")
             continue
+        with open(os.path.join(run_dir, "config.json")) as f:
+            per_run.append((json.load(f)["train"], []))
+        rows = per_run[-1][1]
         for policy in policies:
             evaluation = evaluate_run(run_dir, k, episodes, policy)
             rows.extend(rows_of(run_dir, evaluation))
@@ -462,6 +465,8 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
                 kept = kept_evaluation(eval_path(run_dir, k, policy, kind), episodes)
                 if kept:
                     rows.extend(rows_of(run_dir, kept))
+    tell_apart(per_run)  # runs of other settings under one label stay apart
+    rows = [row for _, own in per_run for row in own]
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
     atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")

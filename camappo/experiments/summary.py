@@ -243,6 +243,44 @@ def variant_of(train: dict[str, Any]) -> str:
     return ", ".join(options)
 
 
+def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
+    """Runs summarised together that would share a learner label but were trained with other
+    settings (a hyperparameter, the curriculum, the budget: anything but the seed) get those
+    settings added to their rows' ``variant``, so that no cell averages two configurations.
+    ``runs``: (the "train" part of each run's config.json, that run's rows), changed in place."""
+    by_label: dict[tuple, list[int]] = defaultdict(list)
+    for i, (train, rows) in enumerate(runs):
+        if rows:
+            r = rows[0]
+            by_label[(r["algo"], r["k_target"], r["train_attack"], r["variant"])].append(i)
+    for members in by_label.values():
+        settings = [_settings(runs[i][0]) for i in members]
+        differ = sorted(n for n in set().union(*settings)
+                        if len({json.dumps(s.get(n)) for s in settings}) > 1)
+        for i, own in zip(members, settings):
+            extra = ", ".join(f"{n}={own.get(n)}" for n in differ)
+            for row in runs[i][1]:
+                row["variant"] = ", ".join(v for v in (row["variant"], extra) if v)
+
+
+def _settings(train: dict[str, Any]) -> dict[str, Any]:
+    """A run's training settings by field name, the seed left out (a learner field its config
+    predates counts as its default)."""
+    import dataclasses
+
+    from camappo.algos.acktr import ACKTRConfig
+    from camappo.algos.ppo import PPOConfig
+
+    acktr = train.get("algo") == "maacktr"
+    learner = train.get("acktr" if acktr else "ppo") or {}
+    defaults = json.loads(json.dumps(dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())))
+    out = {n: v for n, v in train.items() if n not in ("seed", "ppo", "acktr", "curriculum",
+                                                        "victim")}
+    out.update({**defaults, **learner})
+    out.update(train.get("curriculum") or {})
+    return out
+
+
 def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
     with open(os.path.join(run_dir, "config.json")) as f:
         config = json.load(f)
