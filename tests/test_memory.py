@@ -143,6 +143,8 @@ def test_summaries_keep_runs_of_other_settings_apart():
 
     def run(seed, **ppo):
         train = {"algo": "mappo", "k_target": None, "seed": seed, "ppo": {"obs_stack": 4, **ppo}}
+        if seed == 0:  # a field seed 1's config predates, at its default
+            train["hardening_round"] = 0
         return train, [{"algo": "mappo", "k_target": None, "train_attack": None,
                         "variant": "obs_stack=4"} for _ in range(2)]
 

@@ -264,8 +264,8 @@ def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
 
 
 def _settings(train: dict[str, Any]) -> dict[str, Any]:
-    """A run's training settings by field name, the seed left out (a learner field its config
-    predates counts as its default)."""
+    """A run's training settings by field name, the seed left out (a field its config predates
+    counts as its default)."""
     import dataclasses
 
     from camappo.algos.acktr import ACKTRConfig
@@ -274,8 +274,14 @@ def _settings(train: dict[str, Any]) -> dict[str, Any]:
     acktr = train.get("algo") == "maacktr"
     learner = train.get("acktr" if acktr else "ppo") or {}
     defaults = json.loads(json.dumps(dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())))
-    out = {n: v for n, v in train.items() if n not in ("seed", "ppo", "acktr", "curriculum",
-                                                        "victim")}
+    from camappo.experiments.train import TrainConfig
+
+    out = {f.name: f.default for f in dataclasses.fields(TrainConfig)
+           if f.default is not dataclasses.MISSING}
+    out.update(train)
+    for name in ("seed", "ppo", "acktr", "curriculum", "victim"):
+        out.pop(name, None)
+    out = json.loads(json.dumps(out, default=str))
     out.update({**defaults, **learner})
     out.update(train.get("curriculum") or {})
     return out
