@@ -249,7 +249,7 @@ def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
     settings added to their rows' ``variant``, so that no cell averages two configurations.
     ``runs``: (the "train" part of each run's config.json, that run's rows), changed in place."""
     by_label: dict[tuple, list[int]] = defaultdict(list)
-    for i, (train, rows) in enumerate(runs):
+    for i, (_, rows) in enumerate(runs):
         if rows:
             r = rows[0]
             by_label[(r["algo"], r["k_target"], r["train_attack"], r["variant"])].append(i)
@@ -270,21 +270,18 @@ def _settings(train: dict[str, Any]) -> dict[str, Any]:
 
     from camappo.algos.acktr import ACKTRConfig
     from camappo.algos.ppo import PPOConfig
-
-    acktr = train.get("algo") == "maacktr"
-    learner = train.get("acktr" if acktr else "ppo") or {}
-    defaults = json.loads(json.dumps(dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())))
     from camappo.experiments.train import TrainConfig
 
-    out = {f.name: f.default for f in dataclasses.fields(TrainConfig)
+    acktr = train.get("algo") == "maacktr"
+    top = {f.name: f.default for f in dataclasses.fields(TrainConfig)
            if f.default is not dataclasses.MISSING}
-    out.update(train)
+    top.update(train)
     for name in ("seed", "ppo", "acktr", "curriculum", "victim"):
-        out.pop(name, None)
-    out = json.loads(json.dumps(out, default=str))
-    out.update({**defaults, **learner})
-    out.update(train.get("curriculum") or {})
-    return out
+        top.pop(name, None)
+    learner = dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())
+    learner.update(train.get("acktr" if acktr else "ppo") or {})
+    return json.loads(json.dumps({**top, **learner, **(train.get("curriculum") or {})},
+                                 default=str))
 
 
 def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
