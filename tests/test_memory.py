@@ -7,6 +7,7 @@ import pytest
 
 from camappo.algos import ppo
 from camappo.algos.actor_critic import advance_stack, make_network, make_rollout, stacked
+from camappo.envs import wrappers
 from camappo.scenario import IDLE, SLOWER, Scenario, ScenarioError
 
 
@@ -106,8 +107,7 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
 
     with pytest.raises(ScenarioError, match="obs_stack=0"):
         ppo.PPOConfig(obs_stack=0)
-    with pytest.raises(ScenarioError, match="distill_decisions=10 is invalid with obs_stack=2"):
-        ppo.PPOConfig(obs_stack=2, distill_decisions=10)
+    assert ppo.PPOConfig(obs_stack=2, distill_decisions=10).distill_decisions == 10
     with pytest.raises(ScenarioError, match="smooth_coef=0.5 is invalid with obs_stack=2"):
         ppo.PPOConfig(obs_stack=2, smooth_coef=0.5)
     with pytest.raises(ScenarioError, match="obs_stack=2 is invalid for algo='adversary'"):
@@ -115,6 +115,33 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     assert variant_of({"algo": "ca-mappo", "ppo": {"obs_stack": 4}}) == "obs_stack=4"
     assert variant_of({"algo": "maacktr", "acktr": {"obs_stack": 2}}) == "obs_stack=2"
     assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 1}}) == ""
+
+
+def test_distillation_labels_the_students_stack():
+    from camappo.algos import distill
+
+    sc = Scenario()
+    n = sc.obs_vehicles
+    net = ppo.ActorCritic((8,), obs_stack=3)
+    params = net.init(jax.random.key(0), ppo.init_obs(sc, 3))
+    cfg = distill.DistillConfig(num_envs=6, num_steps=40, n_plans=4, horizon=2)
+    obs0, env_state = jax.vmap(wrappers.reset, in_axes=(0, None))(
+        jax.random.split(jax.random.key(1), cfg.num_envs), sc)
+    collect = distill.make_collect(cfg, net, sc)
+    _, last, (obs, _, present, labels, done, _) = collect(params, env_state, stacked(obs0, 3),
+                                                            jax.random.key(2), False)
+    obs, done = np.asarray(obs), np.asarray(done)  # [T, E, A, 3N, 5], [T, E]
+    assert obs.shape[-2] == 3 * n and last.shape[-2] == 3 * n and done.any() and (~done).any()
+    frames = obs.reshape(obs.shape[:3] + (3, n, 5))
+    np.testing.assert_array_equal(frames[0], np.repeat(np.asarray(obs0)[:, :, None], 3, 2))
+    later, earlier, cont = frames[1:], frames[:-1], ~done[:-1]
+    np.testing.assert_array_equal(later[cont][:, :, :2], earlier[cont][:, :, 1:])  # one back
+    restarted = later[done[:-1]]  # a new episode repeats its first observation
+    np.testing.assert_array_equal(restarted[:, :, 0], restarted[:, :, 2])
+    assert not np.array_equal(restarted[:, :, 0], earlier[done[:-1]][:, :, 2])
+    # one label per present AV and decision, whatever the input
+    lab, pres = np.asarray(labels), np.asarray(present)
+    np.testing.assert_allclose(lab[pres].sum(-1), 1.0, rtol=1e-5)
 
 
 def test_learned_adversary_trains_against_the_victims_stack():

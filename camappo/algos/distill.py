@@ -32,7 +32,7 @@ import numpy as np
 import optax
 
 from camappo.algos import mpc
-from camappo.algos.actor_critic import masked_logits, update_obs_stats
+from camappo.algos.actor_critic import advance_stack, masked_logits, stacked, update_obs_stats
 from camappo.envs import wrappers
 from camappo.scenario import N_ACTIONS, Scenario, ScenarioError, require_ints
 
@@ -121,7 +121,10 @@ def cross_entropy(logits, target, weight):
 def make_collect(cfg: DistillConfig, net, scenario: Scenario):
     """collect(params, env_state, obs, key, teacher_drives) -> (env_state, obs, batch), jitted:
     ``num_steps`` labelled decisions of ``num_envs`` auto-resetting environments; batch =
-    (obs, mask, present, labels, episode done, episode success), each [T, E, ...]."""
+    (obs, mask, present, labels, episode done, episode success), each [T, E, ...]. ``obs`` is
+    the student's input: with ``net.obs_stack`` S > 1 its last S observations (``stacked`` at
+    the start, a fresh stack in every new episode), stored as such; the labels are the
+    teacher's for the current true state either way."""
     n_av = scenario.max_avs
     v_values = jax.vmap(first_action_values, in_axes=(0, 0, 0, None, None))
     v_step = jax.vmap(wrappers.step, in_axes=(0, 0, 0, None))
@@ -140,10 +143,11 @@ def make_collect(cfg: DistillConfig, net, scenario: Scenario):
             action = jnp.where(teacher_drives, jnp.argmax(values, -1),
                                jax.random.categorical(k_act, logits))
             present = env_state.env.traffic.present[:, :n_av]
-            nxt, env_state, _, _, info = v_step(jax.random.split(k_step, cfg.num_envs),
-                                                env_state, action, scenario)
+            nxt, env_state, _, done, info = v_step(jax.random.split(k_step, cfg.num_envs),
+                                                   env_state, action, scenario)
             ep = info["episode"]
-            return (env_state, nxt, key), (obs, mask, present, labels, ep["done"], ep["success"])
+            return ((env_state, advance_stack(obs, nxt, done), key),
+                    (obs, mask, present, labels, ep["done"], ep["success"]))
 
         (env_state, obs, _), batch = jax.lax.scan(body, (env_state, obs, key), None,
                                                   length=cfg.num_steps)
@@ -174,6 +178,7 @@ def pretrain(cfg: DistillConfig, net, params, scenario: Scenario, key, progress:
     key, k_env, k_perm = jax.random.split(key, 3)
     obs, env_state = jax.vmap(wrappers.reset, in_axes=(0, None))(
         jax.random.split(k_env, cfg.num_envs), scenario)
+    obs = stacked(obs, net.obs_stack)
     rng = np.random.default_rng(np.asarray(jax.random.key_data(k_perm)).astype(np.uint32))
     buffer, records = None, []
     bar = None

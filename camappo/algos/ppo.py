@@ -125,11 +125,9 @@ class PPOConfig(RolloutConfig):
         if not 0.0 < self.ent_anneal_frac <= 1.0:
             raise ScenarioError(f"ent_anneal_frac={self.ent_anneal_frac!r} is invalid: allowed "
                                 "0 < ent_anneal_frac <= 1 (a share of training)")
-        if self.obs_stack > 1:  # both perturb / label one observation, not a stack of them
-            for name, off in (("distill_decisions", 0), ("smooth_coef", 0.0)):
-                if getattr(self, name) != off:
-                    raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid with "
-                                        f"obs_stack={self.obs_stack}: allowed {off} (off)")
+        if self.obs_stack > 1 and self.smooth_coef != 0.0:  # it perturbs one observation
+            raise ScenarioError(f"smooth_coef={self.smooth_coef!r} is invalid with "
+                                f"obs_stack={self.obs_stack}: allowed 0.0 (off)")
 
     def entropy_weight(self, update):
         """The entropy bonus weight at ``update`` (0-based) of ``num_updates``."""
