@@ -84,8 +84,9 @@ def test_curvature_statistics_come_only_from_training_batches():
 
 
 def test_short_maacktr_run_changes_parameters():
-    cfg = acktr.ACKTRConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 4, hidden=(16,),
-                            burnin_steps=2)
+    # test_train's tiny MAACKTR run: its compiled programs come from the compilation cache
+    cfg = acktr.ACKTRConfig(num_envs=4, num_steps=8, total_env_steps=4 * 8 * 4, hidden=(16,),
+                            burnin_steps=1)
     net, opt, init, update = acktr.make_update(cfg, SC)
     runner = init(jax.random.key(0))
     p0 = flat(runner.params)

@@ -171,7 +171,7 @@ def test_maacktr_uses_the_same_run_directory_checkpoints_and_evaluation(tmp_path
     from camappo.experiments.train import config_from_args
 
     tiny = ACKTRConfig(num_envs=4, num_steps=8, total_env_steps=4 * 8 * 4, hidden=(16,),
-                       burnin_steps=1)
+                       burnin_steps=1)  # as test_acktr's short run: one compilation for both
     out = str(tmp_path / "acktr")
     c = TrainConfig(algo="maacktr", acktr=tiny, checkpoint_every=2)
     run = Run(c, out, progress=False)
