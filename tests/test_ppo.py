@@ -171,8 +171,9 @@ def test_value_norm_scales_the_critic_by_running_return_statistics():
 
 
 def test_short_training_changes_loss_and_reward():
-    cfg = ppo.PPOConfig(num_envs=8, num_steps=32, total_env_steps=8 * 32 * 6, num_minibatches=2,
-                        update_epochs=2, hidden=(32, 32))
+    # test_train's tiny learner: one compilation of its update for both (compilation cache)
+    cfg = ppo.PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 5, num_minibatches=2,
+                        update_epochs=1, hidden=(16, 16))
     sc = Scenario()
     net, tx, init, update = ppo.make_update(cfg, sc)
     runner = init(jax.random.key(0))
