@@ -18,7 +18,8 @@ from camappo.experiments.train import (Run, TrainConfig, config_from_args, load_
                                        require_same_config)
 from camappo.scenario import Scenario, ScenarioError
 
-TINY = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 3, num_minibatches=2,
+# test_train's tiny learner: the victim's compiled update comes from the compilation cache
+TINY = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 5, num_minibatches=2,
                  update_epochs=1, hidden=(16, 16))
 TINY_HP = ["--hp", "num_envs=4", "--hp", "num_steps=16", "--hp", "num_minibatches=2",
            "--hp", "update_epochs=1", "--hp", "hidden=(16, 16)"]
@@ -157,7 +158,8 @@ def test_atla_hardens_a_policy_keeps_its_network_and_resumes(victim, tmp_path, c
     # the checkpoint holds the director's runner too (its PRNG key included) and resumes
     run = Run(TrainConfig(algo="atla", k_target=5.0, victim=os.path.abspath(victim),
                           train_attack="second-straight", ppo=dataclasses.replace(
-                              TINY, update_epochs=1)), out, resume=True, progress=False)
+                              TINY, total_env_steps=4 * 16 * 3)), out, resume=True,
+              progress=False)
     template = run._init(jax.random.key(7))
     loaded = run._load(template)
     assert int(loaded.update) == 3 and int(loaded.memory[0].update) == 3
