@@ -106,7 +106,7 @@ class PPOConfig(RolloutConfig):
     attack-second, +0.06 / +0.04 / -0.13) at 22.4 m/s, trained against either straight 0.93 /
     0.87 / 0.83 (+0.05 / +0.02 / +0.06) but 0.28 with every AV attacked (-0.16); MAPPO 0.89
     (-0.04) at 24.4 m/s, 0.24 under attack. Off by default: it changes the paper's method and
-    helps unevenly."""
+    helps unevenly. With ``obs_stack`` the student reads its stack of observations."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
