@@ -16,7 +16,7 @@ import time
 import jax
 
 from camappo.experiments import evaluate as ev
-from camappo.experiments.summary import run_evaluator
+from camappo.experiments.summary import evaluator_input, run_evaluator
 from camappo.experiments.train import load_policy
 from camappo.scenario import ATTACK_KINDS
 
@@ -33,12 +33,13 @@ def main() -> None:
     print("|---|---|---|---|")
     for name in ("attack-first", "attack-all"):
         single = name in ev.SINGLE_TARGET and not net.central_critic
-        evaluator = run_evaluator(net, "sample", args.episodes, base.horizon, single)
+        evaluator = run_evaluator(net, args.episodes, base.horizon, single)
+        inputs = evaluator_input(params, "sample")
         for kind in ATTACK_KINDS:
             sc = ev.eval_scenario(base, name, args.k, kind)
-            jax.block_until_ready(evaluator(jax.random.key(0), params, sc))  # compile
+            jax.block_until_ready(evaluator(jax.random.key(0), inputs, sc))  # compile
             t0 = time.perf_counter()
-            out = jax.block_until_ready(evaluator(jax.random.key(1), params, sc))
+            out = jax.block_until_ready(evaluator(jax.random.key(1), inputs, sc))
             print(f"| {kind} | {name} | {time.perf_counter() - t0:.1f} | "
                   f"{float(out['success'].mean()):.3f} |", flush=True)
 

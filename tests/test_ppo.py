@@ -67,6 +67,21 @@ def test_masked_action_is_never_sampled():
     assert set(np.unique(a).tolist()) == {0, 1, 3}
 
 
+def test_a_traced_action_choice_gives_the_fixed_choices_actions():
+    """One compiled evaluation serves sampled and greedy actions: the traced flag picks exactly
+    what the fixed choices pick, with the same key."""
+    from camappo.algos.actor_critic import choose
+
+    logits = jnp.array([[0.0, 2.0, -1.0, 0.5, -9.0], [1.0, 0.0, 3.0, 0.0, 0.0]] * 500)
+    key = jax.random.key(3)
+    pick = jax.jit(choose)
+    for greedy in (True, False):
+        assert np.array_equal(pick(logits, key, jnp.asarray(greedy)), choose(logits, key, greedy))
+    assert np.array_equal(choose(logits, key, True)[:2], [1, 2])
+    sampled = np.asarray(choose(logits, key, False))
+    assert 0.1 < np.mean(sampled[0::2] != 1) < 0.5  # not the argmax: a draw (p(1) = 0.72)
+
+
 def test_curriculum_rule():
     c = Curriculum(CurriculumConfig(k0=1.0, k_step=1.5, k_target=5.0))
     ks = [c.update(r) for r in [10.0, 5.0, 11.0, 11.0, 12.0, 13.0, 14.0, 2.0]]

@@ -94,12 +94,12 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
         assert "obs_mean" not in params["params"]
     assert conf["train"]["algo"] == "mappo"
     # the evaluation protocol on it: three scenarios, every metric with an interval
-    assert cli.main(["evaluate", out, "--k", "2", "--episodes", "4", "--policy", "greedy"]) == 0
+    assert cli.main(["evaluate", out, "--k", "2", "--episodes", "3", "--policy", "greedy"]) == 0
     res = json.load(open(f"{out}/eval_k2_greedy.json"))
     assert res["policy"] == "greedy"
     assert set(res["results"]) == {"ideal", "attack-first", "attack-second"}
     for r in res["results"].values():
-        assert r["episodes"] == 4 and 0 <= r["success_rate"] <= 1
+        assert r["episodes"] == 3 and 0 <= r["success_rate"] <= 1
         # successful episodes last the 100 decisions, crashed ones end earlier
         assert 100 * r["success_rate"] <= r["episode_length"] <= 100
         assert {"avg_speed_ci95", "avg_reward_ci95", "episode_length"} <= set(r)
@@ -128,6 +128,10 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     gauss = [r for r in rows if r["attack"] == "gaussian"]
     assert len(gauss) == 3 and {r["scenario"] for r in gauss} == {"ideal", "attack-first",
                                                                   "attack-second"}
+    # greedy (above) and sampled actions were one compiled program (per attack kind)
+    from camappo.experiments.summary import run_evaluator
+
+    assert run_evaluator(net, 3, 100)._cache_size() == (2 if obs_norm else 1)  # gaussian, mad
     # the MAD evaluation kept in the run above (the same K and episodes) joins them
     assert {r["scenario"] for r in rows if r["attack"] == "mad"} == (
         {"ideal", "attack-all", "attack-random"} if obs_norm else set())

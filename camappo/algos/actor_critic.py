@@ -401,9 +401,14 @@ def policy_fn(net: ActorCritic, greedy: bool = False):
     the masked logits, or with ``greedy`` the most probable available action (key unused)."""
 
     def act(params, key, obs, mask):
-        logits = masked_logits(net.apply(params, obs)[0], mask)
-        if greedy:
-            return jnp.argmax(logits, axis=-1)
-        return jax.random.categorical(key, logits)
+        return choose(masked_logits(net.apply(params, obs)[0], mask), key, greedy)
 
     return act
+
+
+def choose(logits, key, greedy):
+    """The action of masked ``logits`` [.., 5]: the most probable with ``greedy`` (a Python or a
+    traced bool: one compiled evaluation serves both choices), else a sample drawn with ``key``."""
+    if isinstance(greedy, bool):
+        return jnp.argmax(logits, axis=-1) if greedy else jax.random.categorical(key, logits)
+    return jnp.where(greedy, jnp.argmax(logits, axis=-1), jax.random.categorical(key, logits))

@@ -242,8 +242,9 @@ def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: in
     (``single_evaluator``, if given, serves the scenarios that attack one AV)."""
     check_attack(attack_kind, k, scenarios)
     results = {}
-    for name in scenarios:
-        run = single_evaluator if single_evaluator and name in SINGLE_TARGET else evaluator
+    for name in scenarios:  # (the single-target path changes nothing for the drawn attacks)
+        single = attack_kind in ADAPTIVE_ATTACKS and name in SINGLE_TARGET
+        run = single_evaluator if single_evaluator and single else evaluator
         sc = eval_scenario(base, name, k, attack_kind)
         key = jax.random.fold_in(eval_key(seed), list(SCENARIOS).index(name))
         results[name] = summarize(jax.device_get(run(key, net_params, sc)))

@@ -77,25 +77,26 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     base = ev.scenario_of(conf)
     if overrides:
         base = base.with_overrides(**overrides)
-    evaluator = run_evaluator(net, policy, episodes, base.horizon)
-    single = None if net.central_critic else run_evaluator(net, policy, episodes, base.horizon,
+    evaluator = run_evaluator(net, episodes, base.horizon)
+    single = None if net.central_critic else run_evaluator(net, episodes, base.horizon,
                                                            single_target=True)
+    inputs = evaluator_input(params, policy)
     if attack == "learned":  # each target has its own adversary; nobody attacks "ideal"
         for name in todo:
             target = TARGET_OF[name]
             if target == "none":
-                out["results"].update(ev.evaluate_scenarios(evaluator, params, base, k, seed,
+                out["results"].update(ev.evaluate_scenarios(evaluator, inputs, base, k, seed,
                                                             (name,), "gaussian"))
                 continue
             director, d_params, _ = load_adversary(run_dir, target, k)
-            both = {"policy": params, "director": d_params}
-            run = run_evaluator(net, policy, episodes, base.horizon, director=director)
+            run = run_evaluator(net, episodes, base.horizon, director=director)
             one = None if net.central_critic else run_evaluator(
-                net, policy, episodes, base.horizon, single_target=True, director=director)
-            out["results"].update(ev.evaluate_scenarios(run, both, base, k, seed, (name,),
-                                                        attack, one))
+                net, episodes, base.horizon, single_target=True, director=director)
+            out["results"].update(ev.evaluate_scenarios(
+                run, evaluator_input(params, policy, d_params), base, k, seed, (name,), attack,
+                one))
     else:
-        out["results"].update(ev.evaluate_scenarios(evaluator, params, base, k, seed, todo,
+        out["results"].update(ev.evaluate_scenarios(evaluator, inputs, base, k, seed, todo,
                                                     attack, single))
     if not overrides:
         atomic_write_text(path, json.dumps(out, indent=2) + "\n")
@@ -147,30 +148,38 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
                         for m in single.METRICS}}
 
 
-def run_evaluator(net, policy: str, episodes: int, horizon: int, single_target: bool = False,
+def run_evaluator(net, episodes: int, horizon: int, single_target: bool = False,
                   director=None):
-    """The compiled evaluator of a trained network: one per network shape, action choice and
-    episode count (not per run, K or attack); ``single_target``: the cheaper one for the
-    scenarios that attack one AV (a network whose outputs per AV read that AV's rows only).
-    With a learned adversary's network ``director`` it takes {"policy": the victim's
-    parameters, "director": the adversary's}."""
-    from camappo.algos.actor_critic import policy_fn
+    """The compiled evaluator of a trained network: one per network shape and episode count
+    (not per run, action choice, K or attack); it takes ``evaluator_input(params, policy)``.
+    ``single_target``: the cheaper one for the adaptive attacks on one AV (a network whose
+    outputs per AV read that AV's rows only). With a learned adversary's network ``director``
+    the input also holds the adversary's parameters."""
+    from camappo.algos.actor_critic import choose, masked_logits
     from camappo.experiments import evaluate as ev
 
-    key = (net, policy, episodes, horizon, single_target, director)
+    key = (net, episodes, horizon, single_target, director)
     if key not in _EVALUATORS:
-        act = policy_fn(net, policy == "greedy")
-        if director is None:
-            _EVALUATORS[key] = ev.make_evaluator(act, episodes, horizon, victim=net.apply,
-                                                 single_target=single_target,
-                                                 obs_stack=net.obs_stack)
-        else:
-            _EVALUATORS[key] = ev.make_evaluator(
-                lambda p, *a: act(p["policy"], *a), episodes, horizon,
-                victim=lambda p, o: net.apply(p["policy"], o), single_target=single_target,
-                director=lambda p, o: director.apply(p["director"], o)[0],
-                obs_stack=net.obs_stack)
+        def act(p, k, obs, mask):
+            return choose(masked_logits(net.apply(p["policy"], obs)[0], mask), k, p["greedy"])
+
+        _EVALUATORS[key] = ev.make_evaluator(
+            act, episodes, horizon, victim=lambda p, o: net.apply(p["policy"], o),
+            single_target=single_target, obs_stack=net.obs_stack,
+            director=None if director is None else (
+                lambda p, o: director.apply(p["director"], o)[0]))
     return _EVALUATORS[key]
+
+
+def evaluator_input(params, policy: str, director_params=None) -> dict[str, Any]:
+    """What ``run_evaluator``'s evaluators take: the policy's parameters, the action choice
+    (sample | greedy) and a learned adversary's parameters, if any."""
+    import numpy as np
+
+    out = {"policy": params, "greedy": np.asarray(policy == "greedy")}
+    if director_params is not None:
+        out["director"] = director_params
+    return out
 
 
 def adversary_dir(run_dir: str, target: str, k: float) -> str:
