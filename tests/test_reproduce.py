@@ -17,6 +17,7 @@ TINY = rp.Preset("tiny", seeds=(0,), k_targets=(1.0,), eval_ks=(1.0,), episodes=
                  ppo_steps=4 * 16 * 2, acktr_steps=4 * 16 * 2, obs_sweep=(), num_envs=4,
                  num_steps=16, mpc_plans=4, mpc_horizon=2)
 FEW = dict(policies=("sample",), mpc_plans=0)  # the other tests: sampled only, no planner
+STEPS = TINY.ppo_steps  # one budget: the learning-rate schedule's update count is compiled in
 
 
 def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
@@ -173,7 +174,7 @@ def test_paper_grid_runs_the_hardest_level_first():
 
 def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_path):
     one = rp.Preset("one", seeds=(0,), algos=("mappo",), eval_ks=(1.0,), episodes=2,
-                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
+                    ppo_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
     trial = rp.Trial("mappo", None, 0)
     rp.run_trial(trial, str(tmp_path), one, progress=False)
     run_dir = tmp_path / "trials" / trial.name
@@ -213,8 +214,8 @@ def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
     pytest.importorskip("ray")
     # CA-MAPPO at K_target 1 is a copy of Ad-MAPPO's run: under Ray it must wait for its twin
     small = rp.Preset("two", seeds=(0,), algos=("mappo", "ad-mappo", "ca-mappo"),
-                      k_targets=(1.0,), eval_ks=(1.0,), episodes=2, ppo_steps=4 * 16,
-                      acktr_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
+                      k_targets=(1.0,), eval_ks=(1.0,), episodes=2, ppo_steps=STEPS,
+                      acktr_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
     monkeypatch.setitem(rp.PRESETS, "two", small)
     results = {}
     for executor in ("local", "ray"):
@@ -360,7 +361,7 @@ def test_curriculum_effect_is_the_paired_difference_per_seed():
 
 def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     few = rp.Preset("atk", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
-                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
+                    ppo_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
                     attacks=("mad",), attack_targets=("attack-first", "attack-all"))
     trial = rp.Trial("mappo", None, 0)
     rp.run_trial(trial, str(tmp_path), few, progress=False)
@@ -382,7 +383,7 @@ def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
 
 def test_robustness_preset_trains_a_learned_adversary_per_target_and_resumes_it(tmp_path):
     few = rp.Preset("lrn", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
-                    ppo_steps=4 * 16, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
+                    ppo_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
                     attacks=("learned",), attack_targets=("attack-first", "attack-second"),
                     adversary_steps=4 * 16 * 2)
     trial = rp.Trial("mappo", None, 0)
