@@ -229,8 +229,8 @@ def _transition(state: EnvState, actions, params: Scenario):
         target_lane=tr.target_lane.at[av].set(av_target_lane),
         target_speed=tr.target_speed.at[av].set(control.index_to_speed(sc, speed_index)),
     )
-    for _ in range(sc.frames_per_decision):
-        tr = frame(sc, tr, is_av)
+    # a loop, not unrolled: every program with the simulator in it traces and compiles one frame
+    tr = jax.lax.fori_loop(0, sc.frames_per_decision, lambda _, t: frame(sc, t, is_av), tr)
 
     state = state.replace(traffic=tr, speed_index=speed_index, t=state.t + 1)
     return score(state, lane_change, sc)
