@@ -398,7 +398,8 @@ def episode_metrics(traj: Transition, scenario: Scenario) -> dict[str, jnp.ndarr
 
 def policy_fn(net: ActorCritic, greedy: bool = False):
     """act(params, key, obs [.., A, N, 5], mask [.., A, 5]) -> actions [.., A]: a sample from
-    the masked logits, or with ``greedy`` the most probable available action (key unused)."""
+    the masked logits, or with ``greedy`` (a bool, or a traced one: ``choose``) the most
+    probable available action (key unused)."""
 
     def act(params, key, obs, mask):
         return choose(masked_logits(net.apply(params, obs)[0], mask), key, greedy)

@@ -155,13 +155,13 @@ def run_evaluator(net, episodes: int, horizon: int, single_target: bool = False,
     ``single_target``: the cheaper one for the adaptive attacks on one AV (a network whose
     outputs per AV read that AV's rows only). With a learned adversary's network ``director``
     the input also holds the adversary's parameters."""
-    from camappo.algos.actor_critic import choose, masked_logits
+    from camappo.algos.actor_critic import policy_fn
     from camappo.experiments import evaluate as ev
 
     key = (net, episodes, horizon, single_target, director)
     if key not in _EVALUATORS:
-        def act(p, k, obs, mask):
-            return choose(masked_logits(net.apply(p["policy"], obs)[0], mask), k, p["greedy"])
+        def act(p, k, obs, mask):  # the action choice is an input: one program serves both
+            return policy_fn(net, p["greedy"])(p["policy"], k, obs, mask)
 
         _EVALUATORS[key] = ev.make_evaluator(
             act, episodes, horizon, victim=lambda p, o: net.apply(p["policy"], o),
