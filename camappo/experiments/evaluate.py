@@ -239,7 +239,7 @@ def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: in
                        scenarios=PAPER_SCENARIOS, attack_kind: str = "gaussian",
                        single_evaluator=None) -> dict[str, dict[str, float]]:
     """Summaries of the evaluator in each named scenario at K under ``attack_kind``
-    (``single_evaluator``, if given, serves the scenarios that attack one AV)."""
+    (``single_evaluator``, if given, serves the adaptive attacks on one AV)."""
     check_attack(attack_kind, k, scenarios)
     results = {}
     for name in scenarios:  # (the single-target path changes nothing for the drawn attacks)
