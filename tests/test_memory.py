@@ -1,4 +1,5 @@
-"""The obs_stack option: policies that read their last S observations."""
+"""The obs_stack and obs_stride options: policies that read their last S observations, or S
+observations D decisions apart."""
 
 import jax
 import jax.numpy as jnp
@@ -62,14 +63,14 @@ def test_evaluator_gives_policy_and_victim_the_stack():
         same = jnp.all(obs[:, :n] == obs[:, -n:], axis=(-1, -2))
         return jnp.where(same, IDLE, SLOWER)
 
-    run = ev.make_evaluator(act, 2, 4, record=True, obs_stack=2)
+    run = ev.make_evaluator(act, 2, 4, record=True, window=2)
     actions = np.asarray(jax.device_get(run(jax.random.key(0), None, sc))["trace"]["actions"])
     assert (actions[:, 0] == IDLE).all()  # first decision: a fresh stack
     assert (actions[:, 1:] == SLOWER).all()  # afterwards the two frames differ
     # the adaptive attacks call the victim on the stack too (a 2-frame network's input)
     net = ppo.ActorCritic((8,), obs_stack=2)
     params = net.init(jax.random.key(0), jnp.zeros((3, 2 * n, 5)))
-    mad = ev.make_evaluator(ppo.policy_fn(net), 2, 2, victim=net.apply, obs_stack=2)
+    mad = ev.make_evaluator(ppo.policy_fn(net), 2, 2, victim=net.apply, window=2)
     out = jax.device_get(mad(jax.random.key(0), params, ev.eval_scenario(
         sc.replace(attack_steps=1), "attack-second", 5.0, "mad")))
     assert out["length"].shape == (2,) and (out["length"] >= 1).all()
@@ -115,6 +116,40 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     assert variant_of({"algo": "ca-mappo", "ppo": {"obs_stack": 4}}) == "obs_stack=4"
     assert variant_of({"algo": "maacktr", "acktr": {"obs_stack": 2}}) == "obs_stack=2"
     assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 1}}) == ""
+    with pytest.raises(ScenarioError, match="obs_stride=2 is invalid with obs_stack=1"):
+        ppo.PPOConfig(obs_stride=2)
+    with pytest.raises(ScenarioError, match="obs_stride=0"):
+        ppo.PPOConfig(obs_stack=2, obs_stride=0)
+    assert ppo.PPOConfig(obs_stack=4, obs_stride=2).window == 7
+    assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 4, "obs_stride": 2}}) == \
+        "obs_stack=4, obs_stride=2"
+
+
+def test_a_strided_network_reads_every_strideth_frame_of_its_window():
+    sc = Scenario(av_count=(3, 3))
+    n = sc.obs_vehicles
+    strided = ppo.ActorCritic((8,), obs_norm=True, obs_stack=3, obs_stride=2)
+    plain = ppo.ActorCritic((8,), obs_norm=True, obs_stack=3)
+    assert strided.window == 5 and plain.window == 3
+    params = strided.init(jax.random.key(0), ppo.init_obs(sc, 5))
+    # the parameters are those of a 3-frame network: the stride costs no weights
+    assert jax.tree.map(jnp.shape, params) == jax.tree.map(
+        jnp.shape, plain.init(jax.random.key(0), ppo.init_obs(sc, 3)))
+    frames = [jax.random.normal(jax.random.key(i), (3, n, 5)) for i in range(5)]  # oldest first
+    window = jnp.concatenate(frames, axis=-2)
+    read = jnp.concatenate([frames[0], frames[2], frames[4]], axis=-2)
+    for a, b in zip(strided.apply(params, window), plain.apply(params, read)):
+        np.testing.assert_array_equal(a, b)
+    # the frames in between are never read; a read one is
+    other = jnp.concatenate([frames[0], frames[0], frames[2], frames[2], frames[4]], axis=-2)
+    np.testing.assert_array_equal(strided.apply(params, other)[0], strided.apply(params, window)[0])
+    reversed_ = jnp.concatenate(frames[::-1], axis=-2)  # reads frames 4, 2, 0
+    assert not np.allclose(strided.apply(params, reversed_)[0], strided.apply(params, window)[0])
+    # the input statistics are those of the frames read
+    from camappo.algos.actor_critic import update_obs_stats
+    stats = update_obs_stats(params, window[None], jnp.ones((1, 3)), strided)["params"]
+    np.testing.assert_allclose(stats["obs_mean"], np.asarray(read).reshape(3, -1).mean(0) * 3
+                               / (3 + 1e-4), rtol=1e-5)
 
 
 def test_distillation_labels_the_students_stack():

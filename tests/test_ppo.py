@@ -142,7 +142,7 @@ def test_running_observation_statistics():
     batches = [rng.normal(2.0, 3.0, (7, 3, 2, 5)).astype(np.float32) for _ in range(2)]
     weights = [rng.random((7, 3)) < 0.6 for _ in range(2)]
     for obs, w in zip(batches, weights):
-        params = update_obs_stats(params, jnp.asarray(obs), jnp.asarray(w))
+        params = update_obs_stats(params, jnp.asarray(obs), jnp.asarray(w), net)
     rows = np.concatenate([o[w].reshape(-1, 10) for o, w in zip(batches, weights)])
     p = params["params"]
     # pooled statistics of the present rows only (the prior of weight 1e-4 is negligible)

@@ -167,7 +167,7 @@ def make_update(cfg: ACKTRConfig, env_params: Scenario):
 
     def init(key) -> RunnerState:
         k_net, k_opt, k_run = jax.random.split(key, 3)
-        params = net.init(k_net, init_obs(env_params, cfg.obs_stack))
+        params = net.init(k_net, init_obs(env_params, cfg.window))
         runner = jax.jit(lambda k, p: reset(k, p, None))(k_run, params)
         # kfac-jax needs a batch to trace the layers; a zero rollout-shaped one registers the same.
         dummy = {

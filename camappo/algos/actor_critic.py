@@ -67,9 +67,18 @@ class RolloutConfig:
     stacked along the rows ([A, obs_stack * N, 5]); the older frames of a fresh episode repeat
     its first observation. 1 is the paper's memoryless policy; more lets the policy average the
     noise that an attack draws afresh at every decision (a method option, off by default)."""
+    obs_stride: int = 1
+    """Decisions between the stacked observations: with ``obs_stack`` S and stride D the networks
+    read the observations 0, D, .., (S - 1) D decisions old, so S frames span (S - 1) D + 1
+    decisions (the ``window`` each policy remembers) at the cost of S (a method option; 1 reads
+    the last S decisions)."""
 
     def __post_init__(self) -> None:
-        require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack"))
+        require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
+                            "obs_stride"))
+        if self.obs_stride > 1 and self.obs_stack == 1:
+            raise ScenarioError(f"obs_stride={self.obs_stride} is invalid with obs_stack=1: "
+                                "allowed 1 (a stride needs at least two stacked observations)")
         for name in ("gamma", "gae_lambda"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -83,6 +92,11 @@ class RolloutConfig:
             positive(self, ("collision_weight",), allow_zero=True)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
             raise ScenarioError(f"hidden={self.hidden!r} is invalid: positive integer widths")
+
+    @property
+    def window(self) -> int:
+        """Observations each policy keeps: the oldest it reads is ``window`` - 1 decisions old."""
+        return memory_window(self.obs_stack, self.obs_stride)
 
     @property
     def steps_per_update(self) -> int:
@@ -125,7 +139,8 @@ OBS_NORM_CLIP = 10.0  # standardised inputs are clipped to +-10 (CleanRL / gymna
 
 class ActorCritic(nn.Module):
     """Actor logits [.., A, 5] and critic values [.., A] from the AVs' observations [.., A, N, 5]
-    (with ``obs_stack`` S > 1 the stacked last S of them, [.., A, S * N, 5]: ``advance_stack``).
+    (with ``obs_stack`` S > 1 the policy's memory of its last ``window`` observations,
+    [.., A, window * N, 5]: ``advance_stack``, of which it reads every ``obs_stride``-th).
 
     The actor reads each AV's own rows; the critic too, unless ``central_critic``, when every AV's
     value also sees the (flattened) observations of all A slots, its own first.
@@ -136,10 +151,16 @@ class ActorCritic(nn.Module):
     obs_norm: bool = False
     value_norm: bool = False
     obs_stack: int = 1
+    obs_stride: int = 1
+
+    @property
+    def window(self) -> int:
+        return memory_window(self.obs_stack, self.obs_stride)
 
     @nn.compact
     def __call__(self, obs):
-        own = obs.reshape(obs.shape[:-2] + (-1,))  # [.., A, N * 5]
+        obs = frames_read(obs, self.obs_stack, self.obs_stride)
+        own = obs.reshape(obs.shape[:-2] + (-1,))  # [.., A, S * N * 5]
         if self.obs_norm:
             # Running statistics live with the parameters (so checkpoints and evaluation carry
             # them) but get no gradient: update_obs_stats sets them between updates.
@@ -168,7 +189,24 @@ class ActorCritic(nn.Module):
 
 def make_network(cfg: RolloutConfig) -> ActorCritic:
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
-                       bool(cfg.value_norm), int(cfg.obs_stack))
+                       bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride))
+
+
+def memory_window(obs_stack: int, obs_stride: int) -> int:
+    """Observations a policy that reads ``obs_stack`` of them ``obs_stride`` decisions apart
+    keeps: (S - 1) D + 1."""
+    return (obs_stack - 1) * obs_stride + 1
+
+
+def frames_read(memory, obs_stack: int, obs_stride: int):
+    """The observations a network reads from its memory [.., A, window * N, 5] (oldest first):
+    every ``obs_stride``-th, newest included, [.., A, obs_stack * N, 5]."""
+    if obs_stride == 1:
+        return memory
+    window = memory_window(obs_stack, obs_stride)
+    n = memory.shape[-2] // window
+    frames = memory.reshape(memory.shape[:-2] + (window, n, memory.shape[-1]))
+    return frames[..., ::obs_stride, :, :].reshape(memory.shape[:-2] + (obs_stack * n, -1))
 
 
 def stacked(obs, frames: int):
@@ -203,11 +241,12 @@ def running_moments(mean, var, count, x, weight):
     return new_mean, new_var, total
 
 
-def update_obs_stats(params, obs, weight):
-    """Fold a batch of observations [.., N, 5] (rows where ``weight`` [..] is 1) into the running
-    mean and variance of ``params``; other parameters unchanged."""
+def update_obs_stats(params, obs, weight, net: "ActorCritic"):
+    """Fold a batch of policy inputs [.., window * N, 5] (rows where ``weight`` [..] is 1), as
+    ``net`` reads them, into the running mean and variance of ``params``; other parameters
+    unchanged."""
     p = params["params"]
-    x = obs.reshape((-1, p["obs_mean"].shape[0]))
+    x = frames_read(obs, net.obs_stack, net.obs_stride).reshape((-1, p["obs_mean"].shape[0]))
     mean, var, total = running_moments(p["obs_mean"], p["obs_var"], p["obs_count"], x, weight)
     return {**params, "params": {**p, "obs_mean": mean, "obs_var": var, "obs_count": total}}
 
@@ -278,7 +317,7 @@ def gae(rewards, values, next_values, dones, truncated_values, truncs, gamma, la
 # Rollout
 # ---------------------------------------------------------------------------------------------
 class Transition(NamedTuple):
-    obs: jnp.ndarray  # [E, A, N, 5] the policy input ([E, A, S * N, 5] with obs_stack S)
+    obs: jnp.ndarray  # [E, A, N, 5] the policy input ([E, A, window * N, 5] with memory)
     mask: jnp.ndarray  # [E, A, 5] action masks
     agent: jnp.ndarray  # [E, A] AV present
     action: jnp.ndarray  # [E, A]
@@ -332,7 +371,7 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         k_env, k_run = jax.random.split(key)
         obs, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), env_params)
         agent = env_state.env.traffic.present[:, :n_av]
-        return RunnerState(params, opt_state, env_state, stacked(obs, cfg.obs_stack),
+        return RunnerState(params, opt_state, env_state, stacked(obs, cfg.window),
                            v_mask(env_state, env_params), agent, k_run, jnp.zeros((), jnp.int32))
 
     def rollout(runner: RunnerState, scenario: Scenario):

@@ -101,7 +101,7 @@ def rollout_against(victim_net: ActorCritic, victim_params):
             sc = training_scenario(cfg, env_params)
             k_env, k_run = jax.random.split(key)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
-            memory = (victim_params, stacked(normalise(sc, rows), victim_net.obs_stack),
+            memory = (victim_params, stacked(normalise(sc, rows), victim_net.window),
                       jnp.ones((cfg.num_envs,), bool))
             return RunnerState(params, opt_state, env_state, rows, v_mask(env_state, sc),
                                agents(env_state), k_run, jnp.zeros((), jnp.int32), memory)
@@ -159,7 +159,7 @@ def rollout_under(director_net: ActorCritic, director_init):
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
             memory = (director_init(k_dir), rows, jnp.ones((cfg.num_envs,), bool))
             return RunnerState(params, opt_state, env_state,
-                               stacked(normalise(sc, rows), net.obs_stack),
+                               stacked(normalise(sc, rows), net.window),
                                v_mask(env_state, sc), env_state.env.traffic.present[:, :n_av],
                                k_run, jnp.zeros((), jnp.int32), memory)
 

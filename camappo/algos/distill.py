@@ -122,8 +122,8 @@ def make_collect(cfg: DistillConfig, net, scenario: Scenario):
     """collect(params, env_state, obs, key, teacher_drives) -> (env_state, obs, batch), jitted:
     ``num_steps`` labelled decisions of ``num_envs`` auto-resetting environments; batch =
     (obs, mask, present, labels, episode done, episode success), each [T, E, ...]. ``obs`` is
-    the student's input: with ``net.obs_stack`` S > 1 its last S observations (``stacked`` at
-    the start, a fresh stack in every new episode), stored as such; the labels are the
+    the student's input: with memory (``net.obs_stack`` S > 1) its last ``net.window``
+    observations (``stacked`` at the start, fresh in every new episode), stored as such; the labels are the
     teacher's for the current true state either way."""
     n_av = scenario.max_avs
     v_values = jax.vmap(first_action_values, in_axes=(0, 0, 0, None, None))
@@ -178,7 +178,7 @@ def pretrain(cfg: DistillConfig, net, params, scenario: Scenario, key, progress:
     key, k_env, k_perm = jax.random.split(key, 3)
     obs, env_state = jax.vmap(wrappers.reset, in_axes=(0, None))(
         jax.random.split(k_env, cfg.num_envs), scenario)
-    obs = stacked(obs, net.obs_stack)
+    obs = stacked(obs, net.window)
     rng = np.random.default_rng(np.asarray(jax.random.key_data(k_perm)).astype(np.uint32))
     buffer, records = None, []
     bar = None
@@ -192,7 +192,7 @@ def pretrain(cfg: DistillConfig, net, params, scenario: Scenario, key, progress:
         env_state, obs, (o, m, pr, lab, done, success) = collect(
             params, env_state, obs, k_collect, it < cfg.teacher_iterations)
         if it == 0 and net.obs_norm:  # input statistics of the first states, then fixed
-            params = update_obs_stats(params, o, pr)
+            params = update_obs_stats(params, o, pr, net)
         new = [np.asarray(x).reshape((-1,) + x.shape[2:]) for x in (o, m, pr, lab)]
         buffer = new if buffer is None else [np.concatenate([b, n])[-cfg.buffer:]
                                              for b, n in zip(buffer, new)]

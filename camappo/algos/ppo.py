@@ -125,7 +125,7 @@ class PPOConfig(RolloutConfig):
         if not 0.0 < self.ent_anneal_frac <= 1.0:
             raise ScenarioError(f"ent_anneal_frac={self.ent_anneal_frac!r} is invalid: allowed "
                                 "0 < ent_anneal_frac <= 1 (a share of training)")
-        if self.obs_stack > 1 and self.smooth_coef != 0.0:  # it perturbs one observation
+        if self.window > 1 and self.smooth_coef != 0.0:  # it perturbs one observation
             raise ScenarioError(f"smooth_coef={self.smooth_coef!r} is invalid with "
                                 f"obs_stack={self.obs_stack}: allowed 0.0 (off)")
 
@@ -194,7 +194,7 @@ def make_update(cfg: PPOConfig, env_params: Scenario, rollout_of=make_rollout):
 
     def init(key) -> RunnerState:
         k_net, k_run = jax.random.split(key)
-        params = net.init(k_net, init_obs(env_params, cfg.obs_stack))
+        params = net.init(k_net, init_obs(env_params, cfg.window))
         return reset(k_run, params, tx.init(params))
 
     def loss_fn(params, batch, ent_coef, key):
@@ -255,7 +255,7 @@ def make_update(cfg: PPOConfig, env_params: Scenario, rollout_of=make_rollout):
             epoch, (runner.params, runner.opt_state, k_epochs), None, length=cfg.update_epochs
         )
         if cfg.obs_norm:  # after the epochs, so that they saw the statistics the rollout used
-            params = update_obs_stats(params, ro.traj.obs, ro.traj.agent)
+            params = update_obs_stats(params, ro.traj.obs, ro.traj.agent, net)
         runner = runner._replace(params=params, opt_state=opt_state, key=key,
                                  update=runner.update + 1)
         metrics = {k: jnp.mean(v) for k, v in stats.items()}
@@ -265,14 +265,15 @@ def make_update(cfg: PPOConfig, env_params: Scenario, rollout_of=make_rollout):
     return net, tx, jax.jit(init), jax.jit(update)
 
 
-def init_obs(env_params: Scenario, obs_stack: int = 1):
-    """A zero policy input [A, obs_stack * N, 5] of one environment, to initialise the network."""
-    return jnp.zeros((env_params.max_avs, obs_stack * env_params.obs_vehicles, 5), jnp.float32)
+def init_obs(env_params: Scenario, window: int = 1):
+    """A zero policy input [A, window * N, 5] of one environment, to initialise the network."""
+    return jnp.zeros((env_params.max_avs, window * env_params.obs_vehicles, 5), jnp.float32)
 
 
 def numpy_policy(net: ActorCritic, params, greedy: bool = False):
     """A policy(t, obs, info, rng) for :func:`camappo.envs.single.run_episodes` (either backend);
-    with ``net.obs_stack`` > 1 it keeps the stack of observations, fresh at t = 0."""
+    with memory (``net.obs_stack`` > 1) it keeps the last ``net.window`` observations, fresh at
+    t = 0."""
     act = jax.jit(policy_fn(net, greedy))
     advance = jax.jit(advance_stack)
     memory = {"stack": None}
@@ -282,7 +283,7 @@ def numpy_policy(net: ActorCritic, params, greedy: bool = False):
         mask = jnp.asarray(info["action_mask"], bool)
         obs = jnp.asarray(obs, jnp.float32)
         fresh = t == 0 or memory["stack"] is None
-        memory["stack"] = advance(stacked(obs, net.obs_stack) if fresh else memory["stack"],
+        memory["stack"] = advance(stacked(obs, net.window) if fresh else memory["stack"],
                                   obs, fresh)
         return np.asarray(act(params, key, memory["stack"], mask), np.int32)
 

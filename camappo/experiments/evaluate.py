@@ -53,7 +53,7 @@ def scenario_of(conf: dict[str, Any]) -> Scenario:
 def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = None,
                    chunk: int | None = None, desc: str | None = None, record: bool = False,
                    victim: Callable | None = None, single_target: bool = False,
-                   director: Callable | None = None, obs_stack: int = 1):
+                   director: Callable | None = None, window: int = 1):
     """A jitted (key, net_params, scenario) -> per-episode metrics: the one episode runner.
 
     ``act(net_params, key, obs [A, N, 5], mask [A, 5]) -> actions [A]`` is the policy; with
@@ -72,9 +72,9 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
     the same perturbation at a fraction of the cost. ``director(net_params, obs) -> logits``
     is the learned attack's adversary (``camappo.algos.adversary``), required for it: its most
     likely action per attacked AV is what the perturbation pushes the victim to. With
-    ``obs_stack`` S > 1 the policy (and the victim of an adaptive attack) reads the last S
-    observations it was given (``actor_critic.advance_stack``): an attack perturbs the newest,
-    the older ones stay as they were seen."""
+    ``window`` W > 1 the policy (and the victim of an adaptive attack) is given its last W
+    observations (``actor_critic.advance_stack``; a network with memory reads its frames from
+    them): an attack perturbs the newest, the older ones stay as they were seen."""
     stateful = carry0 is not None
 
     def one_episode(key, net_params, scenario: Scenario):
@@ -149,7 +149,7 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                     crashed, success), step_out
 
         init = (obs, state, mask, carry0 if stateful else jnp.zeros(()),
-                stacked(jnp.zeros_like(obs), obs_stack), jnp.array(True), 0.0, 0.0,
+                stacked(jnp.zeros_like(obs), window), jnp.array(True), 0.0, 0.0,
                 jnp.int32(0), jnp.array(False), jnp.array(False))
         out, steps = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
         ret, speed, length, crashed, success = out[-5:]

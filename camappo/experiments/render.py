@@ -42,7 +42,7 @@ def episode_trace(net, params, sc: Scenario, key, greedy: bool = False):
     cache_key = (net, greedy, sc.horizon)
     if cache_key not in _TRACERS:  # one compilation for every scenario and K (dynamic leaves)
         _TRACERS[cache_key] = ev.make_evaluator(policy_fn(net, greedy), 1, sc.horizon,
-                                                record=True, obs_stack=net.obs_stack)
+                                                record=True, window=net.window)
     runner = _TRACERS[cache_key]
     out = jax.device_get(runner(key, params, sc))
     tr = jax.tree_util.tree_map(lambda x: x[0], out["trace"])

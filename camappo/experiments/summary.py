@@ -33,8 +33,8 @@ TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()
 ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (env decisions)
 # The learner options that add to the paper's method (a training stage or a loss term), with
 # their "off" value: a run with one of them on is another learner (``variant``), never averaged
-# with, or compared to the paper beside, the runs without. obs_stack changes the policy's input.
-METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1}
+# with, or compared to the paper beside, the runs without. obs_stack and obs_stride change the policy's input.
+METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1}
 
 
 _EVALUATORS: dict[tuple, Any] = {}
@@ -165,7 +165,7 @@ def run_evaluator(net, episodes: int, horizon: int, single_target: bool = False,
 
         _EVALUATORS[key] = ev.make_evaluator(
             act, episodes, horizon, victim=lambda p, o: net.apply(p["policy"], o),
-            single_target=single_target, obs_stack=net.obs_stack,
+            single_target=single_target, window=net.window,
             director=None if director is None else (
                 lambda p, o: director.apply(p["director"], o)[0]))
     return _EVALUATORS[key]

@@ -45,7 +45,8 @@ from camappo.util import atomic_write_bytes, atomic_write_text
 ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
 PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
 # the PPOConfig fields that shape the network: a hardened policy keeps its victim's
-NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack")
+NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
+                  "obs_stride")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
@@ -364,7 +365,7 @@ class Run:
             self._testers = {
                 n: ev.make_evaluator(ppo.policy_fn(self.net, self.cfg.test_policy == "greedy"),
                                      self.cfg.test_episodes, self.scenario.horizon,
-                                     obs_stack=self.net.obs_stack)
+                                     window=self.net.window)
                 for n in self.cfg.test_av_counts
             }
         rewards = []
@@ -513,9 +514,10 @@ def load_policy(run_dir: str):
                                          central_critic=bool(learner.get("central_critic")),
                                          obs_norm=bool(learner.get("obs_norm")),
                                          value_norm=bool(learner.get("value_norm")),
-                                         obs_stack=int(learner.get("obs_stack", 1))))
+                                         obs_stack=int(learner.get("obs_stack", 1)),
+                                         obs_stride=int(learner.get("obs_stride", 1))))
         sc = conf["scenario"]
-        obs = jnp.zeros((sc["av_count"][1], net.obs_stack * sc["obs_vehicles"], 5))
+        obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"], 5))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
     template = net.init(jax.random.key(0), obs)
