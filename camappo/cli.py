@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--victim", default=None, metavar="RUN_DIR",
                          help="atla: the trained run whose policy is hardened against a learned "
                               "adversary that trains beside it (its network is kept)")
+    p_train.add_argument("--director", default=None, metavar="ADVERSARY_DIR",
+                         help="atla: start the adversary from this learned adversary (camappo "
+                              "attack's RUN_DIR/adversary/<target>_k<K>) instead of a fresh one")
     p_train.add_argument("--seed", type=int, default=0)
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
@@ -228,7 +231,8 @@ def _train(args) -> int:
 
     cfg = config_from_args(args.algo, args.k_target, args.seed, args.total_env_steps,
                            args.hp_overrides, args.train_attack, args.curriculum,
-                           victim=os.path.abspath(args.victim) if args.victim else None)
+                           victim=os.path.abspath(args.victim) if args.victim else None,
+                           director=os.path.abspath(args.director) if args.director else None)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "

@@ -197,3 +197,34 @@ def test_atla_hardens_a_policy_keeps_its_network_and_resumes(victim, tmp_path, c
     require_same_config(moved, cfg, Scenario())
     with pytest.raises(ScenarioError, match="victim: '.*' in the run"):
         require_same_config(moved, dataclasses.replace(cfg, victim=victim), Scenario())
+
+
+def test_atla_director_starts_from_a_trained_adversary_when_named(victim, tmp_path):
+    from camappo.experiments.train import config_record
+
+    _, params_v, _ = load_policy(victim)
+    sc = Scenario().replace(attack_k=5.0, attack_target="second-straight")
+    cfg = dataclasses.replace(TINY, total_env_steps=4 * 16 * 3)
+    d_net = ppo.make_network(adversary.director_config(cfg))
+    trained = d_net.init(jax.random.key(5), ppo.init_obs(sc))
+    same = lambda a, b: jax.tree_util.tree_all(jax.tree_util.tree_map(  # noqa: E731
+        lambda x, y: bool(jnp.all(x == y)), a, b))
+    seeded = adversary.make_atla_update(cfg, sc, params_v, trained)[2](jax.random.key(0))
+    assert same(seeded.memory[0].params, trained) and int(seeded.memory[0].update) == 0
+    # the option is atla's, recorded relative to the run, and names its own variant
+    with pytest.raises(ScenarioError, match="director='d' is invalid for algo='mappo'"):
+        TrainConfig(algo="mappo", director="d")
+    adv_dir = os.path.join(victim, "adversary", "first-straight_k5")
+    if not os.path.exists(os.path.join(adv_dir, "policy.msgpack")):
+        Run(TrainConfig(algo="adversary", k_target=5.0, victim=os.path.abspath(victim),
+                        ppo=TINY), adv_dir, progress=False).train()
+    atla = TrainConfig(algo="atla", k_target=5.0, victim=victim, director=adv_dir)
+    out = str(tmp_path / "hardened")
+    assert config_record(atla, sc, out)["train"]["director"] == os.path.relpath(adv_dir, out)
+    assert variant_of(atla.to_dict()) == "hardening_round=1, director=trained"
+    # a director of another network than atla's (the tiny adversary), or no adversary: named
+    with pytest.raises(ScenarioError, match=r"hidden=\(16, 16\) \(atla's director: "
+                                            r"\(128, 128\)\)"):
+        config_from_args("atla", 5.0, victim=victim, director=adv_dir)
+    with pytest.raises(ScenarioError, match="its algo is 'mappo'"):
+        config_from_args("atla", 5.0, victim=victim, director=victim)

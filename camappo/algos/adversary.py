@@ -18,8 +18,9 @@ checkpoints, policy.msgpack; resumable); ``camappo evaluate RUN_DIR --attack lea
 ATLA-style hardening (Zhang et al. 2021, "Robust Reinforcement Learning on State Observations
 with Learned Optimal Adversary"; ``make_atla_update``, ``camappo train --algo atla --victim
 RUN_DIR``): a trained policy goes on learning while a director learns against it. Each update
-is one PPO update of a fresh director against the current policy, then one PPO update of the
-policy on experience in which the attacked AVs see the director's perturbations
+is one PPO update of a director (fresh, or with ``--director`` a trained adversary's, e.g. the
+one ``camappo attack`` trained against the policy before this round) against the current
+policy, then one PPO update of the policy on experience in which the attacked AVs see the director's perturbations
 (``rollout_under``). The policy keeps its network (memory included); the hardened run is a run
 directory like any other, to be attacked afresh (``camappo attack``) to measure it.
 """
@@ -206,18 +207,28 @@ def director_config(cfg: ppo.PPOConfig) -> ppo.PPOConfig:
                          total_env_steps=cfg.num_updates * cfg.steps_per_update)
 
 
-def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params):
+def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params,
+                     director_params=None):
     """``ppo.make_update``'s (network, optimizer, init, update) for hardening the policy
     ``start_params`` (a network of ``cfg``): each update is one director update against the
-    current policy, then one update of the policy under the director's attack.
+    current policy, then one update of the policy under the director's attack. The director
+    starts fresh, or from ``director_params`` (a trained adversary's, of ``director_config``'s
+    network; a fresh optimizer state).
     ``env_params``: the training scenario (its attack target and K set the director's box and
     whom it attacks). The director's runner lives in the policy runner's memory, so the
     checkpoints of the run hold both and resume both."""
     dcfg = director_config(cfg)
     victim_net = make_network(cfg)
     director_net = make_network(dcfg)
-    _, _, d_init, d_update = ppo.make_update(dcfg, env_params,
-                                             rollout_against(victim_net, start_params))
+    _, d_tx, d_fresh, d_update = ppo.make_update(dcfg, env_params,
+                                                 rollout_against(victim_net, start_params))
+
+    def d_init(key):
+        runner = d_fresh(key)
+        if director_params is None:
+            return runner
+        return runner._replace(params=director_params, opt_state=d_tx.init(director_params))
+
     net, tx, v_init, v_update = ppo.make_update(cfg, env_params,
                                                 rollout_under(director_net, d_init))
 

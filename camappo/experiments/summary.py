@@ -243,12 +243,14 @@ def training_time(run_dir: str) -> dict[str, float]:
 def variant_of(train: dict[str, Any]) -> str:
     """The method options a run's ``config.json`` ("train") turned on, as "field=value, ..."
     ("" for the paper's learner; fields a config predates count as off), and a hardened run's
-    ATLA round."""
+    ATLA round (and whether its director started from a trained adversary)."""
     learner = train.get("acktr" if train.get("algo") == "maacktr" else "ppo") or {}
     options = [f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
                if learner.get(name, off) != off]
     if train.get("algo") == "atla":  # a second round is another learner than the first
         options.append(f"hardening_round={train.get('hardening_round', 1)}")
+        if train.get("director") is not None:
+            options.append("director=trained")
     return ", ".join(options)
 
 
@@ -287,6 +289,7 @@ def _settings(train: dict[str, Any]) -> dict[str, Any]:
     top.update(train)
     for name in ("seed", "ppo", "acktr", "curriculum", "victim"):
         top.pop(name, None)
+    top["director"] = top.get("director") is not None  # seeded or not; the path is per seed
     learner = dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())
     learner.update(train.get("acktr" if acktr else "ppo") or {})
     return json.loads(json.dumps({**top, **learner, **(train.get("curriculum") or {})},

@@ -96,6 +96,11 @@ class TrainConfig:
     """The run directory of the policy an adversary attacks, or that atla hardens (algos
     adversary and atla only; atla starts from its policy.msgpack and keeps its network).
     ``config.json`` records it relative to the run directory, so results stay valid when moved."""
+    director: str | None = None
+    """atla only, an option (None: a fresh director, as in ATLA): the run directory of a learned
+    adversary (``camappo attack``'s ``VICTIM/adversary/<target>_k<K>``) whose director the
+    hardening's director starts from, so that the policy meets a strong adversary from its
+    first update. Recorded relative to the run directory, like ``victim``."""
     hardening_round: int = 0
     """atla only, derived from the victim when left 0: 1 for a hardened plain run, 1 + the
     victim's round for a hardened atla run (summaries never average two rounds)."""
@@ -128,6 +133,9 @@ class TrainConfig:
             raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
                                 " the adversary reads the attacked AV's current observation; "
                                 "allowed 1")
+        if self.director is not None and self.algo != "atla":
+            raise ScenarioError(f"director={self.director!r} is invalid for algo={self.algo!r}: "
+                                "only atla starts its director from a trained one; allowed None")
         require_ints(self, ("seed", "hardening_round"), minimum=0)
         if self.algo != "atla" and self.hardening_round:
             raise ScenarioError(f"hardening_round={self.hardening_round!r} is invalid for "
@@ -168,7 +176,8 @@ class TrainConfig:
                 raise ScenarioError(f"{', '.join(differ)} is invalid for algo='atla': the "
                                     "hardened policy keeps the victim's network")
             attacked = _training_scenario(self, scenario, float(self.k_target))
-            return make_atla_update(self.ppo, attacked, victim_params)
+            return make_atla_update(self.ppo, attacked, victim_params,
+                                    None if self.director is None else load_director(self))
         return ppo.make_update(self.ppo, scenario)
 
     def to_dict(self) -> dict[str, Any]:
@@ -185,7 +194,8 @@ CURRICULUM_FIELDS = ("k0", "k_step", "test_every", "test_episodes", "test_av_cou
 
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
                      overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
-                     curriculum=(), victim: str | None = None) -> TrainConfig:
+                     curriculum=(), victim: str | None = None,
+                     director: str | None = None) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
     Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
@@ -201,7 +211,7 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         raise ScenarioError(f"curriculum settings are invalid for algo={algo!r}: only ca-mappo "
                             "has a curriculum")
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
-                       victim=victim, **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
+                       victim=victim, director=director, **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
     if algo == "atla":  # the network of the policy it hardens
         conf = load_policy(victim)[2]
         require_ppo_victim(victim, conf)
@@ -223,7 +233,27 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     if total_env_steps:
         over["total_env_steps"] = total_env_steps
     field = "acktr" if algo == "maacktr" else "ppo"
-    return dataclasses.replace(base, **{field: dataclasses.replace(learner, **over)})
+    cfg = dataclasses.replace(base, **{field: dataclasses.replace(learner, **over)})
+    if cfg.director is not None:
+        load_director(cfg)  # a missing or unfit director fails here, not after the compile
+    return cfg
+
+
+def load_director(cfg: TrainConfig):
+    """The parameters of ``cfg.director``'s adversary, checked to fit atla's director."""
+    from camappo.algos.adversary import director_config
+
+    net, params, conf = load_policy(cfg.director)
+    if conf["train"]["algo"] != "adversary":
+        raise ScenarioError(f"director={cfg.director!r} is invalid: its algo is "
+                            f"{conf['train']['algo']!r}; allowed: a learned adversary's run "
+                            "directory (camappo attack RUN_DIR writes RUN_DIR/adversary/...)")
+    want = make_network(director_config(cfg.ppo))
+    differ = [f"{n}={getattr(net, n)!r} (atla's director: {getattr(want, n)!r})"
+              for n in NETWORK_FIELDS if _as_json(getattr(net, n)) != _as_json(getattr(want, n))]
+    if differ:
+        raise ScenarioError(f"director={cfg.director!r} is invalid: {', '.join(differ)}")
+    return params
 
 
 def _round_of(run_dir: str) -> int:
@@ -442,16 +472,20 @@ def _as_json(value) -> Any:
 def config_record(cfg: TrainConfig, scenario: Scenario, run_dir: str | None = None
                   ) -> dict[str, Any]:
     """What ``config.json`` of ``run_dir`` holds for ``cfg`` trained in ``scenario`` (the
-    victim's path relative to ``run_dir``)."""
+    paths of the victim and the director relative to ``run_dir``)."""
     train = cfg.to_dict()
-    if cfg.victim is not None and run_dir is not None:
-        train["victim"] = os.path.relpath(os.path.abspath(cfg.victim), os.path.abspath(run_dir))
+    for name in RUN_PATHS:
+        if train[name] is not None and run_dir is not None:
+            train[name] = os.path.relpath(os.path.abspath(train[name]), os.path.abspath(run_dir))
     return {"train": train, "scenario": dataclasses.asdict(scenario)}
 
 
+RUN_PATHS = ("victim", "director")  # TrainConfig fields naming other run directories
+
+
 def recorded_victim(run_dir: str, victim: str) -> str:
-    """The absolute path of a victim as ``run_dir/config.json`` records it (relative to the run
-    directory; runs trained before that recorded an absolute path)."""
+    """The absolute path of a victim (or director) as ``run_dir/config.json`` records it
+    (relative to the run directory; runs trained before that recorded an absolute path)."""
     return os.path.normpath(os.path.join(os.path.abspath(run_dir), victim))
 
 
@@ -480,19 +514,21 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
         # config and TrainConfig).
         learner = "acktr" if cfg.algo == "maacktr" else "ppo"
         defaults = _as_json(config_record(TrainConfig(
-            algo=cfg.algo, k_target=cfg.k_target, victim=cfg.victim,
+            algo=cfg.algo, k_target=cfg.k_target, victim=cfg.victim, director=cfg.director,
             **{learner: type(getattr(cfg, learner))()}), Scenario()))
         train = {**defaults["train"], **stored["train"]}
         if isinstance(stored["train"].get(learner), dict):
             train[learner] = {**defaults["train"][learner], **stored["train"][learner]}
         stored = {"train": train, "scenario": {**defaults["scenario"], **stored["scenario"]}}
-        if train.get("victim") is not None:  # the same victim, however the path was written
-            train["victim"] = recorded_victim(run_dir, train["victim"])
+        for name in RUN_PATHS:  # the same run directory, however the path was written
+            if train.get(name) is not None:
+                train[name] = recorded_victim(run_dir, train[name])
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is corrupt: {err!r}") from None
     wanted = _as_json(config_record(cfg, scenario))
-    if cfg.victim is not None:
-        wanted["train"]["victim"] = os.path.normpath(os.path.abspath(cfg.victim))
+    for name in RUN_PATHS:
+        if getattr(cfg, name) is not None:
+            wanted["train"][name] = os.path.normpath(os.path.abspath(getattr(cfg, name)))
     diff = _differences(stored, wanted)
     if diff:
         shown = "; ".join(diff[:5]) + (f"; and {len(diff) - 5} more" if len(diff) > 5 else "")
