@@ -214,15 +214,16 @@ def test_atla_director_starts_from_a_trained_adversary_when_named(victim, tmp_pa
     # the option is atla's, recorded relative to the run, and names its own variant
     with pytest.raises(ScenarioError, match="director='d' is invalid for algo='mappo'"):
         TrainConfig(algo="mappo", director="d")
-    adv_dir = os.path.join(victim, "adversary", "first-straight_k5")
-    if not os.path.exists(os.path.join(adv_dir, "policy.msgpack")):
-        Run(TrainConfig(algo="adversary", k_target=5.0, victim=os.path.abspath(victim),
-                        ppo=TINY), adv_dir, progress=False).train()
+    adv_dir = str(tmp_path / "adversary")  # a stand-in: the tiny victim's files as an adversary
+    shutil.copytree(victim, adv_dir, ignore=shutil.ignore_patterns("adversary"))
+    conf = json.load(open(os.path.join(adv_dir, "config.json")))
+    conf["train"]["algo"] = "adversary"
+    json.dump(conf, open(os.path.join(adv_dir, "config.json"), "w"))
     atla = TrainConfig(algo="atla", k_target=5.0, victim=victim, director=adv_dir)
     out = str(tmp_path / "hardened")
     assert config_record(atla, sc, out)["train"]["director"] == os.path.relpath(adv_dir, out)
     assert variant_of(atla.to_dict()) == "hardening_round=1, director=trained"
-    # a director of another network than atla's (the tiny adversary), or no adversary: named
+    # a director of another network than atla's (the tiny one), or no adversary: named
     with pytest.raises(ScenarioError, match=r"hidden=\(16, 16\) \(atla's director: "
                                             r"\(128, 128\)\)"):
         config_from_args("atla", 5.0, victim=victim, director=adv_dir)
