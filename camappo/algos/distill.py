@@ -123,8 +123,8 @@ def make_collect(cfg: DistillConfig, net, scenario: Scenario):
     ``num_steps`` labelled decisions of ``num_envs`` auto-resetting environments; batch =
     (obs, mask, present, labels, episode done, episode success), each [T, E, ...]. ``obs`` is
     the student's input: with memory (``net.obs_stack`` S > 1) its last ``net.window``
-    observations (``stacked`` at the start, fresh in every new episode), stored as such; the labels are the
-    teacher's for the current true state either way."""
+    observations (``stacked`` at the start, fresh in every new episode), stored as such; the
+    labels are the teacher's for the current true state either way."""
     n_av = scenario.max_avs
     v_values = jax.vmap(first_action_values, in_axes=(0, 0, 0, None, None))
     v_step = jax.vmap(wrappers.step, in_axes=(0, 0, 0, None))
