@@ -21,8 +21,9 @@ RUN_DIR``): a trained policy goes on learning while a director learns against it
 is one PPO update of a director (fresh, or with ``--director`` a trained adversary's, e.g. the
 one ``camappo attack`` trained against the policy before this round) against the current
 policy, then one PPO update of the policy on experience in which the attacked AVs see the
-director's perturbations (``rollout_under``). The policy keeps its network (memory included); the hardened run is a run
-directory like any other, to be attacked afresh (``camappo attack``) to measure it.
+director's perturbations (``rollout_under``). The policy keeps its network (memory included);
+the hardened run is a run directory like any other, to be attacked afresh (``camappo
+attack``) to measure it.
 """
 
 from __future__ import annotations

@@ -211,7 +211,8 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         raise ScenarioError(f"curriculum settings are invalid for algo={algo!r}: only ca-mappo "
                             "has a curriculum")
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
-                       victim=victim, director=director, **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
+                       victim=victim, director=director,
+                       **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
     if algo == "atla":  # the network of the policy it hardens
         conf = load_policy(victim)[2]
         require_ppo_victim(victim, conf)
