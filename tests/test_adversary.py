@@ -229,3 +229,5 @@ def test_atla_director_starts_from_a_trained_adversary_when_named(victim, tmp_pa
         config_from_args("atla", 5.0, victim=victim, director=adv_dir)
     with pytest.raises(ScenarioError, match="its algo is 'mappo'"):
         config_from_args("atla", 5.0, victim=victim, director=victim)
+    with pytest.raises(ScenarioError, match="director='/nowhere' is invalid: .*no config.json"):
+        config_from_args("atla", 5.0, victim=victim, director="/nowhere")

@@ -244,7 +244,10 @@ def load_director(cfg: TrainConfig):
     """The parameters of ``cfg.director``'s adversary, checked to fit atla's director."""
     from camappo.algos.adversary import director_config
 
-    net, params, conf = load_policy(cfg.director)
+    try:
+        net, params, conf = load_policy(cfg.director)
+    except CheckpointError as err:
+        raise ScenarioError(f"director={cfg.director!r} is invalid: {err}") from None
     if conf["train"]["algo"] != "adversary":
         raise ScenarioError(f"director={cfg.director!r} is invalid: its algo is "
                             f"{conf['train']['algo']!r}; allowed: a learned adversary's run "
