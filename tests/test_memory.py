@@ -145,6 +145,8 @@ def test_a_strided_network_reads_every_strideth_frame_of_its_window():
     np.testing.assert_array_equal(strided.apply(params, other)[0], strided.apply(params, window)[0])
     reversed_ = jnp.concatenate(frames[::-1], axis=-2)  # reads frames 4, 2, 0
     assert not np.allclose(strided.apply(params, reversed_)[0], strided.apply(params, window)[0])
+    with pytest.raises(ValueError, match="not a memory of 5 observations"):
+        strided.apply(params, jnp.concatenate(frames[:4], axis=-2))  # a window too short
     # the input statistics are those of the frames read
     from camappo.algos.actor_critic import update_obs_stats
     stats = update_obs_stats(params, window[None], jnp.ones((1, 3)), strided)["params"]

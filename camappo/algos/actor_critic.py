@@ -204,6 +204,9 @@ def frames_read(memory, obs_stack: int, obs_stride: int):
     if obs_stride == 1:
         return memory
     window = memory_window(obs_stack, obs_stride)
+    if memory.shape[-2] % window:  # shapes are static: this fails at trace time
+        raise ValueError(f"a policy input of {memory.shape[-2]} rows is not a memory of {window} "
+                         f"observations (obs_stack={obs_stack}, obs_stride={obs_stride})")
     n = memory.shape[-2] // window
     frames = memory.reshape(memory.shape[:-2] + (window, n, memory.shape[-1]))
     return frames[..., ::obs_stride, :, :].reshape(memory.shape[:-2] + (obs_stack * n, -1))

@@ -487,10 +487,10 @@ def config_record(cfg: TrainConfig, scenario: Scenario, run_dir: str | None = No
 RUN_PATHS = ("victim", "director")  # TrainConfig fields naming other run directories
 
 
-def recorded_victim(run_dir: str, victim: str) -> str:
-    """The absolute path of a victim (or director) as ``run_dir/config.json`` records it
-    (relative to the run directory; runs trained before that recorded an absolute path)."""
-    return os.path.normpath(os.path.join(os.path.abspath(run_dir), victim))
+def recorded_path(run_dir: str, path: str) -> str:
+    """The absolute path of a run directory (``RUN_PATHS``) as ``run_dir/config.json`` records
+    it (relative to the run directory; runs trained before that recorded an absolute path)."""
+    return os.path.normpath(os.path.join(os.path.abspath(run_dir), path))
 
 
 def _differences(stored, wanted, path: str = "") -> list[str]:
@@ -526,7 +526,7 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
         stored = {"train": train, "scenario": {**defaults["scenario"], **stored["scenario"]}}
         for name in RUN_PATHS:  # the same run directory, however the path was written
             if train.get(name) is not None:
-                train[name] = recorded_victim(run_dir, train[name])
+                train[name] = recorded_path(run_dir, train[name])
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is corrupt: {err!r}") from None
     wanted = _as_json(config_record(cfg, scenario))
