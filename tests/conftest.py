@@ -15,7 +15,9 @@ import pytest
 _CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# Every program, however small: the two pytest workers run many of the same small ones (the
+# tests' eagerly run operations), and reading one back is faster than compiling it again.
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 from camappo.scenario import Scenario
 

@@ -22,6 +22,7 @@ rollout followed by the optimizer's step, instead of one jitted function as in `
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import warnings
 
@@ -154,11 +155,13 @@ def make_optimizer(cfg: ACKTRConfig, loss_fn):
     )
 
 
+@functools.lru_cache(maxsize=4)  # runs of one configuration in one process compile once
 def make_update(cfg: ACKTRConfig, env_params: Scenario):
     """(network, optimizer, init(key) -> RunnerState, update(runner, scenario) -> (runner, metrics))."""
     net = make_network(cfg)
     reset, rollout = make_rollout(cfg, net, env_params)
     optimizer = make_optimizer(cfg, make_loss(cfg, net))
+    first_reset = jax.jit(lambda k, p: reset(k, p, None))
 
     @jax.jit
     def collect(runner: RunnerState, scenario: Scenario):
@@ -168,7 +171,7 @@ def make_update(cfg: ACKTRConfig, env_params: Scenario):
     def init(key) -> RunnerState:
         k_net, k_opt, k_run = jax.random.split(key, 3)
         params = net.init(k_net, init_obs(env_params, cfg.window))
-        runner = jax.jit(lambda k, p: reset(k, p, None))(k_run, params)
+        runner = first_reset(k_run, params)
         # kfac-jax needs a batch to trace the layers; a zero rollout-shaped one registers the same.
         dummy = {
             "obs": runner.obs.reshape((-1,) + runner.obs.shape[-2:]),

@@ -19,6 +19,7 @@ Read top to bottom: config -> losses -> update.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -181,7 +182,23 @@ def smoothness_penalty(sc: Scenario, logits_of, obs, logits, mask, weight, key, 
 def make_update(cfg: PPOConfig, env_params: Scenario, rollout_of=make_rollout):
     """(network, optimizer, init(key) -> RunnerState, update(runner, scenario) -> (runner, metrics)),
     both jitted. ``rollout_of(cfg, net, env_params) -> (reset, rollout)`` collects the experience
-    (``actor_critic.make_rollout``: the AVs driving; ``adversary`` passes its own)."""
+    (``actor_critic.make_rollout``: the AVs driving; ``adversary`` passes its own).
+
+    With the AVs' own rollout the functions are kept per (cfg, env_params): runs of one
+    configuration in one process (MAPPO, Ad-MAPPO and CA-MAPPO trials of a reproduction, a
+    resumed run) trace and compile the update once. The attack target and K are inputs of
+    ``update``, not part of the key."""
+    if rollout_of is make_rollout:
+        return _kept_update(cfg, env_params)
+    return _build_update(cfg, env_params, rollout_of)
+
+
+@functools.lru_cache(maxsize=8)  # each holds one compiled training program
+def _kept_update(cfg: PPOConfig, env_params: Scenario):
+    return _build_update(cfg, env_params, make_rollout)
+
+
+def _build_update(cfg: PPOConfig, env_params: Scenario, rollout_of):
     net = make_network(cfg)
     reset, rollout = rollout_of(cfg, net, env_params)
 

@@ -35,6 +35,7 @@ from camappo.algos import acktr, distill, ppo
 from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig, default_curriculum
 from camappo.experiments import evaluate as ev
+from camappo.experiments.summary import evaluator_input, run_evaluator
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS,
     ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
@@ -323,7 +324,6 @@ class Run:
         self.resume = resume
         self.net, _, self._init, self._update = cfg.make_update(self.scenario)
         self.curriculum = Curriculum(cfg.curriculum_config()) if cfg.algo == "ca-mappo" else None
-        self._testers = None
 
     # -- persistence ------------------------------------------------------------------------
     def _save(self, runner: RunnerState) -> None:
@@ -395,18 +395,15 @@ class Run:
 
     # -- curriculum tests ---------------------------------------------------------------------
     def _test_reward(self, params, k: float, index: int) -> float:
-        if self._testers is None:
-            self._testers = {
-                n: ev.make_evaluator(ppo.policy_fn(self.net, self.cfg.test_policy == "greedy"),
-                                     self.cfg.test_episodes, self.scenario.horizon,
-                                     window=self.net.window)
-                for n in self.cfg.test_av_counts
-            }
+        # the evaluation's own compiled program (one per network and episode count), the
+        # action choice an input: a run's tests and its final evaluation compile once
+        evaluator = run_evaluator(self.net, self.cfg.test_episodes, self.scenario.horizon)
+        inputs = evaluator_input(params, self.cfg.test_policy)
         rewards = []
-        for n, evaluator in self._testers.items():
+        for n in self.cfg.test_av_counts:
             sc = _training_scenario(self.cfg, self.scenario.with_overrides(av_count=(n, n)), k)
             key = jax.random.fold_in(ev.train_key(self.cfg.seed), 1_000_000 + index * 16 + n)
-            rewards.append(float(np.mean(jax.device_get(evaluator(key, params, sc))["return"])))
+            rewards.append(float(np.mean(jax.device_get(evaluator(key, inputs, sc))["return"])))
         return float(np.mean(rewards))
 
     # -- the loop ---------------------------------------------------------------------------
