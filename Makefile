@@ -29,14 +29,16 @@ run: $(VENV)/.installed
 	$(BIN)/camappo run
 
 # Two pytest workers (pytest-xdist): the tests are mostly XLA compilations, one core each.
+# loadgroup: tests marked with one xdist_group share a worker (and its compiled programs).
 TEST_WORKERS ?= 2
+XDIST := -n $(TEST_WORKERS) --dist loadgroup
 
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -n $(TEST_WORKERS)
+	$(BIN)/python -m pytest $(XDIST)
 
 # Also the slow end-to-end tests (the 200-episode fidelity check, the Ray Tune executor).
 test-all: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) -m "slow or not slow"
+	$(BIN)/python -m pytest $(XDIST) -m "slow or not slow"
 
 bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json

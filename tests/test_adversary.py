@@ -25,6 +25,11 @@ TINY_HP = ["--hp", "num_envs=4", "--hp", "num_steps=16", "--hp", "num_minibatche
            "--hp", "update_epochs=1", "--hp", "hidden=(16, 16)"]
 
 
+# One pytest worker trains the victim and runs every test of this module (make test's
+# --dist loadgroup), instead of each worker training its own.
+pytestmark = pytest.mark.xdist_group("adversary")
+
+
 @pytest.fixture(scope="module")
 def victim(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("victim") / "mappo")

@@ -18,8 +18,12 @@ TINY = rp.Preset("tiny", seeds=(0,), k_targets=(1.0,), eval_ks=(1.0,), episodes=
                  num_steps=16, mpc_plans=4, mpc_horizon=2)
 FEW = dict(policies=("sample",), mpc_plans=0)  # the other tests: sampled only, no planner
 STEPS = TINY.ppo_steps  # one budget: the learning-rate schedule's update count is compiled in
+# The tests that train TINY's MAPPO trial run in one pytest worker (make test's --dist
+# loadgroup): there the trial's update is traced and compiled once (ppo.make_update keeps it).
+TRIAL_GROUP = pytest.mark.xdist_group("tiny-trial")
 
 
+@TRIAL_GROUP
 def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     monkeypatch.setitem(rp.PRESETS, "tiny", TINY)
     out = str(tmp_path / "repro")
@@ -172,6 +176,7 @@ def test_paper_grid_runs_the_hardest_level_first():
         f"ca-mappo_k5_vs-second-straight_s{s}" for s in (0, 1, 2)}
 
 
+@TRIAL_GROUP
 def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_path):
     one = rp.Preset("one", seeds=(0,), algos=("mappo",), eval_ks=(1.0,), episodes=2,
                     ppo_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
@@ -359,6 +364,7 @@ def test_curriculum_effect_is_the_paired_difference_per_seed():
     assert curriculum_effect_lines(rows[:3]) == []  # no Ad-MAPPO: nothing to compare
 
 
+@TRIAL_GROUP
 def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     few = rp.Preset("atk", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
                     ppo_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW,
@@ -381,6 +387,7 @@ def test_robustness_preset_evaluates_every_attack_and_target(tmp_path):
     assert "## Robustness: success rate under each attack" in open(tmp_path / "REPORT.md").read()
 
 
+@TRIAL_GROUP
 def test_robustness_preset_trains_a_learned_adversary_per_target_and_resumes_it(tmp_path):
     few = rp.Preset("lrn", seeds=(0,), algos=("mappo",), eval_ks=(2.0,), episodes=2,
                     ppo_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW,

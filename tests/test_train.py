@@ -288,14 +288,24 @@ def test_training_attack_targets_the_chosen_av():
 def test_curriculum_tests_use_the_configured_action_choice(tmp_path):
     """Same parameters, same test keys: greedy and sampled test episodes give different rewards,
     and each choice is reproducible."""
-    rewards = {}
+    from camappo.experiments.summary import run_evaluator
+
+    rewards, runs = {}, {}
     for policy in ("greedy", "sample"):
-        run = Run(cfg(test_policy=policy, test_episodes=4), str(tmp_path / policy), progress=False)
+        run = runs[policy] = Run(cfg(test_policy=policy, test_episodes=4),
+                                 str(tmp_path / policy), progress=False)
         params = run._init(jax.random.key(0)).params
         rewards[policy] = [run._test_reward(params, 1.0, 7) for _ in range(2)]
     assert rewards["greedy"][0] == rewards["greedy"][1]
     assert rewards["sample"][0] == rewards["sample"][1]
     assert rewards["greedy"][0] != rewards["sample"][0]
+    # one compiled program each: the update of one configuration (the test policy is not the
+    # learner's), and the tests on the evaluation's program, the action choice an input
+    assert runs["greedy"]._update is runs["sample"]._update
+    assert run_evaluator(run.net, 4, run.scenario.horizon)._cache_size() == 1
+    other = Run(cfg(ppo=dataclasses.replace(TINY, learning_rate=1e-3)), str(tmp_path / "lr"),
+                progress=False)
+    assert other._update is not run._update
 
 
 def test_curriculum_settings_from_the_command_line():
