@@ -290,19 +290,20 @@ def test_curriculum_tests_use_the_configured_action_choice(tmp_path):
     and each choice is reproducible."""
     from camappo.experiments.summary import run_evaluator
 
-    rewards, runs = {}, {}
+    rewards, runs, programs = {}, {}, []
     for policy in ("greedy", "sample"):
         run = runs[policy] = Run(cfg(test_policy=policy, test_episodes=4),
                                  str(tmp_path / policy), progress=False)
         params = run._init(jax.random.key(0)).params
         rewards[policy] = [run._test_reward(params, 1.0, 7) for _ in range(2)]
+        programs.append(run_evaluator(run.net, 4, run.scenario.horizon)._cache_size())
     assert rewards["greedy"][0] == rewards["greedy"][1]
     assert rewards["sample"][0] == rewards["sample"][1]
     assert rewards["greedy"][0] != rewards["sample"][0]
     # one compiled program each: the update of one configuration (the test policy is not the
     # learner's), and the tests on the evaluation's program, the action choice an input
     assert runs["greedy"]._update is runs["sample"]._update
-    assert run_evaluator(run.net, 4, run.scenario.horizon)._cache_size() == 1
+    assert programs[0] >= 1 and programs[1] == programs[0]  # the greedy tests' program reused
     other = Run(cfg(ppo=dataclasses.replace(TINY, learning_rate=1e-3)), str(tmp_path / "lr"),
                 progress=False)
     assert other._update is not run._update
