@@ -115,8 +115,9 @@ def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, m
     records = [json.load(open(os.path.join(out, "trials", n, "done.json")))
                for n in done if n != "mappo_n0_s0"]
     assert len(records) == 3
-    copy = json.load(open(os.path.join(out, "trials", "ca-mappo_k1_s0", "config.json")))
-    assert copy["same_as"] == "ad-mappo_k1_s0"  # waited for its twin, then copied it
+    ca = json.load(open(os.path.join(out, "trials", "ca-mappo_k1_s0", "config.json")))
+    # K0 = 0: CA-MAPPO at K_target 1 is a curriculum of its own, trained, not Ad-MAPPO's copy
+    assert "same_as" not in ca and ca["train"]["curriculum"]["k0"] == 0.0
     groups = rp.cpu_groups(2)
     if groups is not None:  # each trial ran on one worker's half of the cores
         assert all(r["cpus"] in groups for r in records)
@@ -217,7 +218,7 @@ def test_bad_preset_and_executor_are_named(tmp_path):
 @pytest.mark.slow
 def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
     pytest.importorskip("ray")
-    # CA-MAPPO at K_target 1 is a copy of Ad-MAPPO's run: under Ray it must wait for its twin
+    # MAPPO, Ad-MAPPO and CA-MAPPO at K_target 1 under both executors: the same tables
     small = rp.Preset("two", seeds=(0,), algos=("mappo", "ad-mappo", "ca-mappo"),
                       k_targets=(1.0,), eval_ks=(1.0,), episodes=2, ppo_steps=STEPS,
                       acktr_steps=STEPS, obs_sweep=(), num_envs=4, num_steps=16, **FEW)
@@ -229,8 +230,8 @@ def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
         rows = json.load(open(os.path.join(out, "summary.json")))
         table = [l for l in open(os.path.join(out, "REPORT.md")) if l.startswith("|")]
         results[executor] = (rows, table)
-        copy = json.load(open(os.path.join(out, "trials", "ca-mappo_k1_s0", "config.json")))
-        assert copy["same_as"] == "ad-mappo_k1_s0"
+        ca = json.load(open(os.path.join(out, "trials", "ca-mappo_k1_s0", "config.json")))
+        assert "same_as" not in ca and ca["train"]["curriculum"]["k0"] == 0.0  # trained itself
     (lrows, ltab), (rrows, rtab) = results["local"], results["ray"]
     key = lambda r: (r["algo"], r["scenario"])  # noqa: E731
     assert sorted(map(key, lrows)) == sorted(map(key, rrows)) and len(lrows) == 3 * 3
