@@ -47,7 +47,7 @@ ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
 PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
 # the PPOConfig fields that shape the network: a hardened policy keeps its victim's
 NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
-                  "obs_stride")
+                  "obs_stride", "frame_width")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
@@ -218,9 +218,8 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         conf = load_policy(victim)[2]
         require_ppo_victim(victim, conf)
         stored = conf["train"]["ppo"]
-        base = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, **{
-            n: tuple(stored[n]) if n == "hidden" else stored[n]
-            for n in NETWORK_FIELDS if n in stored}))
+        base = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo,
+                                                                 **network_fields(stored)))
     steps = {n: cur[n] for n in ("k0", "k_step") if n in cur}
     if steps:  # on top of the default K0 / dK (curriculum_config)
         base = dataclasses.replace(
@@ -537,6 +536,13 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
                             "same settings, or a new folder for the new ones")
 
 
+def network_fields(learner: dict[str, Any]) -> dict[str, Any]:
+    """The network's settings in a learner's stored config (a field that an older run's
+    config.json lacks takes its default: the network such runs had)."""
+    return {n: tuple(learner[n]) if n == "hidden" else learner[n]
+            for n in NETWORK_FIELDS if n in learner}
+
+
 def load_policy(run_dir: str):
     """(net, params, config dict) of a finished run's ``policy.msgpack``."""
     cfg_path = os.path.join(run_dir, "config.json")
@@ -547,12 +553,7 @@ def load_policy(run_dir: str):
             conf = json.load(f)
         train = conf["train"]
         learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
-        net = make_network(ppo.PPOConfig(hidden=tuple(learner["hidden"]),
-                                         central_critic=bool(learner.get("central_critic")),
-                                         obs_norm=bool(learner.get("obs_norm")),
-                                         value_norm=bool(learner.get("value_norm")),
-                                         obs_stack=int(learner.get("obs_stack", 1)),
-                                         obs_stride=int(learner.get("obs_stride", 1))))
+        net = make_network(ppo.PPOConfig(**network_fields(learner)))
         sc = conf["scenario"]
         obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"], 5))
     except (ValueError, KeyError, TypeError) as err:
