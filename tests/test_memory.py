@@ -154,51 +154,21 @@ def test_a_strided_network_reads_every_strideth_frame_of_its_window():
                                / (3 + 1e-4), rtol=1e-5)
 
 
-def test_a_frame_layer_reads_each_frame_with_the_same_weights():
-    sc = Scenario(av_count=(3, 3))
-    n = sc.obs_vehicles
-    net = ppo.ActorCritic((8,), obs_stack=3, frame_width=4)
-    params = net.init(jax.random.key(0), ppo.init_obs(sc, 3))["params"]
-    # one 40 x 4 kernel for all three frames; the hidden layer reads 3 x 4 features
-    assert params["actor"]["frame"]["kernel"].shape == (n * 5, 4)
-    assert params["actor"]["Dense_0"]["kernel"].shape == (3 * 4, 8)
-    assert params["critic"]["frame"]["kernel"].shape == (n * 5, 4)
-    obs = jax.random.normal(jax.random.key(1), (3, 3 * n, 5))
-
-    def by_hand(p):  # tanh(frame @ W + b) per frame, side by side, then the MLP
-        frames = np.asarray(obs).reshape(3, 3, n * 5)  # [A, frame, N * 5]
-        z = np.tanh(frames @ np.asarray(p["frame"]["kernel"]) + np.asarray(p["frame"]["bias"]))
-        h = np.tanh(z.reshape(3, 12) @ np.asarray(p["Dense_0"]["kernel"])
-                    + np.asarray(p["Dense_0"]["bias"]))
-        return h @ np.asarray(p["Dense_1"]["kernel"]) + np.asarray(p["Dense_1"]["bias"])
-
-    logits, value = net.apply({"params": params}, obs)
-    np.testing.assert_allclose(logits, by_hand(params["actor"]), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(value, by_hand(params["critic"])[:, 0], rtol=1e-5, atol=1e-6)
-    # a central critic encodes every AV's frames with the same layer
-    central = ppo.ActorCritic((8,), central_critic=True, obs_stack=3, frame_width=4)
-    cp = central.init(jax.random.key(0), ppo.init_obs(sc, 3))["params"]
-    assert cp["critic"]["frame"]["kernel"].shape == (n * 5, 4)
-    assert cp["critic"]["Dense_0"]["kernel"].shape == (3 * 3 * 4, 8)
-
-
-def test_frame_width_is_validated_named_and_restored():
-    from camappo.algos import acktr
-    from camappo.experiments.summary import variant_of
+def test_network_settings_come_back_from_a_stored_config():
     from camappo.experiments.train import network_fields
 
-    with pytest.raises(ScenarioError, match="frame_width=-1 is invalid"):
-        ppo.PPOConfig(obs_stack=8, frame_width=-1)
-    with pytest.raises(ScenarioError, match="frame_width=16 is invalid for maacktr"):
-        acktr.ACKTRConfig(obs_stack=8, frame_width=16)
-    assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 8, "frame_width": 16}}) == \
-        "obs_stack=8, frame_width=16"
-    assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 8, "frame_width": 0}}) == \
-        "obs_stack=8"
-    # a run stored before the field existed gets the network it had
-    assert network_fields({"hidden": [8, 8], "obs_stack": 2, "learning_rate": 1.0}) == \
-        {"hidden": (8, 8), "obs_stack": 2}
-    assert make_network(ppo.PPOConfig(**network_fields({"hidden": [8]}))).frame_width == 0
+    stored = {"hidden": [8, 8], "central_critic": False, "obs_norm": True, "value_norm": True,
+              "obs_stack": 2, "obs_stride": 3, "learning_rate": 1.0}
+    assert network_fields(stored) == {"hidden": (8, 8), "central_critic": False,
+                                      "obs_norm": True, "value_norm": True, "obs_stack": 2,
+                                      "obs_stride": 3}
+    net = make_network(ppo.PPOConfig(**network_fields(stored)))
+    assert (net.hidden, net.obs_norm, net.obs_stack, net.window) == ((8, 8), True, 2, 4)
+    # a run stored before a field existed had that option off, whatever today's default is
+    old = network_fields({"hidden": [8]})
+    assert ppo.PPOConfig().value_norm and ppo.PPOConfig().obs_norm
+    assert (old["value_norm"], old["obs_norm"], old["obs_stack"], old["obs_stride"]) == \
+        (False, False, 1, 1)
 
 
 def test_distillation_labels_the_students_stack():

@@ -86,10 +86,6 @@ class ACKTRConfig(RolloutConfig):
         if self.value_norm:
             raise ScenarioError("value_norm=True is invalid for maacktr: K-FAC registers only "
                                 "the dense layers (use the PPO family)")
-        if self.frame_width:
-            raise ScenarioError(f"frame_width={self.frame_width!r} is invalid for maacktr: "
-                                "allowed 0 (its K-FAC blocks take one input row per AV "
-                                "decision; use the PPO family)")
         for name in ("momentum", "curvature_ema"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:

@@ -73,19 +73,9 @@ class RolloutConfig:
     decisions (the ``window`` each policy remembers) at the cost of S (a method option; 1 reads
     the last S decisions)."""
 
-    frame_width: int = 0
-    """Units per stacked frame of a first layer that reads each of the ``obs_stack`` frames on
-    its own, with weights shared across frames (tanh; in the actor and in the critic); the
-    layers of ``hidden`` mix the frames. 0: off (the frames enter the first hidden layer
-    together). What it buys is the price of memory: the first layer's weights no longer grow
-    with the number of frames (8 frames of 40 features into 128 units: 41k multiply-adds per
-    AV and network; 8 frames x 16 units: 5k, the memoryless network's 40 x 128), and noise drawn
-    afresh per frame meets the same features in every frame (a method option)."""
-
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
                             "obs_stride"))
-        require_ints(self, ("frame_width",), minimum=0)
         if self.obs_stride > 1 and self.obs_stack == 1:
             raise ScenarioError(f"obs_stride={self.obs_stride} is invalid with obs_stack=1: "
                                 "allowed 1 (a stride needs at least two stacked observations)")
@@ -135,18 +125,9 @@ class MLP(nn.Module):
     hidden: tuple[int, ...]
     out: int
     out_scale: float
-    frame_size: int = 0
-    """With ``frame_width``: the input is a row of frames of ``frame_size`` features each."""
-    frame_width: int = 0
-    """Units per frame of a first layer shared across the frames (0: none)."""
 
     @nn.compact
     def __call__(self, x):
-        if self.frame_width:  # one Dense over [.., frames, frame_size]: the same weights per frame
-            frames = x.reshape(x.shape[:-1] + (-1, self.frame_size))
-            dense = nn.Dense(self.frame_width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)),
-                             name="frame")
-            x = nn.tanh(dense(frames)).reshape(x.shape[:-1] + (-1,))
         for width in self.hidden:
             x = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
         return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
@@ -171,7 +152,6 @@ class ActorCritic(nn.Module):
     value_norm: bool = False
     obs_stack: int = 1
     obs_stride: int = 1
-    frame_width: int = 0
 
     @property
     def window(self) -> int:
@@ -190,16 +170,14 @@ class ActorCritic(nn.Module):
             self.param("obs_count", nn.initializers.constant(OBS_COUNT0), ())
             own = (own - jax.lax.stop_gradient(mean)) / jnp.sqrt(jax.lax.stop_gradient(var) + 1e-8)
             own = jnp.clip(own, -OBS_NORM_CLIP, OBS_NORM_CLIP)
-        frame = dict(frame_size=obs.shape[-2] // self.obs_stack * obs.shape[-1],
-                     frame_width=self.frame_width)
-        logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor", **frame)(own)
+        logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
         critic_in = own
         if self.central_critic:
             n = own.shape[-2]
             # Row i: AV i's rows, then the others' in slot order (rolled so "self" comes first).
             rolled = jnp.stack([jnp.roll(own, -i, axis=-2) for i in range(n)], axis=-3)
             critic_in = rolled.reshape(rolled.shape[:-2] + (-1,))
-        value = MLP(self.hidden, 1, 1.0, name="critic", **frame)(critic_in)[..., 0]
+        value = MLP(self.hidden, 1, 1.0, name="critic")(critic_in)[..., 0]
         if self.value_norm:  # the head predicts standardised returns; scale them back
             mean = self.param("ret_mean", nn.initializers.zeros, ())
             var = self.param("ret_var", nn.initializers.ones, ())
@@ -211,8 +189,7 @@ class ActorCritic(nn.Module):
 
 def make_network(cfg: RolloutConfig) -> ActorCritic:
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
-                       bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
-                       int(cfg.frame_width))
+                       bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride))
 
 
 def memory_window(obs_stack: int, obs_stride: int) -> int:

@@ -34,9 +34,8 @@ ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (e
 # The learner options that add to the paper's method (a training stage or a loss term), with
 # their "off" value: a run with one of them on is another learner (``variant``), never averaged
 # with, or compared to the paper beside, the runs without. obs_stack and obs_stride change the
-# policy's input, frame_width the layer that reads it.
-METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1,
-                  "frame_width": 0}
+# policy's input.
+METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1}
 
 
 _EVALUATORS: dict[tuple, Any] = {}

@@ -32,7 +32,7 @@ import numpy as np
 from flax import serialization
 
 from camappo.algos import acktr, distill, ppo
-from camappo.algos.actor_critic import RunnerState, make_network
+from camappo.algos.actor_critic import RolloutConfig, RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig, default_curriculum
 from camappo.experiments import evaluate as ev
 from camappo.experiments.summary import evaluator_input, run_evaluator
@@ -47,7 +47,7 @@ ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
 PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
 # the PPOConfig fields that shape the network: a hardened policy keeps its victim's
 NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
-                  "obs_stride", "frame_width")
+                  "obs_stride")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
@@ -537,10 +537,12 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
 
 
 def network_fields(learner: dict[str, Any]) -> dict[str, Any]:
-    """The network's settings in a learner's stored config (a field that an older run's
-    config.json lacks takes its default: the network such runs had)."""
-    return {n: tuple(learner[n]) if n == "hidden" else learner[n]
-            for n in NETWORK_FIELDS if n in learner}
+    """The network's settings in a learner's stored config. A field that an older run's
+    config.json lacks was not there when it trained: it takes RolloutConfig's value (the
+    option off), the network such runs had."""
+    off = RolloutConfig()
+    fields = {n: learner.get(n, getattr(off, n)) for n in NETWORK_FIELDS}
+    return {**fields, "hidden": tuple(fields["hidden"])}
 
 
 def load_policy(run_dir: str):
