@@ -145,6 +145,18 @@ def test_invocation_time_is_kept_between_trials_too(tmp_path):
     assert entry["failed"] == 1 and entry["wall_s"] >= 0.5
 
 
+def test_parallel_progress_says_how_long_the_rest_takes():
+    from camappo.experiments.reproduce import eta_text
+
+    # 4 trials left at the mean of 600 s and 1,200 s, two at a time: 4 * 900 / 2 = 1,800 s
+    assert eta_text([600.0, 1200.0], 4, 2) == \
+        "; 4 left, about 30 min to go at the mean trial time so far (2 at a time)"
+    assert eta_text([40.0], 1, 1) == \
+        "; 1 left, about 40 s to go at the mean trial time so far (1 at a time)"
+    assert "about 2.5 h" in eta_text([3000.0], 6, 2)  # 9,000 s
+    assert eta_text([], 3, 2) == "" and eta_text([100.0], 0, 2) == ""
+
+
 def test_cpu_groups_split_the_cores_evenly(monkeypatch):
     monkeypatch.setattr(rp.os, "sched_getaffinity", lambda pid: {4, 0, 1, 2, 3}, raising=False)
     monkeypatch.setattr(rp.os, "sched_setaffinity", lambda pid, cpus: None, raising=False)

@@ -289,6 +289,17 @@ def _say(line: str) -> None:
     sys.stdout.flush()
 
 
+def eta_text(walls: list[float], left: int, jobs: int) -> str:
+    """"; N left, about T to go ..." for a progress line: ``left`` trials at the mean of the
+    finished trials' ``walls`` (seconds), ``jobs`` at a time (trials differ, so it is rough);
+    "" while none has finished or none is left."""
+    if not walls or left <= 0:
+        return ""
+    s = left * sum(walls) / len(walls) / jobs
+    rest = f"{s:.0f} s" if s < 90 else f"{s / 60:.0f} min" if s < 5400 else f"{s / 3600:.1f} h"
+    return f"; {left} left, about {rest} to go at the mean trial time so far ({jobs} at a time)"
+
+
 def _pool_trial(trial: dict[str, Any], root: str, preset: dict[str, Any]) -> dict[str, Any]:
     """A worker's trial (dicts in and out: what crosses the process boundary is plain data)."""
     t = Trial(**trial)
@@ -321,7 +332,7 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
     try:
         for t in trials:  # in grid order (hardest level first)
             submit(t)
-        n = 0
+        n, walls = 0, []
         while futures:
             finished, _ = concurrent.futures.wait(
                 futures, return_when=concurrent.futures.FIRST_COMPLETED)
@@ -329,9 +340,10 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
                 trial, n = futures.pop(future), n + 1
                 try:
                     record = future.result()
+                    walls.append(record["wall_s"])
                     if progress:
                         _say(f"[{n}/{len(trials)}] {trial.name} finished "
-                             f"({record['wall_s']:.0f} s)")
+                             f"({record['wall_s']:.0f} s){eta_text(walls, len(futures), jobs)}")
                 except (*TRIAL_ERRORS, concurrent.futures.process.BrokenProcessPool) as err:
                     failures[trial.name] = f"{type(err).__name__}: {err}"
                     if progress:
