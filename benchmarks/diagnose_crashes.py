@@ -28,8 +28,8 @@ if len(sys.argv) > 4:
     sc = sc.replace(attack_k=float(sys.argv[3]), attack_target=ATTACK_TARGETS.index(sys.argv[4]))
 
 
-def run(act, params, n=400, seed=1):
-    out = jax.device_get(ev.make_evaluator(act, n, sc.horizon, record=True)(
+def run(act, params, n=400, seed=1, window=1):
+    out = jax.device_get(ev.make_evaluator(act, n, sc.horizon, record=True, window=window)(
         jax.random.key(seed), params, sc))
     A = sc.max_avs
     tr, length = out["trace"], out["length"]
@@ -86,4 +86,5 @@ if __name__ == "__main__":
         run(act, None)
     else:
         net, params, conf = load_policy(sys.argv[1])
-        run(ppo.policy_fn(net, greedy=len(sys.argv) > 2 and sys.argv[2] == "greedy"), params)
+        run(ppo.policy_fn(net, greedy=len(sys.argv) > 2 and sys.argv[2] == "greedy"), params,
+            window=net.window)  # a policy with memory gets its stack
