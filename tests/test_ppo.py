@@ -254,6 +254,24 @@ def test_collision_weight_changes_only_the_training_reward_of_collisions():
         ppo.PPOConfig(collision_weight=-1.0)
 
 
+def test_merge_weight_sets_only_the_training_scenarios_merging_cost():
+    from camappo.algos.actor_critic import training_scenario
+    from camappo.sim import reward
+
+    sc = Scenario()
+    assert training_scenario(ppo.PPOConfig(collision_weight=None), sc) is sc
+    both = training_scenario(ppo.PPOConfig(merge_weight=16.0), sc)
+    assert (both.w_merge, both.w_collision, sc.w_merge) == (16.0, 1000.0, 4.0)
+    assert (both.w_speed, both.w_headway, both.w_lane_change) == \
+        (sc.w_speed, sc.w_headway, sc.w_lane_change)
+    # Eq. 5 at the merge-lane end (x = 420 m): r_m = -1, weighted by w_merge
+    terms = jnp.array([[0.0, 0.0, 0.0, -1.0, 0.0]])
+    assert float(reward.local_reward(both, terms)[0]) == -16.0
+    assert float(reward.local_reward(sc, terms)[0]) == -4.0
+    with pytest.raises(ScenarioError, match="merge_weight=-1.0 is invalid"):
+        ppo.PPOConfig(merge_weight=-1.0)
+
+
 def test_smoothness_regulariser_measures_the_worst_kl_in_the_box():
     """SA-PPO's penalty: ~0 in a tiny box, above the KL of uniform noise of the same box, and
     it trains (one update with the regulariser on reports it)."""

@@ -57,6 +57,10 @@ class RolloutConfig:
     headway term, and the learned AVs ran into slower leaders; 1000 lifted MAPPO's noise-free
     success from 0.84 to 0.93 (docs/experiments.md, 2026-12-16). Evaluations always score with
     the scenario's weights, so reported rewards stay comparable."""
+    merge_weight: float | None = None
+    """Weight of the merging cost (Eq. 5) in the reward the learner trains on; None keeps the
+    scenario's ``w_merge`` (4, MARL_CAVs'). Like ``collision_weight`` a weight the paper does
+    not give; evaluations score with the scenario's weights."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
@@ -88,8 +92,9 @@ class RolloutConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
                                     "False")
-        if self.collision_weight is not None:
-            positive(self, ("collision_weight",), allow_zero=True)
+        for name in ("collision_weight", "merge_weight"):
+            if getattr(self, name) is not None:
+                positive(self, (name,), allow_zero=True)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
             raise ScenarioError(f"hidden={self.hidden!r} is invalid: positive integer widths")
 
@@ -353,10 +358,10 @@ class Rollout(NamedTuple):
 
 def training_scenario(cfg: RolloutConfig, scenario: Scenario) -> Scenario:
     """The scenario the learner collects experience in: ``scenario`` with the learner's
-    collision weight, if it sets one."""
-    if cfg.collision_weight is None:
-        return scenario
-    return scenario.replace(w_collision=float(cfg.collision_weight))
+    collision and merging weights, where it sets them."""
+    weights = {field: float(w) for field, w in (("w_collision", cfg.collision_weight),
+                                                 ("w_merge", cfg.merge_weight)) if w is not None}
+    return scenario.replace(**weights) if weights else scenario
 
 
 def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
