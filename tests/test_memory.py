@@ -238,3 +238,11 @@ def test_summaries_keep_runs_of_other_settings_apart():
     same = [run(0), run(1)]
     tell_apart(same)
     assert [rows[0]["variant"] for _, rows in same] == ["obs_stack=4", "obs_stack=4"]
+    # a run trained in another scenario (here another reward weight) is another configuration;
+    # a stored scenario at the defaults (or none stored) is the same one
+    other = [run(0), run(1), run(2)]
+    other[0][0]["scenario"] = {"w_merge": 16.0}
+    other[1][0]["scenario"] = {"w_merge": 4.0, "horizon": 100}
+    tell_apart(other)
+    assert [rows[0]["variant"] for _, rows in other] == [
+        "obs_stack=4, w_merge=16.0", "obs_stack=4, w_merge=4.0", "obs_stack=4, w_merge=4.0"]

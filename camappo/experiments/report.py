@@ -450,7 +450,8 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
                 print(f"skip {run_dir}: not finished (no policy.msgpack)")
             continue
         with open(os.path.join(run_dir, "config.json")) as f:
-            per_run.append((json.load(f)["train"], []))
+            conf = json.load(f)
+        per_run.append(({**conf["train"], "scenario": conf.get("scenario")}, []))
         rows = per_run[-1][1]
         for policy in policies:
             evaluation = evaluate_run(run_dir, k, episodes, policy)

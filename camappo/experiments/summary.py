@@ -257,9 +257,10 @@ def variant_of(train: dict[str, Any]) -> str:
 
 def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
     """Runs summarised together that would share a learner label but were trained with other
-    settings (a hyperparameter, the curriculum, the budget: anything but the seed) get those
-    settings added to their rows' ``variant``, so that no cell averages two configurations.
-    ``runs``: (the "train" part of each run's config.json, that run's rows), changed in place."""
+    settings (a hyperparameter, the curriculum, the budget, a scenario field such as a reward
+    weight: anything but the seed) get those settings added to their rows' ``variant``, so that
+    no cell averages two configurations. ``runs``: (the "train" part of each run's config.json,
+    with its "scenario" under that key, and that run's rows), changed in place."""
     by_label: dict[tuple, list[int]] = defaultdict(list)
     for i, (_, rows) in enumerate(runs):
         if rows:
@@ -276,24 +277,27 @@ def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
 
 
 def _settings(train: dict[str, Any]) -> dict[str, Any]:
-    """A run's training settings by field name, the seed left out (a field its config predates
-    counts as its default)."""
+    """A run's training settings by field name, its scenario's among them, the seed left out (a
+    field its config predates counts as its default)."""
     import dataclasses
 
     from camappo.algos.acktr import ACKTRConfig
     from camappo.algos.ppo import PPOConfig
     from camappo.experiments.train import TrainConfig
+    from camappo.scenario import Scenario
 
     acktr = train.get("algo") == "maacktr"
     top = {f.name: f.default for f in dataclasses.fields(TrainConfig)
            if f.default is not dataclasses.MISSING}
     top.update(train)
-    for name in ("seed", "ppo", "acktr", "curriculum", "victim"):
+    for name in ("seed", "ppo", "acktr", "curriculum", "victim", "scenario"):
         top.pop(name, None)
     top["director"] = top.get("director") is not None  # seeded or not; the path is per seed
     learner = dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())
     learner.update(train.get("acktr" if acktr else "ppo") or {})
-    return json.loads(json.dumps({**top, **learner, **(train.get("curriculum") or {})},
+    # Scenario's field names are its own (none is a learner's or TrainConfig's)
+    scenario = {**dataclasses.asdict(Scenario()), **(train.get("scenario") or {})}
+    return json.loads(json.dumps({**scenario, **top, **learner, **(train.get("curriculum") or {})},
                                  default=str))
 
 
