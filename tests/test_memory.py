@@ -246,3 +246,32 @@ def test_summaries_keep_runs_of_other_settings_apart():
     tell_apart(other)
     assert [rows[0]["variant"] for _, rows in other] == [
         "obs_stack=4, w_merge=16.0", "obs_stack=4, w_merge=4.0", "obs_stack=4, w_merge=4.0"]
+
+
+def test_summaries_name_the_settings_every_run_of_a_row_shares():
+    # two MAPPO seeds both trained with another entropy schedule and merging cost: tell_apart
+    # leaves the row "mappo" (nothing differs between them), shared_settings names both; a
+    # CA-MAPPO run at its own defaults (curriculum included) has nothing to add
+    from camappo.experiments.summary import shared_settings, tell_apart
+    from camappo.experiments.train import TrainConfig
+
+    def row(algo, k_target):
+        return [{"algo": algo, "k_target": k_target, "train_attack": None, "variant": ""}]
+
+    def mappo(seed):
+        return ({"algo": "mappo", "k_target": None, "seed": seed,
+                 "ppo": {"ent_anneal_frac": 0.6, "merge_weight": 16.0}}, row("mappo", None))
+
+    ca = TrainConfig(algo="ca-mappo", k_target=5.0, seed=1).to_dict()
+    runs = [mappo(0), mappo(1), (ca, row("ca-mappo", 5.0))]
+    tell_apart(runs)
+    assert [rows[0]["variant"] for _, rows in runs] == ["", "", ""]
+    assert shared_settings(runs) == ["- mappo: ent_anneal_frac=0.6, merge_weight=16.0"]
+    assert runs[0][1][0]["settings"] == {"ent_anneal_frac": 0.6, "merge_weight": 16.0}
+    assert runs[2][1][0]["settings"] == {}
+    # a setting the label already names is not repeated; one the runs disagree on is the label's
+    runs = [mappo(0), mappo(1)]
+    runs[1][0]["ppo"]["merge_weight"] = 8.0
+    tell_apart(runs)
+    assert shared_settings(runs) == ["- mappo, merge_weight=16.0: ent_anneal_frac=0.6",
+                                     "- mappo, merge_weight=8.0: ent_anneal_frac=0.6"]

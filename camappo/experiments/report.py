@@ -31,7 +31,7 @@ from camappo import stats
 from camappo.experiments.summary import (
     ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, eval_path, group,
     kept_evaluation, learner_label, learner_suffix, load_paper, evaluate_run, rows_of,
-    tell_apart, timing_table, trained_against, variant_of,
+    shared_settings, tell_apart, timing_table, trained_against, variant_of,
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
@@ -467,11 +467,15 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
                 if kept:
                     rows.extend(rows_of(run_dir, kept))
     tell_apart(per_run)  # runs of other settings under one label stay apart
+    beside = shared_settings(per_run)
     rows = [row for _, own in per_run for row in own]
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "runs.json"), json.dumps(rows, indent=2) + "\n")
     atomic_write_text(os.path.join(out, "summary.json"), json.dumps(cells(rows), indent=2) + "\n")
     lines = [CELLS, ""]
+    if beside:  # what the labels leave out: settings all runs of a row share
+        lines += ["Settings beside the defaults that every run of a row shares:", ""] \
+            + beside + [""]
     lines += tables_lines(rows, load_paper()) + robustness_tables(rows) \
         + ["## Time", "", timing_table(rows), ""]
     atomic_write_text(os.path.join(out, "summary.md"), "\n".join(lines))

@@ -35,7 +35,8 @@ ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (e
 # their "off" value: a run with one of them on is another learner (``variant``), never averaged
 # with, or compared to the paper beside, the runs without. obs_stack and obs_stride change the
 # policy's input.
-METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1}
+METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1,
+                  "merge_weight": None}
 
 
 _EVALUATORS: dict[tuple, Any] = {}
@@ -276,6 +277,38 @@ def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
                 row["variant"] = ", ".join(v for v in (row["variant"], extra) if v)
 
 
+def shared_settings(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> list[str]:
+    """Per row label, the settings every run under it shares but that differ from that learner's
+    defaults (a row of runs all trained with ``--hp ent_anneal_frac=0.6`` reads "mappo" in the
+    tables, since ``tell_apart`` names only what differs among runs under one label): stored in
+    each row's ``settings`` ({field: value}, those the label does not name) and returned as
+    markdown lines "- label: field=value, ..."; ``runs`` as for ``tell_apart``, after it."""
+    from camappo.experiments.train import TrainConfig
+
+    by_label: dict[tuple, list[int]] = defaultdict(list)
+    for i, (_, rows) in enumerate(runs):
+        if rows:
+            r = rows[0]
+            by_label[(r["algo"], r["k_target"], r["train_attack"], r["variant"])].append(i)
+    lines = []
+    for (algo, k_target, attack, variant), members in sorted(
+            by_label.items(), key=lambda kv: json.dumps(kv[0], default=str)):
+        default = _settings(TrainConfig(algo=algo, k_target=k_target,
+                                        **({"train_attack": attack} if attack else {})).to_dict())
+        settings = [_settings(runs[i][0]) for i in members]
+        said = {v.split("=")[0] for v in variant.split(", ")}  # already in the label
+        shared = {n: v for n, v in sorted(settings[0].items())
+                  if n not in said and json.dumps(v) != json.dumps(default.get(n))
+                  and all(json.dumps(s.get(n)) == json.dumps(v) for s in settings)}
+        for i in members:
+            for row in runs[i][1]:
+                row["settings"] = shared
+        if shared:
+            lines.append(f"- {learner_label(algo, k_target, attack, variant)}: "
+                         + ", ".join(f"{n}={v}" for n, v in shared.items()))
+    return lines
+
+
 def _settings(train: dict[str, Any]) -> dict[str, Any]:
     """A run's training settings by field name, its scenario's among them, the seed left out (a
     field its config predates counts as its default)."""
@@ -397,6 +430,8 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 cell_row[name + "_ci95"] = None if math.isnan(half) else half
                 cell_row["per_seed"][name] = values
             cell_row["train_wall_s"] = [r.get("train_wall_s") for r in g]
+            if "settings" in g[0]:  # shared by the row's runs (shared_settings)
+                cell_row["settings"] = g[0]["settings"]
             out.append(cell_row)
     return out
 
