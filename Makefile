@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: run test test-all bench results curriculum robustness clean
+.PHONY: run test test-all bench results curriculum paper robustness clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -61,6 +61,17 @@ curriculum: $(VENV)/.installed
 	cp runs/curriculum/REPORT.md runs/curriculum/summary.json runs/curriculum/runs.json \
 	   runs/curriculum/curves.json runs/curriculum/*.png results/curriculum/
 	$(call copy_policies,curriculum,results/curriculum)
+
+# What results/paper holds: the whole study (MAPPO and MAACKTR, Ad- and CA-MAPPO at K_target 1, 3
+# and 5, 3 seeds, evaluated at K = 1, 3, 5; the Fig. 3 sweep; about 3.5 h on 2 cores, two trials
+# at a time; rerun to resume). Copy results/curriculum/trials/* into runs/paper/trials/ first to
+# reuse the K_target 3 trials (the same configurations: the grid only evaluates them).
+paper: $(VENV)/.installed
+	$(BIN)/camappo reproduce --preset paper --out runs/paper --jobs 2
+	mkdir -p results/paper
+	cp runs/paper/REPORT.md runs/paper/summary.json runs/paper/runs.json runs/paper/curves.json \
+	   runs/paper/mpc.json runs/paper/preset.json runs/paper/*.png results/paper/
+	$(call copy_policies,paper,results/paper)
 
 # What results/robustness holds: the four learners at K_target 5 under every attack kind and
 # target at K = 5 (the robustness preset restricted to K = 5; without --eval-k also K = 3 and 1).

@@ -70,9 +70,11 @@ class Preset:
     1,000 cheap; they resolve differences of ~0.03 in a success rate near 0.9)."""
     policies: tuple[str, ...] = ("sample", "greedy")
     """Action choices evaluated: sampled from the policy, and its argmax."""
-    mpc_plans: int = 128
-    """Plans per decision of the planner row (``camappo plan``); 0 skips the planner."""
-    mpc_horizon: int = 10
+    mpc_plans: int = 64
+    """Plans per decision of the planner row (``camappo plan``); 0 skips the planner. 64 x 8,
+    not ``camappo plan``'s 128 x 10: 0.99 success over 1,000 episodes at a fifth of the cost
+    (~7 against ~35 ms per decision, BENCHMARKS.md), one ceiling row for every preset."""
+    mpc_horizon: int = 8
     """Decisions per plan of the planner row."""
     attacks: tuple[str, ...] = ()
     """Attack kinds (``camappo.sim.attack``) evaluated besides the paper's Gaussian noise, at
@@ -105,8 +107,7 @@ PRESETS = {
                       algos=("mappo", "maacktr", "ad-mappo", "ca-mappo"),
                       train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
                       variant_algos=("ca-mappo",),
-                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), mpc_plans=64,
-                      mpc_horizon=8),
+                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=()),
     # Does the curriculum help at K_target 3? Ad- and CA-MAPPO tested at K = 3 (Table 4's
     # setting); K_target 5 is the results preset's.
     "curriculum": Preset("curriculum", seeds=(0, 1, 2), algos=("ad-mappo", "ca-mappo"),
