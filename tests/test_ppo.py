@@ -306,3 +306,87 @@ def test_smoothness_regulariser_measures_the_worst_kl_in_the_box():
     assert np.isfinite(float(m["smoothness"])) and float(m["smoothness"]) >= 0
     with pytest.raises(ScenarioError, match="smooth_coef"):
         ppo.PPOConfig(smooth_coef=-1.0)
+
+
+def _rows(sc, *vehicles):
+    """A normalised observation [N, 5] from (x, y, vx) in m and m/s: the ego (absolute) first,
+    the others relative to it; rows beyond them absent."""
+    scale = np.array((1.0,) + tuple(sc.obs_range))
+    rows = np.zeros((sc.obs_vehicles, 5), np.float32)
+    for i, (x, y, vx) in enumerate(vehicles):
+        rows[i] = np.array([1.0, x, y, vx, 0.0]) / scale
+    return jnp.asarray(rows)
+
+
+def test_lane_neighbours_pick_the_nearest_vehicle_of_each_lane_on_hand_computed_values():
+    from camappo.algos.actor_critic import lane_neighbours
+
+    sc = Scenario()  # lanes 4 m wide; x over 200 m, vx over 80 m/s
+    # ego at 25 m/s; own lane: a leader 20 m ahead 5 m/s slower and a farther one 35 m ahead;
+    # the next lane at +4 m: a follower 10 m behind, 3 m/s faster, observed 0.3 m off its lane
+    # centre; the lane at -4 m: a leader 50 m ahead, 2 m/s faster (drawing away)
+    obs = _rows(sc, (100.0, 4.0, 25.0), (20.0, 0.0, -5.0), (35.0, 0.0, 1.0),
+                (-10.0, 4.3, 3.0), (50.0, -4.0, 2.0))
+    f = np.asarray(lane_neighbours(obs, sc.obs_range, sc.lane_width)).reshape(3, 2, 4)
+    none = [0.0, 1.0, 0.0, 0.0]
+    np.testing.assert_allclose(f[0], [[1.0, 50 / 200, -2 / 80, 0.0], none], atol=1e-6)
+    np.testing.assert_allclose(f[1], [[1.0, 20 / 200, 5 / 80, 5 / 20], none], atol=1e-6)
+    np.testing.assert_allclose(f[2], [none, [1.0, 10 / 200, 3 / 80, 3 / 10]], atol=1e-6)
+    # a vehicle 0.5 m behind closing at 10 m/s: the rate is over max(gap, 1 m), capped at 2 / s
+    close = _rows(sc, (100.0, 4.0, 25.0), (-0.5, 0.0, 10.0))
+    g = np.asarray(lane_neighbours(close, sc.obs_range, sc.lane_width)).reshape(3, 2, 4)
+    assert g[1, 1, 3] == pytest.approx(2.0) and g[1, 1, 1] == pytest.approx(0.5 / 200)
+    # an absent row is never a neighbour, whatever its values
+    ghost = obs.at[1, 0].set(0.0)
+    h = np.asarray(lane_neighbours(ghost, sc.obs_range, sc.lane_width)).reshape(3, 2, 4)
+    np.testing.assert_allclose(h[1, 0], [1.0, 35 / 200, -1 / 80, 0.0], atol=1e-6)
+
+
+def test_lane_features_widen_the_network_input_and_its_statistics():
+    from camappo.algos.actor_critic import lane_neighbours, make_network, update_obs_stats
+
+    sc = Scenario()
+    net = make_network(ppo.PPOConfig(hidden=(8,), lane_features=True, obs_stack=2), sc)
+    frame = _rows(sc, (100.0, 4.0, 25.0), (20.0, 0.0, -5.0))
+    older = _rows(sc, (90.0, 4.0, 25.0), (30.0, 4.0, -5.0))
+    stack = jnp.concatenate([older, frame])[None]  # one AV, two frames, oldest first
+    x = net.inputs(stack)
+    n = sc.obs_vehicles * 5
+    assert x.shape == (1, 2 * n + 2 * 24)
+    np.testing.assert_allclose(x[0, :2 * n], stack.reshape(-1))
+    np.testing.assert_allclose(x[0, 2 * n + 24:], lane_neighbours(frame, sc.obs_range,
+                                                                   sc.lane_width))
+    params = net.init(jax.random.key(0), stack)
+    assert params["params"]["obs_mean"].shape == (2 * n + 48,)
+    moved = update_obs_stats(params, jnp.stack([stack, stack]), jnp.ones((2, 1)), net)
+    np.testing.assert_allclose(moved["params"]["obs_mean"], x[0], rtol=1e-4, atol=1e-6)
+    with pytest.raises(ScenarioError, match="lane_features=1 is invalid"):
+        ppo.PPOConfig(lane_features=1)
+    # the lanes are the scenario's: a vehicle 1.8 m to the side, 20 m ahead, is in the ego's
+    # lane where lanes are 4 m wide and in the next one where they are 3 m wide (features of a
+    # frame: lanes -1, 0, +1, each ahead then behind, 4 each: "found" of +1 ahead is the 17th)
+    side = _rows(sc, (100.0, 4.0, 25.0), (20.0, 1.8, 0.0))[None]
+    plain = make_network(ppo.PPOConfig(lane_features=True), sc)
+    narrow = make_network(ppo.PPOConfig(lane_features=True), sc.replace(lane_width=3.0))
+    assert (float(plain.inputs(side)[0, -24 + 8]), float(plain.inputs(side)[0, -24 + 16])) == \
+        (1.0, 0.0)
+    assert (float(narrow.inputs(side)[0, -24 + 8]), float(narrow.inputs(side)[0, -24 + 16])) == \
+        (0.0, 1.0)
+
+
+def test_a_stored_policy_with_lane_features_reads_its_scenarios_lanes(tmp_path):
+    import json
+
+    from flax import serialization
+
+    from camappo.algos.actor_critic import make_network
+    from camappo.experiments.train import TrainConfig, config_record, load_policy
+
+    sc = Scenario(lane_width=3.0)
+    cfg = TrainConfig(ppo=ppo.PPOConfig(hidden=(8,), lane_features=True))
+    net = make_network(cfg.ppo, sc)
+    params = net.init(jax.random.key(0), jnp.zeros(sc.obs_shape))
+    (tmp_path / "config.json").write_text(json.dumps(config_record(cfg, sc)))
+    (tmp_path / "policy.msgpack").write_bytes(serialization.to_bytes(params))
+    loaded, _, _ = load_policy(str(tmp_path))
+    assert (loaded.lane_features, loaded.lane_width) == (True, 3.0)

@@ -86,6 +86,9 @@ class ACKTRConfig(RolloutConfig):
         if self.value_norm:
             raise ScenarioError("value_norm=True is invalid for maacktr: K-FAC registers only "
                                 "the dense layers (use the PPO family)")
+        if self.lane_features:
+            raise ScenarioError("lane_features=True is invalid for maacktr: a method option of "
+                                "the PPO family")
         for name in ("momentum", "curvature_ema"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:

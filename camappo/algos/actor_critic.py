@@ -77,6 +77,14 @@ class RolloutConfig:
     decisions (the ``window`` each policy remembers) at the cost of S (a method option; 1 reads
     the last S decisions)."""
 
+    lane_features: bool = False
+    """Besides each observation's rows, the networks read per lane (the ego's and its two
+    neighbours) the observed vehicle nearest ahead and the one nearest behind: whether there is
+    one, the gap and the closing speed, and the closing speed over the gap (``lane_neighbours``,
+    24 inputs a frame). The same information as the rows, which come nearest first whatever
+    their lane, so the network need not learn which row is the leader. Computed from the
+    observation the policy receives (attacked or not); a method option, off by default."""
+
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
                             "obs_stride"))
@@ -88,7 +96,7 @@ class RolloutConfig:
             if not 0.0 <= value <= 1.0:
                 raise ScenarioError(f"{name}={value!r} is invalid: must be in [0, 1]")
         positive(self, ("reward_scale",))
-        for name in ("central_critic", "obs_norm", "value_norm"):
+        for name in ("central_critic", "obs_norm", "value_norm", "lane_features"):
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
                                     "False")
@@ -157,15 +165,29 @@ class ActorCritic(nn.Module):
     value_norm: bool = False
     obs_stack: int = 1
     obs_stride: int = 1
+    lane_features: bool = False
+    obs_range: tuple[float, ...] = Scenario.obs_range
+    """The scenario's normalisation (x, y, vx, vy) and lane width, for ``lane_features``."""
+    lane_width: float = Scenario.lane_width
 
     @property
     def window(self) -> int:
         return memory_window(self.obs_stack, self.obs_stride)
 
-    @nn.compact
-    def __call__(self, obs):
+    def inputs(self, obs):
+        """[.., A, D] what the networks read of the policy input [.., A, window * N, 5]: the
+        frames it reads, flattened, and with ``lane_features`` each frame's lane neighbours."""
         obs = frames_read(obs, self.obs_stack, self.obs_stride)
         own = obs.reshape(obs.shape[:-2] + (-1,))  # [.., A, S * N * 5]
+        if not self.lane_features:
+            return own
+        frames = obs.reshape(obs.shape[:-2] + (self.obs_stack, -1, obs.shape[-1]))
+        lanes = lane_neighbours(frames, self.obs_range, self.lane_width)  # [.., A, S, 24]
+        return jnp.concatenate([own, lanes.reshape(lanes.shape[:-2] + (-1,))], axis=-1)
+
+    @nn.compact
+    def __call__(self, obs):
+        own = self.inputs(obs)
         if self.obs_norm:
             # Running statistics live with the parameters (so checkpoints and evaluation carry
             # them) but get no gradient: update_obs_stats sets them between updates.
@@ -192,9 +214,45 @@ class ActorCritic(nn.Module):
         return logits, value
 
 
-def make_network(cfg: RolloutConfig) -> ActorCritic:
+def make_network(cfg: RolloutConfig, scenario: Scenario | None = None) -> ActorCritic:
+    """The actor-critic of ``cfg`` for observations of ``scenario`` (its normalisation and lane
+    width matter with ``lane_features`` only; None: the default scenario's)."""
+    sc = Scenario() if scenario is None else scenario
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
-                       bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride))
+                       bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
+                       bool(cfg.lane_features), tuple(float(v) for v in sc.obs_range),
+                       float(sc.lane_width))
+
+
+LANE_OFFSETS = (-1, 0, 1)  # the lanes of lane_neighbours, relative to the ego's
+MAX_INV_TTC = 2.0  # 1/s: closing speed over gap is capped (a time to collision under 0.5 s)
+
+
+def lane_neighbours(rows, obs_range, lane_width: float):
+    """[.., 24] from normalised observations [.., N, 5] (row 0 the ego, the others relative to
+    it): for each lane in ``LANE_OFFSETS`` (a row's lane is its relative y over the lane width,
+    rounded), the observed vehicle nearest ahead (relative x > 0), then the one nearest behind,
+    each as (found 0/1, gap |x| / x range, closing speed / vx range, closing speed / max(gap,
+    1 m) in 1/s capped at ``MAX_INV_TTC``; closing speed in m/s, positive when the two draw
+    closer). Lanes without one: (0, 1, 0, 0). Centre-to-centre gaps, as the headway of Eq. 4."""
+    x_range, y_range, vx_range = obs_range[0], obs_range[1], obs_range[2]
+    present = rows[..., 1:, 0] > 0.5
+    dx = rows[..., 1:, 1] * x_range  # m
+    lane = jnp.round(rows[..., 1:, 2] * y_range / lane_width)
+    dvx = rows[..., 1:, 3] * vx_range  # m/s, the other's speed minus the ego's
+    out = []
+    for k in LANE_OFFSETS:
+        for ahead in (True, False):
+            cand = present & (lane == k) & ((dx > 0) if ahead else (dx <= 0))
+            j = jnp.argmin(jnp.where(cand, jnp.abs(dx), jnp.inf), axis=-1)[..., None]
+            found = jnp.any(cand, axis=-1)
+            gap = jnp.take_along_axis(jnp.abs(dx), j, axis=-1)[..., 0]
+            closing = jnp.take_along_axis(dvx, j, axis=-1)[..., 0] * (-1.0 if ahead else 1.0)
+            gap = jnp.where(found, gap, x_range)
+            closing = jnp.where(found, closing, 0.0)
+            inv_ttc = jnp.minimum(jnp.maximum(closing, 0.0) / jnp.maximum(gap, 1.0), MAX_INV_TTC)
+            out += [found.astype(rows.dtype), gap / x_range, closing / vx_range, inv_ttc]
+    return jnp.stack(out, axis=-1)
 
 
 def memory_window(obs_stack: int, obs_stride: int) -> int:
@@ -254,7 +312,7 @@ def update_obs_stats(params, obs, weight, net: "ActorCritic"):
     ``net`` reads them, into the running mean and variance of ``params``; other parameters
     unchanged."""
     p = params["params"]
-    x = frames_read(obs, net.obs_stack, net.obs_stride).reshape((-1, p["obs_mean"].shape[0]))
+    x = net.inputs(obs).reshape((-1, p["obs_mean"].shape[0]))
     mean, var, total = running_moments(p["obs_mean"], p["obs_var"], p["obs_count"], x, weight)
     return {**params, "params": {**p, "obs_mean": mean, "obs_var": var, "obs_count": total}}
 

@@ -219,8 +219,8 @@ def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params,
     whom it attacks). The director's runner lives in the policy runner's memory, so the
     checkpoints of the run hold both and resume both."""
     dcfg = director_config(cfg)
-    victim_net = make_network(cfg)
-    director_net = make_network(dcfg)
+    victim_net = make_network(cfg, env_params)
+    director_net = make_network(dcfg, env_params)
     _, d_tx, d_fresh, d_update = ppo.make_update(dcfg, env_params,
                                                  rollout_against(victim_net, start_params))
 

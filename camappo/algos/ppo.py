@@ -199,7 +199,7 @@ def _kept_update(cfg: PPOConfig, env_params: Scenario):
 
 
 def _build_update(cfg: PPOConfig, env_params: Scenario, rollout_of):
-    net = make_network(cfg)
+    net = make_network(cfg, env_params)
     reset, rollout = rollout_of(cfg, net, env_params)
 
     def lr_schedule(count):

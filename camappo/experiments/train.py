@@ -47,7 +47,7 @@ ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
 PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
 # the PPOConfig fields that shape the network: a hardened policy keeps its victim's
 NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
-                  "obs_stride")
+                  "obs_stride", "lane_features")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
@@ -555,8 +555,10 @@ def load_policy(run_dir: str):
             conf = json.load(f)
         train = conf["train"]
         learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
-        net = make_network(ppo.PPOConfig(**network_fields(learner)))
         sc = conf["scenario"]
+        net = make_network(ppo.PPOConfig(**network_fields(learner)),
+                           Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
+                                    lane_width=sc.get("lane_width", Scenario.lane_width)))
         obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"], 5))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
