@@ -342,24 +342,32 @@ def test_lane_neighbours_pick_the_nearest_vehicle_of_each_lane_on_hand_computed_
     np.testing.assert_allclose(h[1, 0], [1.0, 35 / 200, -1 / 80, 0.0], atol=1e-6)
 
 
-def test_lane_features_widen_the_network_input_and_its_statistics():
-    from camappo.algos.actor_critic import lane_neighbours, make_network, update_obs_stats
+def test_lane_features_join_the_standardised_rows_unstandardised():
+    from camappo.algos.actor_critic import MLP, lane_neighbours, make_network, update_obs_stats
 
     sc = Scenario()
     net = make_network(ppo.PPOConfig(hidden=(8,), lane_features=True, obs_stack=2), sc)
     frame = _rows(sc, (100.0, 4.0, 25.0), (20.0, 0.0, -5.0))
     older = _rows(sc, (90.0, 4.0, 25.0), (30.0, 4.0, -5.0))
     stack = jnp.concatenate([older, frame])[None]  # one AV, two frames, oldest first
-    x = net.inputs(stack)
     n = sc.obs_vehicles * 5
-    assert x.shape == (1, 2 * n + 2 * 24)
-    np.testing.assert_allclose(x[0, :2 * n], stack.reshape(-1))
-    np.testing.assert_allclose(x[0, 2 * n + 24:], lane_neighbours(frame, sc.obs_range,
-                                                                   sc.lane_width))
+    lanes = net.lanes(stack)
+    assert lanes.shape == (1, 48)
+    np.testing.assert_allclose(lanes[0, 24:], lane_neighbours(frame, sc.obs_range,
+                                                               sc.lane_width))
     params = net.init(jax.random.key(0), stack)
-    assert params["params"]["obs_mean"].shape == (2 * n + 48,)
+    # the running statistics are the rows' only
+    assert params["params"]["obs_mean"].shape == (2 * n,)
     moved = update_obs_stats(params, jnp.stack([stack, stack]), jnp.ones((2, 1)), net)
-    np.testing.assert_allclose(moved["params"]["obs_mean"], x[0], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(moved["params"]["obs_mean"], stack.reshape(-1), rtol=1e-4,
+                               atol=1e-6)  # (the prior count 1e-4 of mean 0 beside 2 rows)
+    # the actor reads (standardised rows, lane features as they are)
+    p = {**params["params"], "obs_mean": jnp.full((2 * n,), 0.1),
+         "obs_var": jnp.full((2 * n,), 4.0)}
+    z = jnp.concatenate([jnp.clip((stack.reshape(1, -1) - 0.1) / jnp.sqrt(4.0 + 1e-8), -10, 10),
+                         lanes], axis=-1)
+    want = MLP((8,), 5, 0.01).apply({"params": p["actor"]}, z)
+    np.testing.assert_allclose(net.apply({"params": p}, stack)[0], want, rtol=1e-5, atol=1e-6)
     with pytest.raises(ScenarioError, match="lane_features=1 is invalid"):
         ppo.PPOConfig(lane_features=1)
     # the lanes are the scenario's: a vehicle 1.8 m to the side, 20 m ahead, is in the ego's
@@ -368,10 +376,8 @@ def test_lane_features_widen_the_network_input_and_its_statistics():
     side = _rows(sc, (100.0, 4.0, 25.0), (20.0, 1.8, 0.0))[None]
     plain = make_network(ppo.PPOConfig(lane_features=True), sc)
     narrow = make_network(ppo.PPOConfig(lane_features=True), sc.replace(lane_width=3.0))
-    assert (float(plain.inputs(side)[0, -24 + 8]), float(plain.inputs(side)[0, -24 + 16])) == \
-        (1.0, 0.0)
-    assert (float(narrow.inputs(side)[0, -24 + 8]), float(narrow.inputs(side)[0, -24 + 16])) == \
-        (0.0, 1.0)
+    assert (float(plain.lanes(side)[0, 8]), float(plain.lanes(side)[0, 16])) == (1.0, 0.0)
+    assert (float(narrow.lanes(side)[0, 8]), float(narrow.lanes(side)[0, 16])) == (0.0, 1.0)
 
 
 def test_a_stored_policy_with_lane_features_reads_its_scenarios_lanes(tmp_path):

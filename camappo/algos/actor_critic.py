@@ -81,9 +81,10 @@ class RolloutConfig:
     """Besides each observation's rows, the networks read per lane (the ego's and its two
     neighbours) the observed vehicle nearest ahead and the one nearest behind: whether there is
     one, the gap and the closing speed, and the closing speed over the gap (``lane_neighbours``,
-    24 inputs a frame). The same information as the rows, which come nearest first whatever
-    their lane, so the network need not learn which row is the leader. Computed from the
-    observation the policy receives (attacked or not); a method option, off by default."""
+    24 inputs a frame, not standardised by ``obs_norm``). The same information as the rows,
+    which come nearest first whatever their lane, so the network need not learn which row is
+    the leader. Computed from the observation the policy receives (attacked or not); a method
+    option, off by default."""
 
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
@@ -175,15 +176,20 @@ class ActorCritic(nn.Module):
         return memory_window(self.obs_stack, self.obs_stride)
 
     def inputs(self, obs):
-        """[.., A, D] what the networks read of the policy input [.., A, window * N, 5]: the
-        frames it reads, flattened, and with ``lane_features`` each frame's lane neighbours."""
+        """[.., A, S * N * 5] the rows the networks read of the policy input [.., A, window * N,
+        5] (the frames it reads), flattened: what ``obs_norm`` standardises."""
         obs = frames_read(obs, self.obs_stack, self.obs_stride)
-        own = obs.reshape(obs.shape[:-2] + (-1,))  # [.., A, S * N * 5]
-        if not self.lane_features:
-            return own
+        return obs.reshape(obs.shape[:-2] + (-1,))
+
+    def lanes(self, obs):
+        """[.., A, S * 24] each frame's ``lane_neighbours`` (``lane_features``). They join the
+        input after the standardisation: they are scaled already, and a rare one (a closing
+        rate that is 0 in most states) standardised by its tiny variance would turn noise in
+        the rows into inputs of many standard deviations."""
+        obs = frames_read(obs, self.obs_stack, self.obs_stride)
         frames = obs.reshape(obs.shape[:-2] + (self.obs_stack, -1, obs.shape[-1]))
         lanes = lane_neighbours(frames, self.obs_range, self.lane_width)  # [.., A, S, 24]
-        return jnp.concatenate([own, lanes.reshape(lanes.shape[:-2] + (-1,))], axis=-1)
+        return lanes.reshape(lanes.shape[:-2] + (-1,))
 
     @nn.compact
     def __call__(self, obs):
@@ -197,6 +203,8 @@ class ActorCritic(nn.Module):
             self.param("obs_count", nn.initializers.constant(OBS_COUNT0), ())
             own = (own - jax.lax.stop_gradient(mean)) / jnp.sqrt(jax.lax.stop_gradient(var) + 1e-8)
             own = jnp.clip(own, -OBS_NORM_CLIP, OBS_NORM_CLIP)
+        if self.lane_features:
+            own = jnp.concatenate([own, self.lanes(obs)], axis=-1)
         logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
         critic_in = own
         if self.central_critic:
