@@ -275,3 +275,12 @@ def test_summaries_name_the_settings_every_run_of_a_row_shares():
     tell_apart(runs)
     assert shared_settings(runs) == ["- mappo, merge_weight=16.0: ent_anneal_frac=0.6",
                                      "- mappo, merge_weight=8.0: ent_anneal_frac=0.6"]
+    # a hardened run (whose TrainConfig needs a victim) against the PPO defaults; its victim's
+    # path and the option its label names are not repeated
+    atla = {"algo": "atla", "k_target": 5.0, "seed": 0, "train_attack": "all-or-none",
+            "victim": "../aon4_s0", "ppo": {"obs_stack": 4, "learning_rate": 0.0002}}
+    runs = [(atla, [{"algo": "atla", "k_target": 5.0, "train_attack": "all-or-none",
+                     "variant": "obs_stack=4, hardening_round=1"}])]
+    assert shared_settings(runs) == [
+        "- atla (K_target 5), trained vs all-or-none, obs_stack=4, hardening_round=1: "
+        "learning_rate=0.0002"]

@@ -293,8 +293,10 @@ def shared_settings(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> 
     lines = []
     for (algo, k_target, attack, variant), members in sorted(
             by_label.items(), key=lambda kv: json.dumps(kv[0], default=str)):
-        default = _settings(TrainConfig(algo=algo, k_target=k_target,
-                                        **({"train_attack": attack} if attack else {})).to_dict())
+        base = {"algo": algo, "k_target": k_target, **({"train_attack": attack} if attack else {})}
+        if algo == "ca-mappo":  # its default curriculum depends on K_target
+            base = TrainConfig(**base).to_dict()
+        default = _settings(base)  # (no TrainConfig for atla: it would want its victim)
         settings = [_settings(runs[i][0]) for i in members]
         said = {v.split("=")[0] for v in variant.split(", ")}  # already in the label
         shared = {n: v for n, v in sorted(settings[0].items())
