@@ -380,6 +380,34 @@ def test_lane_features_join_the_standardised_rows_unstandardised():
     assert (float(narrow.lanes(side)[0, 8]), float(narrow.lanes(side)[0, 16])) == (0.0, 1.0)
 
 
+def test_critic_lane_features_reach_the_critic_and_leave_the_actor_as_the_papers():
+    from camappo.algos.actor_critic import MLP, lane_neighbours, make_network
+
+    sc = Scenario()
+    obs = _rows(sc, (100.0, 4.0, 25.0), (20.0, 0.0, -5.0), (-10.0, 4.3, 3.0))[None]  # one AV
+    critic_only = make_network(ppo.PPOConfig(hidden=(8,), critic_lane_features=True), sc)
+    params = critic_only.init(jax.random.key(0), obs)["params"]
+    n = sc.obs_vehicles * 5
+    # the actor's first layer reads the rows alone, the critic's the rows and 24 lane inputs
+    assert params["actor"]["Dense_0"]["kernel"].shape == (n, 8)
+    assert params["critic"]["Dense_0"]["kernel"].shape == (n + 24, 8)
+    logits, value = critic_only.apply({"params": params}, obs)
+    plain = make_network(ppo.PPOConfig(hidden=(8,)), sc)
+    want_logits = MLP((8,), 5, 0.01).apply({"params": params["actor"]}, obs.reshape(1, -1))
+    np.testing.assert_allclose(logits, want_logits, rtol=1e-6)
+    np.testing.assert_allclose(plain.apply({"params": {**params, "critic": plain.init(
+        jax.random.key(0), obs)["params"]["critic"]}}, obs)[0], want_logits, rtol=1e-6)
+    z = jnp.concatenate([obs.reshape(1, -1), lane_neighbours(obs, sc.obs_range,
+                                                             sc.lane_width)], axis=-1)
+    want_value = MLP((8,), 1, 1.0).apply({"params": params["critic"]}, z)[..., 0]
+    np.testing.assert_allclose(value, want_value, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ScenarioError, match="critic_lane_features=True is invalid with"):
+        ppo.PPOConfig(lane_features=True, critic_lane_features=True)
+    with pytest.raises(ScenarioError, match="critic_lane_features=True is invalid for maacktr"):
+        from camappo.algos import acktr
+        acktr.ACKTRConfig(critic_lane_features=True)
+
+
 def test_a_stored_policy_with_lane_features_reads_its_scenarios_lanes(tmp_path):
     import json
 

@@ -86,9 +86,10 @@ class ACKTRConfig(RolloutConfig):
         if self.value_norm:
             raise ScenarioError("value_norm=True is invalid for maacktr: K-FAC registers only "
                                 "the dense layers (use the PPO family)")
-        if self.lane_features:
-            raise ScenarioError("lane_features=True is invalid for maacktr: a method option of "
-                                "the PPO family")
+        for name in ("lane_features", "critic_lane_features"):
+            if getattr(self, name):
+                raise ScenarioError(f"{name}=True is invalid for maacktr: a method option of "
+                                    "the PPO family")
         for name in ("momentum", "curvature_ema"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:

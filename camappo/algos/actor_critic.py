@@ -85,6 +85,10 @@ class RolloutConfig:
     which come nearest first whatever their lane, so the network need not learn which row is
     the leader. Computed from the observation the policy receives (attacked or not); a method
     option, off by default."""
+    critic_lane_features: bool = False
+    """The critic alone reads ``lane_neighbours`` (as ``lane_features`` gives them to both): a
+    sharper value estimate to learn from, while the actor, which an attack reaches, keeps the
+    paper's input. Exclusive with ``lane_features``; a method option, off by default."""
 
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
@@ -97,10 +101,14 @@ class RolloutConfig:
             if not 0.0 <= value <= 1.0:
                 raise ScenarioError(f"{name}={value!r} is invalid: must be in [0, 1]")
         positive(self, ("reward_scale",))
-        for name in ("central_critic", "obs_norm", "value_norm", "lane_features"):
+        for name in ("central_critic", "obs_norm", "value_norm", "lane_features",
+                     "critic_lane_features"):
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
                                     "False")
+        if self.lane_features and self.critic_lane_features:
+            raise ScenarioError("critic_lane_features=True is invalid with lane_features=True: "
+                                "the critic reads them already (choose one)")
         for name in ("collision_weight", "merge_weight"):
             if getattr(self, name) is not None:
                 positive(self, (name,), allow_zero=True)
@@ -157,7 +165,9 @@ class ActorCritic(nn.Module):
     [.., A, window * N, 5]: ``advance_stack``, of which it reads every ``obs_stride``-th).
 
     The actor reads each AV's own rows; the critic too, unless ``central_critic``, when every AV's
-    value also sees the (flattened) observations of all A slots, its own first.
+    value also sees the (flattened) observations of all A slots, its own first. ``lane_features``
+    adds each frame's ``lane_neighbours`` to both inputs, ``critic_lane_features`` to the
+    critic's only.
     """
 
     hidden: tuple[int, ...]
@@ -167,6 +177,7 @@ class ActorCritic(nn.Module):
     obs_stack: int = 1
     obs_stride: int = 1
     lane_features: bool = False
+    critic_lane_features: bool = False
     obs_range: tuple[float, ...] = Scenario.obs_range
     """The scenario's normalisation (x, y, vx, vy) and lane width, for ``lane_features``."""
     lane_width: float = Scenario.lane_width
@@ -206,6 +217,8 @@ class ActorCritic(nn.Module):
         if self.lane_features:
             own = jnp.concatenate([own, self.lanes(obs)], axis=-1)
         logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
+        if self.critic_lane_features:
+            own = jnp.concatenate([own, self.lanes(obs)], axis=-1)
         critic_in = own
         if self.central_critic:
             n = own.shape[-2]
@@ -228,8 +241,8 @@ def make_network(cfg: RolloutConfig, scenario: Scenario | None = None) -> ActorC
     sc = Scenario() if scenario is None else scenario
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
                        bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
-                       bool(cfg.lane_features), tuple(float(v) for v in sc.obs_range),
-                       float(sc.lane_width))
+                       bool(cfg.lane_features), bool(cfg.critic_lane_features),
+                       tuple(float(v) for v in sc.obs_range), float(sc.lane_width))
 
 
 LANE_OFFSETS = (-1, 0, 1)  # the lanes of lane_neighbours, relative to the ego's
