@@ -87,8 +87,10 @@ class RolloutConfig:
     option, off by default."""
     critic_lane_features: bool = False
     """The critic alone reads ``lane_neighbours`` (as ``lane_features`` gives them to both): a
-    sharper value estimate to learn from, while the actor, which an attack reaches, keeps the
-    paper's input. Exclusive with ``lane_features``; a method option, off by default."""
+    sharper value estimate to learn from, while the actor, the only network that acts (and that
+    an attack reaches at evaluation), keeps the paper's input. In training the critic reads the
+    observation the AV receives, noisy where the AV is attacked. Exclusive with
+    ``lane_features``; a method option, off by default."""
 
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
