@@ -219,13 +219,13 @@ class ActorCritic(nn.Module):
         if self.lane_features:
             own = jnp.concatenate([own, self.lanes(obs)], axis=-1)
         logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
-        if self.critic_lane_features:
-            own = jnp.concatenate([own, self.lanes(obs)], axis=-1)
-        critic_in = own
+        critic_own = jnp.concatenate([own, self.lanes(obs)], axis=-1) \
+            if self.critic_lane_features else own
+        critic_in = critic_own
         if self.central_critic:
             n = own.shape[-2]
             # Row i: AV i's rows, then the others' in slot order (rolled so "self" comes first).
-            rolled = jnp.stack([jnp.roll(own, -i, axis=-2) for i in range(n)], axis=-3)
+            rolled = jnp.stack([jnp.roll(critic_own, -i, axis=-2) for i in range(n)], axis=-3)
             critic_in = rolled.reshape(rolled.shape[:-2] + (-1,))
         value = MLP(self.hidden, 1, 1.0, name="critic")(critic_in)[..., 0]
         if self.value_norm:  # the head predicts standardised returns; scale them back
