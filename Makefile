@@ -78,7 +78,7 @@ paper: $(VENV)/.installed
 # Its trials are the results preset's: copy runs/results/trials/* into runs/robustness/trials/
 # first to reuse them.
 robustness: $(VENV)/.installed
-	$(BIN)/camappo reproduce --preset robustness --out runs/robustness --eval-k 5
+	$(BIN)/camappo reproduce --preset robustness --out runs/robustness --eval-k 5 --jobs 2
 	mkdir -p results/robustness
 	cp runs/robustness/REPORT.md runs/robustness/summary.json runs/robustness/runs.json \
 	   runs/robustness/preset.json runs/robustness/*.png results/robustness/

@@ -85,7 +85,8 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow  # the local pool (make run uses it); make test-all
-def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, monkeypatch):
+def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, monkeypatch,
+                                                                       capfd):
     # a sweep point with N = 0 observed vehicles fails inside its worker; the others go on
     tiny2 = rp.dataclasses.replace(TINY, name="tiny2", algos=("mappo", "ad-mappo", "ca-mappo"),
                                    obs_sweep=(0,), **FEW)
@@ -132,6 +133,14 @@ def test_parallel_jobs_pin_trials_to_their_cores_and_record_failures(tmp_path, m
     assert list(rp.reproduce("tiny2", out, progress=False, jobs=2)["failures"]) == ["mappo_n0_s0"]
     assert stamps == [os.path.getmtime(os.path.join(out, "trials", r["name"], "done.json"))
                       for r in records]
+    # a finished trial that lacks an evaluation gets it from a worker, not from the parent
+    lost = os.path.join(out, "trials", "mappo_s0", "eval_k1_sample.json")
+    os.remove(lost)
+    capfd.readouterr()
+    rp.reproduce("tiny2", out, progress=True, jobs=2)
+    said = capfd.readouterr().out
+    assert os.path.exists(lost) and "started mappo_s0" in said and "evaluations only" in said
+    assert "mappo_s0 evaluated" in said
 
 
 def test_invocation_time_is_kept_between_trials_too(tmp_path):

@@ -302,10 +302,16 @@ def eta_text(walls: list[float], left: int, jobs: int) -> str:
 
 
 def _pool_trial(trial: dict[str, Any], root: str, preset: dict[str, Any]) -> dict[str, Any]:
-    """A worker's trial (dicts in and out: what crosses the process boundary is plain data)."""
+    """A worker's trial (dicts in and out: what crosses the process boundary is plain data):
+    its done.json record, with ``call_s`` (this call's seconds) and ``trained`` (False for a
+    trial that was finished already and got only the evaluations it lacked)."""
     t = Trial(**trial)
-    _say(f"  started {t.name} on cores {_cpus()} (pid {os.getpid()})")
-    return run_trial(t, root, preset_from_dict(preset), progress=False)
+    trained = not os.path.exists(os.path.join(root, "trials", t.name, "done.json"))
+    _say(f"  started {t.name} on cores {_cpus()} (pid {os.getpid()})"
+         + ("" if trained else ": evaluations only"))
+    t0 = time.perf_counter()
+    record = run_trial(t, root, preset_from_dict(preset), progress=False)
+    return {**record, "call_s": time.perf_counter() - t0, "trained": trained}
 
 
 TRIAL_ERRORS = (ScenarioError, RuntimeError, ValueError, FloatingPointError)
@@ -314,7 +320,9 @@ TRIAL_ERRORS = (ScenarioError, RuntimeError, ValueError, FloatingPointError)
 
 def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, progress: bool,
                     invocation: "_Invocation") -> dict[str, str]:
-    """The local executor with ``jobs`` pinned worker processes (spawned: JAX must not fork)."""
+    """The local executor with ``jobs`` pinned worker processes (spawned: JAX must not fork).
+    Finished trials go to the workers too: a preset that reuses another's trials (robustness
+    on results') is all evaluations, which would otherwise run one at a time."""
     ctx = multiprocessing.get_context("spawn")
     groups = cpu_groups(jobs)
     if groups is None and progress:
@@ -341,10 +349,11 @@ def _run_local_pool(trials: list[Trial], out: str, preset: Preset, jobs: int, pr
                 trial, n = futures.pop(future), n + 1
                 try:
                     record = future.result()
-                    walls.append(record["wall_s"])
+                    walls.append(record["call_s"])
                     if progress:
-                        _say(f"[{n}/{len(trials)}] {trial.name} finished "
-                             f"({record['wall_s']:.0f} s){eta_text(walls, len(futures), jobs)}")
+                        what = "finished" if record["trained"] else "evaluated"
+                        _say(f"[{n}/{len(trials)}] {trial.name} {what} "
+                             f"({record['call_s']:.0f} s){eta_text(walls, len(futures), jobs)}")
                 except (*TRIAL_ERRORS, concurrent.futures.process.BrokenProcessPool) as err:
                     failures[trial.name] = f"{type(err).__name__}: {err}"
                     if progress:
@@ -500,8 +509,7 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
         if executor == "ray":
             failures = _run_with_ray(trials, out, preset, progress, cpus_per_trial)
         elif jobs > 1:
-            todo = _unfinished(trials, out, preset)
-            failures = _run_local_pool(todo, out, preset, jobs, progress, invocation)
+            failures = _run_local_pool(trials, out, preset, jobs, progress, invocation)
         for i, trial in enumerate(trials if executor == "local" and jobs == 1 else ()):
             if progress:
                 print(f"[{i + 1}/{len(trials)}] {trial.name}", flush=True)
