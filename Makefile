@@ -44,8 +44,10 @@ bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json
 
 # What results/ holds: MAPPO, MAACKTR, Ad-MAPPO and CA-MAPPO (K_target 5), 3 seeds, evaluated
-# at K = 5, and CA-MAPPO trained against the second straight (about 75 minutes on 2 cores, two
-# trials at a time, one core each; rerun to resume). The run directories stay in runs/results.
+# at K = 5, and CA-MAPPO trained against the second straight (75 minutes to 2 hours on 2 cores,
+# by machine, two trials at a time, one core each; rerun to resume). Trials already in
+# runs/results/trials (e.g. the paper grid's, copied there) are only evaluated. The run
+# directories stay in runs/results.
 results: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset results --out runs/results --jobs 2
 	mkdir -p results
