@@ -116,6 +116,9 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     assert variant_of({"algo": "ca-mappo", "ppo": {"obs_stack": 4}}) == "obs_stack=4"
     assert variant_of({"algo": "maacktr", "acktr": {"obs_stack": 2}}) == "obs_stack=2"
     assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 1}}) == ""
+    # a weight typed as 16 or as 16.0 is one setting, one label
+    assert variant_of({"algo": "mappo", "ppo": {"merge_weight": 16.0}}) == \
+        variant_of({"algo": "mappo", "ppo": {"merge_weight": 16}}) == "merge_weight=16"
     with pytest.raises(ScenarioError, match="obs_stride=2 is invalid with obs_stack=1"):
         ppo.PPOConfig(obs_stride=2)
     with pytest.raises(ScenarioError, match="obs_stride=0"):

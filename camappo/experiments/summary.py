@@ -248,7 +248,9 @@ def variant_of(train: dict[str, Any]) -> str:
     ("" for the paper's learner; fields a config predates count as off), and a hardened run's
     ATLA round (and whether its director started from a trained adversary)."""
     learner = train.get("acktr" if train.get("algo") == "maacktr" else "ppo") or {}
-    options = [f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
+    # 16 and 16.0 (a value typed with or without the point) name one setting: floats as %g
+    options = [f"{name}={learner[name]:g}" if isinstance(learner[name], float)
+               else f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
                if learner.get(name, off) != off]
     if train.get("algo") == "atla":  # a second round is another learner than the first
         options.append(f"hardening_round={train.get('hardening_round', 1)}")
