@@ -71,9 +71,15 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     monkeypatch.setitem(rp.PRESETS, "tiny", rp.dataclasses.replace(TINY, ppo_steps=4 * 16 * 3))
     with pytest.raises(rp.ScenarioError, match=r"ppo\.total_env_steps: 128 in the run, 192 now"):
         rp.reproduce("tiny", out, progress=False)
-    # the report is rebuilt from the run directories alone
+    # the report is rebuilt from the run directories alone, with its preset's K only: an
+    # evaluation at another K (a trial reused from another preset) stays out of it
     os.remove(os.path.join(out, "REPORT.md"))
+    mappo = os.path.join(out, "trials", "mappo_s0")
+    other = json.load(open(os.path.join(mappo, "eval_k1_sample.json")))
+    json.dump({**other, "k": 3.0}, open(os.path.join(mappo, "eval_k3_sample.json"), "w"))
     assert cli.main(["report", out]) == 0 and os.path.exists(os.path.join(out, "REPORT.md"))
+    assert "## Table 4" not in open(os.path.join(out, "REPORT.md")).read()
+    assert {r["k"] for r in json.load(open(os.path.join(out, "summary.json")))} == {1.0}
 
 
 def _alive(pid: int) -> bool:

@@ -485,12 +485,20 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
 def report(out: str, progress: bool = True) -> str:
     trials = load_trials(out)
     paper = load_paper()
+    preset_path = os.path.join(out, "preset.json")
+    preset = None
+    if os.path.exists(preset_path):
+        with open(preset_path) as f:
+            preset = json.load(f)
     rows = []
     for t in trials:
         if t["sweep"]:
             continue
         for e in t["evals"]:
-            rows.extend(rows_of(t["dir"], e))
+            # a trial reused from another preset (the paper grid's in results) may carry
+            # evaluations at other K: the report holds its own preset's K only
+            if preset is None or e["k"] in preset["eval_ks"]:
+                rows.extend(rows_of(t["dir"], e))
     # summary.json: one row per cell, mean over seeds with t intervals; runs.json: per seed
     atomic_write_text(os.path.join(out, "summary.json"),
                       json.dumps(cells(rows), indent=2) + "\n")
@@ -505,10 +513,7 @@ def report(out: str, progress: bool = True) -> str:
                   for t in trials if t["metrics"]}
     atomic_write_text(os.path.join(out, "curves.json"), json.dumps(curve_data) + "\n")
     lines = [f"# Reproduction report: `{out}`", ""]
-    preset_path = os.path.join(out, "preset.json")
-    if os.path.exists(preset_path):
-        with open(preset_path) as f:
-            preset = json.load(f)
+    if preset is not None:
         attacks = ", ".join(("gaussian",) + tuple(preset.get("attacks", ())))
         lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, evaluated at K = "
                   f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
