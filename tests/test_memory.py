@@ -236,12 +236,15 @@ def test_summaries_keep_runs_of_other_settings_apart():
     runs = [run(0, ent_anneal_frac=1.0), run(1), run(0, ent_anneal_frac=0.6)]
     tell_apart(runs)
     assert [rows[0]["variant"] for _, rows in runs] == [
-        "obs_stack=4, ent_anneal_frac=1.0", "obs_stack=4, ent_anneal_frac=1.0",
+        "obs_stack=4, ent_anneal_frac=1", "obs_stack=4, ent_anneal_frac=1",
         "obs_stack=4, ent_anneal_frac=0.6"]
     assert all(r["variant"] == rows[0]["variant"] for _, rows in runs for r in rows)
     same = [run(0), run(1)]
     tell_apart(same)
     assert [rows[0]["variant"] for _, rows in same] == ["obs_stack=4", "obs_stack=4"]
+    typed = [run(0, huber_delta=2), run(1, huber_delta=2.0)]  # 2 and 2.0: one setting
+    tell_apart(typed)
+    assert [rows[0]["variant"] for _, rows in typed] == ["obs_stack=4", "obs_stack=4"]
     # a run trained in another scenario (here another reward weight) is another configuration;
     # a stored scenario at the defaults (or none stored) is the same one
     other = [run(0), run(1), run(2)]
@@ -249,7 +252,7 @@ def test_summaries_keep_runs_of_other_settings_apart():
     other[1][0]["scenario"] = {"w_merge": 4.0, "horizon": 100}
     tell_apart(other)
     assert [rows[0]["variant"] for _, rows in other] == [
-        "obs_stack=4, w_merge=16.0", "obs_stack=4, w_merge=4.0", "obs_stack=4, w_merge=4.0"]
+        "obs_stack=4, w_merge=16", "obs_stack=4, w_merge=4", "obs_stack=4, w_merge=4"]
 
 
 def test_summaries_name_the_settings_every_run_of_a_row_shares():
@@ -270,15 +273,15 @@ def test_summaries_name_the_settings_every_run_of_a_row_shares():
     runs = [mappo(0), mappo(1), (ca, row("ca-mappo", 5.0))]
     tell_apart(runs)
     assert [rows[0]["variant"] for _, rows in runs] == ["", "", ""]
-    assert shared_settings(runs) == ["- mappo: ent_anneal_frac=0.6, merge_weight=16.0"]
+    assert shared_settings(runs) == ["- mappo: ent_anneal_frac=0.6, merge_weight=16"]
     assert runs[0][1][0]["settings"] == {"ent_anneal_frac": 0.6, "merge_weight": 16.0}
     assert runs[2][1][0]["settings"] == {}
     # a setting the label already names is not repeated; one the runs disagree on is the label's
     runs = [mappo(0), mappo(1)]
     runs[1][0]["ppo"]["merge_weight"] = 8.0
     tell_apart(runs)
-    assert shared_settings(runs) == ["- mappo, merge_weight=16.0: ent_anneal_frac=0.6",
-                                     "- mappo, merge_weight=8.0: ent_anneal_frac=0.6"]
+    assert shared_settings(runs) == ["- mappo, merge_weight=16: ent_anneal_frac=0.6",
+                                     "- mappo, merge_weight=8: ent_anneal_frac=0.6"]
     # a hardened run (whose TrainConfig needs a victim) against the PPO defaults; its victim's
     # path and the option its label names are not repeated
     atla = {"algo": "atla", "k_target": 5.0, "seed": 0, "train_attack": "all-or-none",

@@ -248,15 +248,30 @@ def variant_of(train: dict[str, Any]) -> str:
     ("" for the paper's learner; fields a config predates count as off), and a hardened run's
     ATLA round (and whether its director started from a trained adversary)."""
     learner = train.get("acktr" if train.get("algo") == "maacktr" else "ppo") or {}
-    # 16 and 16.0 (a value typed with or without the point) name one setting: floats as %g
-    options = [f"{name}={learner[name]:g}" if isinstance(learner[name], float)
-               else f"{name}={learner[name]}" for name, off in METHOD_OPTIONS.items()
+    options = [f"{name}={_shown(learner[name])}" for name, off in METHOD_OPTIONS.items()
                if learner.get(name, off) != off]
     if train.get("algo") == "atla":  # a second round is another learner than the first
         options.append(f"hardening_round={train.get('hardening_round', 1)}")
         if train.get("director") is not None:
             options.append("director=trained")
     return ", ".join(options)
+
+
+def _canon(value: Any) -> str:
+    """A setting's value as text to compare by: 16 and 16.0 (typed with or without the point,
+    stored as JSON int or float) are one setting."""
+    def num(v):
+        if isinstance(v, (list, tuple)):
+            return [num(x) for x in v]
+        if isinstance(v, dict):
+            return {k: num(x) for k, x in v.items()}
+        return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+    return json.dumps(num(value), sort_keys=True)
+
+
+def _shown(value: Any) -> str:
+    """A setting's value in a label: floats as %g (16.0 reads 16)."""
+    return f"{value:g}" if isinstance(value, float) else f"{value}"
 
 
 def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
@@ -273,9 +288,9 @@ def tell_apart(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> None:
     for members in by_label.values():
         settings = [_settings(runs[i][0]) for i in members]
         differ = sorted(n for n in set().union(*settings)
-                        if len({json.dumps(s.get(n)) for s in settings}) > 1)
+                        if len({_canon(s.get(n)) for s in settings}) > 1)
         for i, own in zip(members, settings):
-            extra = ", ".join(f"{n}={own.get(n)}" for n in differ)
+            extra = ", ".join(f"{n}={_shown(own.get(n))}" for n in differ)
             for row in runs[i][1]:
                 row["variant"] = ", ".join(v for v in (row["variant"], extra) if v)
 
@@ -303,14 +318,14 @@ def shared_settings(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> 
         settings = [_settings(runs[i][0]) for i in members]
         said = {v.split("=")[0] for v in variant.split(", ")}  # already in the label
         shared = {n: v for n, v in sorted(settings[0].items())
-                  if n not in said and json.dumps(v) != json.dumps(default.get(n))
-                  and all(json.dumps(s.get(n)) == json.dumps(v) for s in settings)}
+                  if n not in said and _canon(v) != _canon(default.get(n))
+                  and all(_canon(s.get(n)) == _canon(v) for s in settings)}
         for i in members:
             for row in runs[i][1]:
                 row["settings"] = shared
         if shared:
             lines.append(f"- {learner_label(algo, k_target, attack, variant)}: "
-                         + ", ".join(f"{n}={v}" for n, v in shared.items()))
+                         + ", ".join(f"{n}={_shown(v)}" for n, v in shared.items()))
     return lines
 
 
