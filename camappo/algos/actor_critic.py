@@ -221,7 +221,7 @@ class ActorCritic(nn.Module):
         logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
         critic_own = jnp.concatenate([own, self.lanes(obs)], axis=-1) \
             if self.critic_lane_features else own
-        critic_in = critic_own
+        critic_in = critic_own  # the central critic reads every AV's instead
         if self.central_critic:
             n = own.shape[-2]
             # Row i: AV i's rows, then the others' in slot order (rolled so "self" comes first).
