@@ -93,6 +93,15 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--director", default=None, metavar="ADVERSARY_DIR",
                          help="atla: start the adversary from this learned adversary (camappo "
                               "attack's RUN_DIR/adversary/<target>_k<K>) instead of a fresh one")
+    p_train.add_argument("--population", action="append", default=[], metavar="ADVERSARY_DIR",
+                         help="atla, mixed hardening: a learned adversary kept frozen, one of "
+                              "those that attack a share of the episodes (repeatable)")
+    p_train.add_argument("--population-share", type=float, default=0.0, metavar="P",
+                         help="atla: probability that an episode's attacker is one of the "
+                              "--population (default 0)")
+    p_train.add_argument("--gaussian-share", type=float, default=0.0, metavar="P",
+                         help="atla: probability that an episode is attacked by the paper's "
+                              "Gaussian noise at --k-target instead of a director (default 0)")
     p_train.add_argument("--seed", type=int, default=0)
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
@@ -232,7 +241,10 @@ def _train(args) -> int:
     cfg = config_from_args(args.algo, args.k_target, args.seed, args.total_env_steps,
                            args.hp_overrides, args.train_attack, args.curriculum,
                            victim=os.path.abspath(args.victim) if args.victim else None,
-                           director=os.path.abspath(args.director) if args.director else None)
+                           director=os.path.abspath(args.director) if args.director else None,
+                           population=[os.path.abspath(p) for p in args.population],
+                           population_share=args.population_share,
+                           gaussian_share=args.gaussian_share)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "

@@ -124,7 +124,8 @@ def test_rollout_under_the_director_perturbs_only_the_attacked_avs_inside_the_bo
     runner_of = lambda key: ppo.RunnerState(d_params, None, None, None, None, None, key, 0)  # noqa: E731
     reset, rollout = adversary.rollout_under(director, runner_of)(cfg, net, sc)
     runner = reset(jax.random.key(1), net.init(jax.random.key(2), ppo.init_obs(sc)), None)
-    _, rows0, _ = runner.memory
+    _, rows0, _, who = runner.memory
+    assert not bool(jnp.any(who))  # no mixing asked: the learning director attacks everywhere
     runner1, ro = jax.jit(rollout)(runner, sc)
     seen = np.asarray(ro.traj.obs[0])  # the first decision's inputs, normalised [E, A, N, 5]
     clean = np.asarray(jax.device_get(adversary.normalise(sc, rows0)))
@@ -236,3 +237,92 @@ def test_atla_director_starts_from_a_trained_adversary_when_named(victim, tmp_pa
         config_from_args("atla", 5.0, victim=victim, director=victim)
     with pytest.raises(ScenarioError, match="director='/nowhere' is invalid: .*no config.json"):
         config_from_args("atla", 5.0, victim=victim, director="/nowhere")
+
+
+def _peaked(net, params, action):
+    """``params`` with the actor's last layer replaced so that it always wants ``action``."""
+    actor = dict(params["params"]["actor"])
+    last = sorted(actor)[-1]
+    bias = jnp.zeros_like(actor[last]["bias"]).at[action].set(50.0)
+    actor[last] = {"bias": bias, "kernel": jnp.zeros_like(actor[last]["kernel"])}
+    return {"params": {**params["params"], "actor": actor}}
+
+
+def test_mixed_hardening_draws_each_episodes_attacker_and_applies_it():
+    # the shares of the attackers over many episodes: 0.5 learning / 0.3 frozen / 0.2 Gaussian,
+    # the frozen ones uniformly among the 3 of the population
+    who = np.asarray(adversary.attackers(jax.random.key(0), 20000, 3, 0.3, 0.2))
+    share = np.bincount(who, minlength=5) / who.size
+    assert np.allclose(share, [0.5, 0.1, 0.1, 0.1, 0.2], atol=0.015)
+    assert not np.any(np.asarray(adversary.attackers(jax.random.key(1), 100, 0, 0.0, 0.0)))
+    # the goals: where the environment's attacker is frozen director j, director j's choice;
+    # where it is the learning one, the learning one's
+    sc = Scenario().replace(attack_k=2.0, attack_target="all")
+    d_net = ppo.make_network(TINY)
+    base = d_net.init(jax.random.key(0), ppo.init_obs(sc))
+    live, one, two = (_peaked(d_net, base, a) for a in (1, 3, 4))
+    population = jax.tree_util.tree_map(lambda *x: jnp.stack(x), one, two)
+    clean = jnp.zeros((3, sc.max_avs) + ppo.init_obs(sc).shape[-2:])
+    mask = jnp.ones((3, sc.max_avs, 5), bool)
+    g = adversary.goals(jax.random.key(2), d_net, live, population, jnp.array([0, 1, 2]), clean,
+                        mask)
+    assert np.array_equal(np.asarray(g), np.repeat([[1], [3], [4]], sc.max_avs, axis=1))
+    # Gaussian episodes (share 1): the attacked AV sees Eq. 13's unbounded noise, not the box
+    sc = sc.replace(attack_target="second-straight")
+    cfg = PPOConfig(num_envs=3, num_steps=4, hidden=(8,), num_minibatches=1)
+    net = ppo.make_network(cfg)
+    runner_of = lambda key: ppo.RunnerState(base, None, None, None, None, None, key, 0)  # noqa: E731
+    reset, rollout = adversary.rollout_under(d_net, runner_of, gaussian_share=1.0)(cfg, net, sc)
+    runner = reset(jax.random.key(1), net.init(jax.random.key(2), ppo.init_obs(sc)), None)
+    _, rows0, _, who = runner.memory
+    assert np.all(np.asarray(who) == 1)  # P + 1 with no population
+    _, ro = jax.jit(rollout)(runner, sc)
+    scale = np.asarray((1.0,) + tuple(sc.obs_range))
+    clean = np.asarray(adversary.normalise(sc, rows0))
+    diff = (np.asarray(ro.traj.obs[0]) - clean) * scale
+    assert np.allclose(diff[:, [0, 2, 3, 4, 5]], 0.0, atol=1e-4)
+    present = clean[:, 1, :, 0] > 0
+    z = diff[:, 1, :, 1:][present] / (np.asarray(sc.attack_sigma) * 2.0)  # N(0, 1) if Eq. 13
+    assert np.mean(np.abs(z) > 1.0) > 0.15 and 0.6 < np.std(z) < 1.5
+    with pytest.raises(ValueError, match="needs a population"):
+        adversary.rollout_under(d_net, runner_of, population_share=0.5)
+
+
+def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_path):
+    from camappo.experiments.train import config_record
+
+    adv_dir = str(tmp_path / "adversary")  # a stand-in, as in the director test
+    shutil.copytree(victim, adv_dir, ignore=shutil.ignore_patterns("adversary"))
+    conf = json.load(open(os.path.join(adv_dir, "config.json")))
+    conf["train"]["algo"] = "adversary"
+    json.dump(conf, open(os.path.join(adv_dir, "config.json"), "w"))
+    mixed = TrainConfig(algo="atla", k_target=5.0, victim=victim, population=[adv_dir, adv_dir],
+                        population_share=0.25, gaussian_share=0.5)
+    out = str(tmp_path / "hardened")
+    rec = config_record(mixed, Scenario(), out)["train"]
+    assert rec["population"] == [os.path.relpath(adv_dir, out)] * 2
+    assert variant_of(mixed.to_dict()) == "hardening_round=1, population=2@0.25, gaussian_share=0.5"
+    os.makedirs(out)
+    json.dump(_as_json_record(mixed, out), open(os.path.join(out, "config.json"), "w"))
+    require_same_config(out, mixed, Scenario())  # the relative paths read back as the same
+    with pytest.raises(ScenarioError, match="gaussian_share: 0.5 in the run, 0.25 now"):
+        require_same_config(out, dataclasses.replace(mixed, gaussian_share=0.25), Scenario())
+    for kw, msg in [({"gaussian_share": 1.5}, r"gaussian_share=1.5 is invalid: allowed a "
+                                              r"probability in \[0, 1\]"),
+                    ({"population_share": 0.3}, "population_share=0.3 is invalid with 0 frozen"),
+                    ({"population": [adv_dir]}, "population_share=0.0 is invalid with 1 frozen"),
+                    ({"population": [adv_dir], "population_share": 0.7, "gaussian_share": 0.5},
+                     "allowed a sum <= 1")]:
+        with pytest.raises(ScenarioError, match=msg):
+            TrainConfig(algo="atla", k_target=5.0, victim=victim, **kw)
+    with pytest.raises(ScenarioError, match="gaussian_share=0.5 is invalid for algo='mappo'"):
+        TrainConfig(algo="mappo", gaussian_share=0.5)
+    # a population member that is no adversary is named by the field
+    with pytest.raises(ScenarioError, match="population='.*' is invalid: its algo is 'mappo'"):
+        config_from_args("atla", 5.0, victim=victim, population=[victim], population_share=0.5)
+
+
+def _as_json_record(cfg, run_dir):
+    from camappo.experiments.train import config_record
+
+    return json.loads(json.dumps(config_record(cfg, Scenario(), run_dir), default=list))

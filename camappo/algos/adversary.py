@@ -23,7 +23,11 @@ one ``camappo attack`` trained against the policy before this round) against the
 policy, then one PPO update of the policy on experience in which the attacked AVs see the
 director's perturbations (``rollout_under``). The policy keeps its network (memory included);
 the hardened run is a run directory like any other, to be attacked afresh (``camappo
-attack``) to measure it.
+attack``) to measure it. Mixed hardening (an option beyond ATLA; ``--population``,
+``--population-share``, ``--gaussian-share``): each episode of the policy's rollout is
+attacked by the learning director, by one of a population of frozen directors (the
+adversaries trained against earlier rounds, so that a round does not forget them), or by the
+paper's Gaussian noise.
 """
 
 from __future__ import annotations
@@ -142,39 +146,90 @@ def rollout_against(victim_net: ActorCritic, victim_params):
     return rollout_of
 
 
-def rollout_under(director_net: ActorCritic, director_init):
+def attackers(key, n_envs: int, population_size: int, population_share, gaussian_share):
+    """[E] int: who attacks each new episode under the mixed hardening: 0 the director that
+    learns beside the policy, 1..P one of the P frozen directors of the population (uniformly),
+    P + 1 the paper's Gaussian noise (Eq. 13); with probability ``gaussian_share`` Gaussian
+    noise, ``population_share`` a frozen director, the rest the learning director."""
+    k_kind, k_member = jax.random.split(key)
+    u = jax.random.uniform(k_kind, (n_envs,))
+    member = 1 + jax.random.randint(k_member, (n_envs,), 0, max(population_size, 1))
+    return jnp.where(u < gaussian_share, population_size + 1,
+                     jnp.where(u < gaussian_share + population_share, member, 0))
+
+
+def goals(key, director_net: ActorCritic, params, population, who, clean, mask):
+    """[E, A] the action each environment's director wants of each AV: sampled from the
+    learning director (``params``) where ``who`` [E] is 0, from frozen director ``who`` of the
+    stacked ``population`` (or None) where it is 1..P (the Gaussian episodes' goals are unused);
+    ``clean`` [E, A, N, 5] normalised, ``mask`` [E, A, 5] the possible actions."""
+    logits = masked_logits(director_net.apply(params, clean)[0], mask)
+    if population is not None:  # every frozen director's choice, then each environment's own
+        n_pop = jax.tree_util.tree_leaves(population)[0].shape[0]
+        frozen = jax.vmap(lambda p: director_net.apply(p, clean)[0])(population)
+        mine = frozen[jnp.clip(who - 1, 0, n_pop - 1), jnp.arange(clean.shape[0])]
+        logits = jnp.where(((who >= 1) & (who <= n_pop))[:, None, None],
+                           masked_logits(mine, mask), logits)
+    return jax.random.categorical(key, logits)
+
+
+def rollout_under(director_net: ActorCritic, director_init, population=None,
+                  population_share: float = 0.0, gaussian_share: float = 0.0):
     """``rollout_of`` for ``ppo.make_update``: the AVs' experience while the attacked AVs see
     the learned attack of a director whose runner (``RunnerState`` of its own PPO) travels in
-    ``RunnerState.memory`` with the clean physical rows and the fresh flags; ``director_init``
-    (key -> that runner) makes it at the reset. ``RunnerState.obs`` is the policy's input of
-    the last decision (its stack); the director samples a goal per attacked AV from the clean
-    observation and PGD pushes the current policy to it, exactly as in the evaluations. The
-    value after the rollout bootstraps on the clean next observation."""
+    ``RunnerState.memory`` with the clean physical rows, the fresh flags and each
+    environment's attacker (``attackers``); ``director_init`` (key -> that runner) makes it at
+    the reset. ``RunnerState.obs`` is the policy's input of the last decision (its stack); the
+    director samples a goal per attacked AV from the clean observation and PGD pushes the
+    current policy to it, exactly as in the evaluations. The value after the rollout
+    bootstraps on the clean next observation.
+
+    ``population``: the parameters of P frozen directors stacked on a leading axis (or None):
+    an episode is attacked by one of them with probability ``population_share`` (so the policy
+    keeps resisting the adversaries of earlier rounds), by the paper's Gaussian noise at the
+    same K with probability ``gaussian_share``, by the learning director otherwise."""
+    n_pop = 0 if population is None else jax.tree_util.tree_leaves(population)[0].shape[0]
+    if population_share and not n_pop:
+        raise ValueError("population_share > 0 needs a population")
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
         v_reset, v_step, v_mask = row_envs()
 
+        def draw(key):
+            return attackers(key, cfg.num_envs, n_pop, population_share, gaussian_share)
+
         def reset(key, params, opt_state) -> RunnerState:
             sc = training_scenario(cfg, env_params)
-            k_env, k_dir, k_run = jax.random.split(key, 3)
+            k_env, k_dir, k_who, k_run = jax.random.split(key, 4)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
-            memory = (director_init(k_dir), rows, jnp.ones((cfg.num_envs,), bool))
+            memory = (director_init(k_dir), rows, jnp.ones((cfg.num_envs,), bool), draw(k_who))
             return RunnerState(params, opt_state, env_state,
                                stacked(normalise(sc, rows), net.window),
                                v_mask(env_state, sc), env_state.env.traffic.present[:, :n_av],
                                k_run, jnp.zeros((), jnp.int32), memory)
 
+        def noisy_stack(sc, key, rows, attacked, stack, fresh):
+            def one(key, rows, attacked):
+                return attack.apply(rows, attack.noise(sc, key, rows, attacked, sc.attack_k))
+
+            seen = jax.vmap(one)(jax.random.split(key, rows.shape[0]), rows, attacked)
+            return advance_stack(stack, normalise(sc, seen), fresh)
+
         def rollout(runner: RunnerState, scenario: Scenario):
             sc = training_scenario(cfg, scenario)
 
             def env_step(r: RunnerState, _):
-                key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
-                director, rows, fresh = r.memory
-                d_logits, _ = director_net.apply(director.params, normalise(sc, rows))
-                goal = jax.random.categorical(k_goal, masked_logits(d_logits, r.mask))
-                obs = pushed_stack(sc, k_pgd, net, r.params, rows, r.env_state.env.attacked,
-                                   r.mask, goal, r.obs, fresh)
+                key, k_goal, k_pgd, k_noise, k_act, k_env, k_who = jax.random.split(r.key, 7)
+                director, rows, fresh, who = r.memory
+                goal = goals(k_goal, director_net, director.params, population, who,
+                             normalise(sc, rows), r.mask)
+                attacked = r.env_state.env.attacked
+                obs = pushed_stack(sc, k_pgd, net, r.params, rows, attacked, r.mask, goal,
+                                   r.obs, fresh)
+                if gaussian_share:
+                    obs = jnp.where((who == n_pop + 1)[:, None, None, None],
+                                    noisy_stack(sc, k_noise, rows, attacked, r.obs, fresh), obs)
                 logits, value = net.apply(r.params, obs)
                 logits = masked_logits(logits, r.mask)
                 action = jax.random.categorical(k_act, logits)
@@ -184,13 +239,14 @@ def rollout_under(director_net: ActorCritic, director_init):
                     r.params, advance_stack(obs, normalise(sc, info["final_obs"]), False))
                 t = transition(cfg, obs, r, action, logits, value, reward, done, info,
                                final_value)
+                who = jnp.where(done, draw(k_who), who)  # a new episode, a new attacker
                 r = r._replace(env_state=env_state, obs=obs, mask=info["action_mask"],
                                agent=env_state.env.traffic.present[:, :n_av], key=key,
-                               memory=(director, rows, done))
+                               memory=(director, rows, done, who))
                 return r, t
 
             runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
-            _, rows, fresh = runner.memory
+            _, rows, fresh, _ = runner.memory
             last = advance_stack(runner.obs, normalise(sc, rows), fresh)
             return runner, with_advantages(cfg, net, runner.params, traj, last)
 
@@ -209,12 +265,14 @@ def director_config(cfg: ppo.PPOConfig) -> ppo.PPOConfig:
 
 
 def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params,
-                     director_params=None):
+                     director_params=None, population=None, population_share: float = 0.0,
+                     gaussian_share: float = 0.0):
     """``ppo.make_update``'s (network, optimizer, init, update) for hardening the policy
     ``start_params`` (a network of ``cfg``): each update is one director update against the
     current policy, then one update of the policy under the director's attack. The director
     starts fresh, or from ``director_params`` (a trained adversary's, of ``director_config``'s
-    network; a fresh optimizer state).
+    network; a fresh optimizer state). ``population``, ``population_share``, ``gaussian_share``:
+    the mixed hardening of ``rollout_under`` (frozen directors of ``director_config``'s network).
     ``env_params``: the training scenario (its attack target and K set the director's box and
     whom it attacks). The director's runner lives in the policy runner's memory, so the
     checkpoints of the run hold both and resume both."""
@@ -231,17 +289,18 @@ def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params,
         return runner._replace(params=director_params, opt_state=d_tx.init(director_params))
 
     net, tx, v_init, v_update = ppo.make_update(cfg, env_params,
-                                                rollout_under(director_net, d_init))
+                                                rollout_under(director_net, d_init, population,
+                                                              population_share, gaussian_share))
 
     def init(key):
         runner = v_init(key)  # fresh network: replaced by the policy being hardened
         return runner._replace(params=start_params, opt_state=tx.init(start_params))
 
     def update(runner: RunnerState, scenario: Scenario):
-        director, rows, fresh = runner.memory
+        director, *rest = runner.memory
         director = director._replace(memory=(runner.params,) + director.memory[1:])
         director, d_metrics = d_update(director, scenario)
-        runner, metrics = v_update(runner._replace(memory=(director, rows, fresh)), scenario)
+        runner, metrics = v_update(runner._replace(memory=(director, *rest)), scenario)
         metrics.update({f"adversary_{name}": d_metrics[name]
                         for name in ("episode_return", "episode_success")})
         return runner, metrics

@@ -254,6 +254,11 @@ def variant_of(train: dict[str, Any]) -> str:
         options.append(f"hardening_round={train.get('hardening_round', 1)}")
         if train.get("director") is not None:
             options.append("director=trained")
+        if train.get("population"):
+            options.append(f"population={len(train['population'])}"
+                           f"@{_shown(train.get('population_share', 0.0))}")
+        if train.get("gaussian_share"):
+            options.append(f"gaussian_share={_shown(train['gaussian_share'])}")
     return ", ".join(options)
 
 
@@ -346,6 +351,7 @@ def _settings(train: dict[str, Any]) -> dict[str, Any]:
     for name in ("seed", "ppo", "acktr", "curriculum", "victim", "scenario"):
         top.pop(name, None)
     top["director"] = top.get("director") is not None  # seeded or not; the path is per seed
+    top["population"] = len(top.get("population") or ())  # its paths are per seed too
     learner = dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())
     learner.update(train.get("acktr" if acktr else "ppo") or {})
     # Scenario's field names are its own (none is a learner's or TrainConfig's)

@@ -102,6 +102,17 @@ class TrainConfig:
     adversary (``camappo attack``'s ``VICTIM/adversary/<target>_k<K>``) whose director the
     hardening's director starts from, so that the policy meets a strong adversary from its
     first update. Recorded relative to the run directory, like ``victim``."""
+    population: tuple[str, ...] = ()
+    """atla only, an option beyond ATLA (mixed hardening): run directories of learned
+    adversaries (e.g. those ``camappo attack`` trained against the earlier rounds) kept frozen;
+    an episode of the policy's rollout is attacked by one of them (uniformly) with probability
+    ``population_share``. Recorded relative to the run directory, like ``victim``."""
+    population_share: float = 0.0
+    """atla only: the probability that an episode's attacker is a frozen director of
+    ``population`` rather than the director learning beside the policy (0: ATLA)."""
+    gaussian_share: float = 0.0
+    """atla only: the probability that an episode is attacked by the paper's Gaussian noise
+    (Eq. 13) at K = k_target instead of a director, on the same AVs (0: ATLA)."""
     hardening_round: int = 0
     """atla only, derived from the victim when left 0: 1 for a hardened plain run, 1 + the
     victim's round for a hardened atla run (summaries never average two rounds)."""
@@ -137,6 +148,22 @@ class TrainConfig:
         if self.director is not None and self.algo != "atla":
             raise ScenarioError(f"director={self.director!r} is invalid for algo={self.algo!r}: "
                                 "only atla starts its director from a trained one; allowed None")
+        object.__setattr__(self, "population", tuple(self.population))
+        for name in ("population_share", "gaussian_share"):
+            v = getattr(self, name)
+            if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)
+                    or not 0 <= v <= 1):
+                raise ScenarioError(f"{name}={v!r} is invalid: allowed a probability in [0, 1]")
+            if v and self.algo != "atla":
+                raise ScenarioError(f"{name}={v!r} is invalid for algo={self.algo!r}: only atla "
+                                    "mixes attackers; allowed 0")
+        if self.population_share + self.gaussian_share > 1:
+            raise ScenarioError(f"population_share={self.population_share!r} + gaussian_share="
+                                f"{self.gaussian_share!r} is invalid: allowed a sum <= 1")
+        if bool(self.population) != bool(self.population_share):
+            raise ScenarioError(f"population_share={self.population_share!r} is invalid with "
+                                f"{len(self.population)} frozen directors in population: "
+                                "allowed > 0 with a population, 0 without")
         require_ints(self, ("seed", "hardening_round"), minimum=0)
         if self.algo != "atla" and self.hardening_round:
             raise ScenarioError(f"hardening_round={self.hardening_round!r} is invalid for "
@@ -177,8 +204,14 @@ class TrainConfig:
                 raise ScenarioError(f"{', '.join(differ)} is invalid for algo='atla': the "
                                     "hardened policy keeps the victim's network")
             attacked = _training_scenario(self, scenario, float(self.k_target))
-            return make_atla_update(self.ppo, attacked, victim_params,
-                                    None if self.director is None else load_director(self))
+            population = None
+            if self.population:  # one pytree, the directors stacked on a leading axis
+                members = [load_director(self, path, "population") for path in self.population]
+                population = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *members)
+            return make_atla_update(
+                self.ppo, attacked, victim_params,
+                None if self.director is None else load_director(self), population,
+                self.population_share, self.gaussian_share)
         return ppo.make_update(self.ppo, scenario)
 
     def to_dict(self) -> dict[str, Any]:
@@ -196,7 +229,8 @@ CURRICULUM_FIELDS = ("k0", "k_step", "test_every", "test_episodes", "test_av_cou
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
                      overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
                      curriculum=(), victim: str | None = None,
-                     director: str | None = None) -> TrainConfig:
+                     director: str | None = None, population=(), population_share: float = 0.0,
+                     gaussian_share: float = 0.0) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
     Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
@@ -212,7 +246,8 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         raise ScenarioError(f"curriculum settings are invalid for algo={algo!r}: only ca-mappo "
                             "has a curriculum")
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
-                       victim=victim, director=director,
+                       victim=victim, director=director, population=tuple(population),
+                       population_share=population_share, gaussian_share=gaussian_share,
                        **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
     if algo == "atla":  # the network of the policy it hardens
         conf = load_policy(victim)[2]
@@ -237,26 +272,30 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     cfg = dataclasses.replace(base, **{field: dataclasses.replace(learner, **over)})
     if cfg.director is not None:
         load_director(cfg)  # a missing or unfit director fails here, not after the compile
+    for path in cfg.population:
+        load_director(cfg, path, "population")
     return cfg
 
 
-def load_director(cfg: TrainConfig):
-    """The parameters of ``cfg.director``'s adversary, checked to fit atla's director."""
+def load_director(cfg: TrainConfig, path: str | None = None, field: str = "director"):
+    """The parameters of the adversary in ``path`` (default ``cfg.director``), checked to fit
+    atla's director; errors name ``field``."""
     from camappo.algos.adversary import director_config
 
+    path = cfg.director if path is None else path
     try:
-        net, params, conf = load_policy(cfg.director)
+        net, params, conf = load_policy(path)
     except CheckpointError as err:
-        raise ScenarioError(f"director={cfg.director!r} is invalid: {err}") from None
+        raise ScenarioError(f"{field}={path!r} is invalid: {err}") from None
     if conf["train"]["algo"] != "adversary":
-        raise ScenarioError(f"director={cfg.director!r} is invalid: its algo is "
+        raise ScenarioError(f"{field}={path!r} is invalid: its algo is "
                             f"{conf['train']['algo']!r}; allowed: a learned adversary's run "
                             "directory (camappo attack RUN_DIR writes RUN_DIR/adversary/...)")
     want = make_network(director_config(cfg.ppo))
     differ = [f"{n}={getattr(net, n)!r} (atla's director: {getattr(want, n)!r})"
               for n in NETWORK_FIELDS if _as_json(getattr(net, n)) != _as_json(getattr(want, n))]
     if differ:
-        raise ScenarioError(f"director={cfg.director!r} is invalid: {', '.join(differ)}")
+        raise ScenarioError(f"{field}={path!r} is invalid: {', '.join(differ)}")
     return params
 
 
@@ -474,13 +513,24 @@ def config_record(cfg: TrainConfig, scenario: Scenario, run_dir: str | None = No
     """What ``config.json`` of ``run_dir`` holds for ``cfg`` trained in ``scenario`` (the
     paths of the victim and the director relative to ``run_dir``)."""
     train = cfg.to_dict()
-    for name in RUN_PATHS:
-        if train[name] is not None and run_dir is not None:
-            train[name] = os.path.relpath(os.path.abspath(train[name]), os.path.abspath(run_dir))
+    if run_dir is not None:
+        for name in RUN_PATHS:
+            train[name] = _each_path(
+                train[name],
+                lambda p: os.path.relpath(os.path.abspath(p), os.path.abspath(run_dir)))
     return {"train": train, "scenario": dataclasses.asdict(scenario)}
 
 
-RUN_PATHS = ("victim", "director")  # TrainConfig fields naming other run directories
+RUN_PATHS = ("victim", "director", "population")  # fields naming other run directories
+
+
+def _each_path(value, fn):
+    """``fn`` applied to a RUN_PATHS value: a path, a list of paths, or None."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)):
+        return [fn(p) for p in value]
+    return fn(value)
 
 
 def recorded_path(run_dir: str, path: str) -> str:
@@ -521,14 +571,13 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
             train[learner] = {**defaults["train"][learner], **stored["train"][learner]}
         stored = {"train": train, "scenario": {**defaults["scenario"], **stored["scenario"]}}
         for name in RUN_PATHS:  # the same run directory, however the path was written
-            if train.get(name) is not None:
-                train[name] = recorded_path(run_dir, train[name])
+            train[name] = _each_path(train.get(name), lambda p: recorded_path(run_dir, p))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is corrupt: {err!r}") from None
     wanted = _as_json(config_record(cfg, scenario))
     for name in RUN_PATHS:
-        if getattr(cfg, name) is not None:
-            wanted["train"][name] = os.path.normpath(os.path.abspath(getattr(cfg, name)))
+        wanted["train"][name] = _each_path(getattr(cfg, name),
+                                           lambda p: os.path.normpath(os.path.abspath(p)))
     diff = _differences(stored, wanted)
     if diff:
         shown = "; ".join(diff[:5]) + (f"; and {len(diff) - 5} more" if len(diff) > 5 else "")
