@@ -315,6 +315,9 @@ def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_pa
                      "allowed a sum <= 1")]:
         with pytest.raises(ScenarioError, match=msg):
             TrainConfig(algo="atla", k_target=5.0, victim=victim, **kw)
+    with pytest.raises(ScenarioError, match="population='d' is invalid: allowed a list"):
+        TrainConfig(algo="atla", k_target=5.0, victim=victim, population="d",
+                    population_share=0.5)
     with pytest.raises(ScenarioError, match="gaussian_share=0.5 is invalid for algo='mappo'"):
         TrainConfig(algo="mappo", gaussian_share=0.5)
     # a population member that is no adversary is named by the field

@@ -148,6 +148,9 @@ class TrainConfig:
         if self.director is not None and self.algo != "atla":
             raise ScenarioError(f"director={self.director!r} is invalid for algo={self.algo!r}: "
                                 "only atla starts its director from a trained one; allowed None")
+        if isinstance(self.population, str):  # tuple() would split it into characters
+            raise ScenarioError(f"population={self.population!r} is invalid: allowed a list of "
+                                "run directories")
         object.__setattr__(self, "population", tuple(self.population))
         for name in ("population_share", "gaussian_share"):
             v = getattr(self, name)
