@@ -291,3 +291,10 @@ def test_summaries_name_the_settings_every_run_of_a_row_shares():
     assert shared_settings(runs) == [
         "- atla (K_target 5), trained vs all-or-none, obs_stack=4, hardening_round=1: "
         "learning_rate=0.0002"]
+    # a mixed round's label names its population's share: not repeated in the settings
+    mixed = {**atla, "population": ["a", "b"], "population_share": 0.3}
+    label = "obs_stack=4, hardening_round=1, population=2@0.3"
+    runs = [(mixed, [{"algo": "atla", "k_target": 5.0, "train_attack": "all-or-none",
+                      "variant": label}])]
+    assert shared_settings(runs) == [
+        f"- atla (K_target 5), trained vs all-or-none, {label}: learning_rate=0.0002"]

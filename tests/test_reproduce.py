@@ -492,6 +492,33 @@ def test_a_method_option_makes_another_learner_in_summary_and_tables(tmp_path):
                         "1.00 (—) | 0.10 (—) |")
 
 
+def test_table_5_lists_hardened_runs_after_the_four_algorithms(tmp_path):
+    from camappo.experiments.report import tables_lines
+    from camappo.experiments.summary import rows_of
+
+    rows = []
+    for name, algo, success in (("ca_s0", "ca-mappo", 0.8), ("atla_s0", "atla", 0.6)):
+        run = tmp_path / name
+        run.mkdir()
+        train = {"algo": algo, "k_target": 5.0, "seed": 0, "train_attack": "all-or-none",
+                 "ppo": {}, **({"hardening_round": 2} if algo == "atla" else {})}
+        (run / "config.json").write_text(json.dumps({"train": train}))
+        evaluation = {"k": 5.0, "policy": "sample", "results": {"ideal": {
+            "episodes": 10, "success_rate": success, "avg_speed": 20.0, "avg_reward": 1.0,
+            "collision_rate": 1 - success, "episode_length": 100.0}}}
+        rows += rows_of(str(run), evaluation)
+    lines = "\n".join(tables_lines(rows, {})).splitlines()
+    assert lines[0] == ("## Table 5: the four algorithms at K = 5, and hardened runs (actions "
+                        "sampled from the policy)")
+    body = [line for line in lines if line.startswith("| ") and "ideal" in line]
+    assert [line.split(" | ")[0] for line in body] == [
+        "| ca-mappo (K_target 5), trained vs all-or-none",
+        "| atla (K_target 5), trained vs all-or-none, hardening_round=2"]
+    assert body[1].split(" | ")[3].startswith("0.60")
+    # without hardened runs the title is the paper's
+    assert tables_lines(rows[:1], {})[0].startswith("## Table 5: the four algorithms at K = 5 (")
+
+
 def test_learning_curves_keep_a_method_option_apart(tmp_path):
     from camappo.experiments.report import curves, plot_curves
 

@@ -37,6 +37,8 @@ from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
 from camappo.util import atomic_write_text
 
+PAPER_ALGOS = ("mappo", "maacktr", "ad-mappo", "ca-mappo")  # the paper's four, in its order
+
 PAPER_TABLES = {"table2_k1": 1.0, "table3_k1": 1.0, "table4_k3": 3.0, "table5_k5": 5.0}
 CELLS = ("Cells: mean over seeds ± the 95% Student-t interval across seeds (\"—\" where one "
          "seed gives no spread), then the paper's number.")
@@ -426,8 +428,12 @@ def tables_lines(rows, paper: dict[str, Any], ceiling: dict[str, Any] | None = N
             if name == "table2_k1" or k not in ks:
                 continue
             algos = [("mappo", None), ("maacktr", None), ("ad-mappo", k), ("ca-mappo", k)]
-            lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}" + suffix, "",
-                      table(rows, k, algos, paper.get(name, {}), policy, ceiling), ""]
+            extra = [(a, kt) for a in ALGO_ORDER if a not in PAPER_ALGOS  # hardened runs
+                     for kt in sorted({r["k_target"] for r in rows if r["algo"] == a},
+                                      key=lambda v: v or 0)]
+            more = ", and hardened runs" if extra else ""
+            lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}{more}" + suffix, "",
+                      table(rows, k, algos + extra, paper.get(name, {}), policy, ceiling), ""]
         for k in ks:
             if k not in PAPER_TABLES.values():
                 algos = [(a, kt) for a in ALGO_ORDER for kt in sorted(
