@@ -191,19 +191,23 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
     n_pop = 0 if population is None else jax.tree_util.tree_leaves(population)[0].shape[0]
     if population_share and not n_pop:
         raise ValueError("population_share > 0 needs a population")
+    mixed = bool(n_pop or gaussian_share)  # off: plain ATLA, its keys and cost as they were
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
         v_reset, v_step, v_mask = row_envs()
 
-        def draw(key):
-            return attackers(key, cfg.num_envs, n_pop, population_share, gaussian_share)
+        def draw(key):  # the mix's keys are folded off the others, so plain ATLA's stay
+            if not mixed:
+                return jnp.zeros((cfg.num_envs,), jnp.int32)
+            return attackers(jax.random.fold_in(key, 1), cfg.num_envs, n_pop, population_share,
+                             gaussian_share)
 
         def reset(key, params, opt_state) -> RunnerState:
             sc = training_scenario(cfg, env_params)
-            k_env, k_dir, k_who, k_run = jax.random.split(key, 4)
+            k_env, k_dir, k_run = jax.random.split(key, 3)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
-            memory = (director_init(k_dir), rows, jnp.ones((cfg.num_envs,), bool), draw(k_who))
+            memory = (director_init(k_dir), rows, jnp.ones((cfg.num_envs,), bool), draw(k_run))
             return RunnerState(params, opt_state, env_state,
                                stacked(normalise(sc, rows), net.window),
                                v_mask(env_state, sc), env_state.env.traffic.present[:, :n_av],
@@ -220,7 +224,7 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
             sc = training_scenario(cfg, scenario)
 
             def env_step(r: RunnerState, _):
-                key, k_goal, k_pgd, k_noise, k_act, k_env, k_who = jax.random.split(r.key, 7)
+                key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
                 director, rows, fresh, who = r.memory
                 goal = goals(k_goal, director_net, director.params, population, who,
                              normalise(sc, rows), r.mask)
@@ -228,8 +232,9 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
                 obs = pushed_stack(sc, k_pgd, net, r.params, rows, attacked, r.mask, goal,
                                    r.obs, fresh)
                 if gaussian_share:
-                    obs = jnp.where((who == n_pop + 1)[:, None, None, None],
-                                    noisy_stack(sc, k_noise, rows, attacked, r.obs, fresh), obs)
+                    noisy = noisy_stack(sc, jax.random.fold_in(k_pgd, 1), rows, attacked,
+                                        r.obs, fresh)  # PGD ran there too: per-environment
+                    obs = jnp.where((who == n_pop + 1)[:, None, None, None], noisy, obs)
                 logits, value = net.apply(r.params, obs)
                 logits = masked_logits(logits, r.mask)
                 action = jax.random.categorical(k_act, logits)
@@ -239,7 +244,7 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
                     r.params, advance_stack(obs, normalise(sc, info["final_obs"]), False))
                 t = transition(cfg, obs, r, action, logits, value, reward, done, info,
                                final_value)
-                who = jnp.where(done, draw(k_who), who)  # a new episode, a new attacker
+                who = jnp.where(done, draw(k_env), who)  # a new episode, a new attacker
                 r = r._replace(env_state=env_state, obs=obs, mask=info["action_mask"],
                                agent=env_state.env.traffic.present[:, :n_av], key=key,
                                memory=(director, rows, done, who))
