@@ -109,8 +109,6 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     with pytest.raises(ScenarioError, match="obs_stack=0"):
         ppo.PPOConfig(obs_stack=0)
     assert ppo.PPOConfig(obs_stack=2, distill_decisions=10).distill_decisions == 10
-    with pytest.raises(ScenarioError, match="smooth_coef=0.5 is invalid with obs_stack=2"):
-        ppo.PPOConfig(obs_stack=2, smooth_coef=0.5)
     with pytest.raises(ScenarioError, match="obs_stack=2 is invalid for algo='adversary'"):
         config_from_args("adversary", 5.0, overrides=["obs_stack=2"], victim="somewhere")
     assert variant_of({"algo": "ca-mappo", "ppo": {"obs_stack": 4}}) == "obs_stack=4"
@@ -126,6 +124,43 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     assert ppo.PPOConfig(obs_stack=4, obs_stride=2).window == 7
     assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 4, "obs_stride": 2}}) == \
         "obs_stack=4, obs_stride=2"
+
+
+def test_smoothness_regulariser_perturbs_the_newest_frame_of_a_stack():
+    """With memory SA-PPO's penalty perturbs the newest frame alone: a policy that reads only
+    the older frame is untouched (penalty exactly 0), one that reads only the newest gets the
+    memoryless penalty of that frame (the same search, the same key), and the option trains."""
+    from camappo.algos.actor_critic import ActorCritic
+    from camappo.envs import merge
+    from camappo.sim.observation import normalise
+
+    sc = Scenario()
+    n = sc.obs_vehicles
+    keys = jax.random.split(jax.random.key(5), 6)
+    frames = [jnp.stack([normalise(sc, merge.physical_rows(merge.reset_state(k, sc), None, sc))
+                         for k in ks]) for ks in (keys[:3], keys[3:])]  # 2 x [3, A, N, 5]
+    obs = jnp.concatenate(frames, axis=-2)  # [3, A, 2N, 5]: older frame, newest frame
+    mask = jnp.stack([merge.action_mask(merge.reset_state(k, sc), sc) for k in keys[3:]])
+    w = (frames[1][..., 0, 0] > 0).astype(jnp.float32)
+    net = ActorCritic((32,))
+    params = jax.tree_util.tree_map(lambda x: 6.0 * x, net.init(jax.random.key(1), obs[0, :, :n]))
+    reads = {"older": lambda o: net.apply(params, o[..., :n, :])[0],
+             "newest": lambda o: net.apply(params, o[..., n:, :])[0]}
+    penalty = {name: float(ppo.smoothness_penalty(
+        sc, f, obs, jnp.where(mask, f(obs), -1e9), mask, w, jax.random.key(0), 3.0))
+        for name, f in reads.items()}
+    memoryless = lambda o: net.apply(params, o)[0]  # noqa: E731
+    alone = float(ppo.smoothness_penalty(sc, memoryless, frames[1], jnp.where(
+        mask, memoryless(frames[1]), -1e9), mask, w, jax.random.key(0), 3.0))
+    assert penalty["older"] == 0.0
+    assert alone > 1e-4 and penalty["newest"] == pytest.approx(alone, rel=1e-5)
+
+    cfg = ppo.PPOConfig(num_envs=4, num_steps=8, total_env_steps=4 * 8 * 2, num_minibatches=2,
+                        update_epochs=1, hidden=(16,), smooth_coef=1.0, smooth_k=2.0,
+                        obs_stack=2)
+    _, _, init, update = ppo.make_update(cfg, sc)
+    _, m = update(init(jax.random.key(0)), sc)
+    assert np.isfinite(float(m["smoothness"])) and float(m["smoothness"]) > 0
 
 
 def test_a_strided_network_reads_every_strideth_frame_of_its_window():

@@ -95,7 +95,8 @@ class PPOConfig(RolloutConfig):
     the paper): the KL between the policy on each observation and on its worst perturbation
     within the attack box K = ``smooth_k`` (found by the MAD attack's projected gradient
     steps, ``Scenario.attack_steps``), so that no perturbation in the box moves the policy
-    much."""
+    much. With memory (``obs_stack``) the newest frame is perturbed against the policy's view of
+    the whole stack, as the mad attack does at evaluation."""
     smooth_k: float = 5.0
     """Noise intensity K of the box of the smoothness regulariser (eps = K sigma per feature)."""
     distill_decisions: int = 0
@@ -126,9 +127,6 @@ class PPOConfig(RolloutConfig):
         if not 0.0 < self.ent_anneal_frac <= 1.0:
             raise ScenarioError(f"ent_anneal_frac={self.ent_anneal_frac!r} is invalid: allowed "
                                 "0 < ent_anneal_frac <= 1 (a share of training)")
-        if self.window > 1 and self.smooth_coef != 0.0:  # it perturbs one observation
-            raise ScenarioError(f"smooth_coef={self.smooth_coef!r} is invalid with "
-                                f"obs_stack={self.obs_stack}: allowed 0.0 (off)")
 
     def entropy_weight(self, update):
         """The entropy bonus weight at ``update`` (0-based) of ``num_updates``."""
@@ -157,23 +155,25 @@ def huber_value_loss(value, target, delta, weight):
 def smoothness_penalty(sc: Scenario, logits_of, obs, logits, mask, weight, key, k: float):
     """SA-PPO's regulariser: mean over present AVs of KL(pi(s) || pi(s + delta)), delta the MAD
     attack's worst perturbation within K sigma of each AV's normalised observation ``obs``
-    [..., A, N, 5]. ``logits``: the policy's masked logits on ``obs`` (the loss's, so the clean
-    side costs no second forward pass); ``logits_of``: the policy's raw logits of a normalised
-    observation. The perturbation is searched on the observation in physical units
-    (``attack.pgd``) and is a constant for the gradient."""
+    [..., A, N, 5] (a policy with memory: its input [..., A, W * N, 5], of which the newest N
+    rows are perturbed and the older frames kept). ``logits``: the policy's masked logits on
+    ``obs`` (the loss's, so the clean side costs no second forward pass); ``logits_of``: the
+    policy's raw logits of a normalised input. The perturbation is searched on the observation
+    in physical units (``attack.pgd``) and is a constant for the gradient."""
     scale = jnp.asarray((1.0,) + tuple(sc.obs_range), obs.dtype)
     lead = obs.shape[:-3]
     flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
     keys = jax.random.split(key, int(np.prod(lead)) if lead else 1)
+    n = sc.obs_vehicles
 
-    def one(key, o, lg, m):  # one environment's decision: o [A, N, 5] normalised
-        phys = o * scale
-        present = o[:, 0, 0] > 0
+    def one(key, o, lg, m):  # one environment's decision: o [A, W * N, 5] normalised
+        past, phys = o[:, :-n], o[:, -n:] * scale
+        present = phys[:, 0, 0] > 0
+        view = lambda x: jnp.concatenate([past, normalise(sc, x)], axis=-2)  # noqa: E731
         clean = jax.lax.stop_gradient(lg)
-        f = lambda x: attack.kl(clean, masked_logits(logits_of(normalise(sc, x)), m), m)  # noqa: E731
+        f = lambda x: attack.kl(clean, masked_logits(logits_of(view(x)), m), m)  # noqa: E731
         delta = jax.lax.stop_gradient(attack.pgd(sc, key, phys, present, k, f, sc.attack_steps))
-        attacked = normalise(sc, attack.apply(phys, delta))
-        return attack.kl(lg, masked_logits(logits_of(attacked), m), m)
+        return attack.kl(lg, masked_logits(logits_of(view(attack.apply(phys, delta))), m), m)
 
     kls = jax.vmap(one)(keys, flat(obs), flat(logits), flat(mask))  # [M, A]
     return weighted_mean(kls, flat(weight))
