@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--gaussian-share", type=float, default=0.0, metavar="P",
                          help="atla: probability that an episode is attacked by the paper's "
                               "Gaussian noise at --k-target instead of a director (default 0)")
+    p_train.add_argument("--gaussian-every-av", action="store_true",
+                         help="atla: the --gaussian-share episodes perturb every AV's "
+                              "observation, not only the --train-attack target's")
     p_train.add_argument("--seed", type=int, default=0)
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
@@ -244,7 +247,8 @@ def _train(args) -> int:
                            director=os.path.abspath(args.director) if args.director else None,
                            population=[os.path.abspath(p) for p in args.population],
                            population_share=args.population_share,
-                           gaussian_share=args.gaussian_share)
+                           gaussian_share=args.gaussian_share,
+                           gaussian_every_av=args.gaussian_every_av)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "

@@ -284,6 +284,19 @@ def test_mixed_hardening_draws_each_episodes_attacker_and_applies_it():
     present = clean[:, 1, :, 0] > 0
     z = diff[:, 1, :, 1:][present] / (np.asarray(sc.attack_sigma) * 2.0)  # N(0, 1) if Eq. 13
     assert np.mean(np.abs(z) > 1.0) > 0.15 and 0.6 < np.std(z) < 1.5
+    # gaussian_every_av: the same episodes, and every present AV's rows carry Eq. 13's noise
+    reset, rollout = adversary.rollout_under(d_net, runner_of, gaussian_share=1.0,
+                                             gaussian_every_av=True)(cfg, net, sc)
+    runner = reset(jax.random.key(1), net.init(jax.random.key(2), ppo.init_obs(sc)), None)
+    _, ro = jax.jit(rollout)(runner, sc)
+    diff = (np.asarray(ro.traj.obs[0]) - clean) * scale
+    avs = np.asarray(runner.agent)  # [E, A] present AVs
+    assert avs.sum() > 3  # more AVs than the one the training target names
+    present = (clean[..., 0] > 0) & avs[..., None]
+    z = diff[..., 1:][present] / (np.asarray(sc.attack_sigma) * 2.0)
+    assert np.mean(np.abs(z) > 1.0) > 0.15 and 0.6 < np.std(z) < 1.5
+    assert np.all(np.any(np.abs(diff[..., 1:][present]) > 1e-6, axis=-1))  # each AV's each row
+    assert np.allclose(diff[..., 0], 0.0) and np.allclose(diff[~avs], 0.0, atol=1e-4)
     with pytest.raises(ValueError, match="needs a population"):
         adversary.rollout_under(d_net, runner_of, population_share=0.5)
 
@@ -302,6 +315,8 @@ def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_pa
     rec = config_record(mixed, Scenario(), out)["train"]
     assert rec["population"] == [os.path.relpath(adv_dir, out)] * 2
     assert variant_of(mixed.to_dict()) == "hardening_round=1, population=2@0.25, gaussian_share=0.5"
+    assert variant_of(dataclasses.replace(mixed, gaussian_every_av=True).to_dict()) == (
+        "hardening_round=1, population=2@0.25, gaussian_share=0.5 on every AV")
     os.makedirs(out)
     json.dump(_as_json_record(mixed, out), open(os.path.join(out, "config.json"), "w"))
     require_same_config(out, mixed, Scenario())  # the relative paths read back as the same
@@ -312,7 +327,11 @@ def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_pa
                     ({"population_share": 0.3}, "population_share=0.3 is invalid with 0 frozen"),
                     ({"population": [adv_dir]}, "population_share=0.0 is invalid with 1 frozen"),
                     ({"population": [adv_dir], "population_share": 0.7, "gaussian_share": 0.5},
-                     "allowed a sum <= 1")]:
+                     "allowed a sum <= 1"),
+                    ({"gaussian_every_av": True}, "gaussian_every_av=True is invalid with "
+                                                  "gaussian_share=0"),
+                    ({"gaussian_every_av": "yes", "gaussian_share": 0.5},
+                     "gaussian_every_av='yes' is invalid: allowed true or false")]:
         with pytest.raises(ScenarioError, match=msg):
             TrainConfig(algo="atla", k_target=5.0, victim=victim, **kw)
     with pytest.raises(ScenarioError, match="population='d' is invalid: allowed a list"):

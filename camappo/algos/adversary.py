@@ -174,7 +174,8 @@ def goals(key, director_net: ActorCritic, params, population, who, clean, mask):
 
 
 def rollout_under(director_net: ActorCritic, director_init, population=None,
-                  population_share: float = 0.0, gaussian_share: float = 0.0):
+                  population_share: float = 0.0, gaussian_share: float = 0.0,
+                  gaussian_every_av: bool = False):
     """``rollout_of`` for ``ppo.make_update``: the AVs' experience while the attacked AVs see
     the learned attack of a director whose runner (``RunnerState`` of its own PPO) travels in
     ``RunnerState.memory`` with the clean physical rows, the fresh flags and each
@@ -187,7 +188,9 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
     ``population``: the parameters of P frozen directors stacked on a leading axis (or None):
     an episode is attacked by one of them with probability ``population_share`` (so the policy
     keeps resisting the adversaries of earlier rounds), by the paper's Gaussian noise at the
-    same K with probability ``gaussian_share``, by the learning director otherwise."""
+    same K with probability ``gaussian_share``, by the learning director otherwise. The
+    Gaussian episodes perturb the attacked AVs, or every AV with ``gaussian_every_av`` (the
+    directors keep the training target: one straight AV, say, while the noise falls on all)."""
     n_pop = 0 if population is None else jax.tree_util.tree_leaves(population)[0].shape[0]
     if population_share and not n_pop:
         raise ValueError("population_share > 0 needs a population")
@@ -232,7 +235,8 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
                 obs = pushed_stack(sc, k_pgd, net, r.params, rows, attacked, r.mask, goal,
                                    r.obs, fresh)
                 if gaussian_share:
-                    noisy = noisy_stack(sc, jax.random.fold_in(k_pgd, 1), rows, attacked,
+                    noisy = noisy_stack(sc, jax.random.fold_in(k_pgd, 1), rows,
+                                        r.agent if gaussian_every_av else attacked,
                                         r.obs, fresh)  # PGD ran there too: per-environment
                     obs = jnp.where((who == n_pop + 1)[:, None, None, None], noisy, obs)
                 logits, value = net.apply(r.params, obs)
@@ -271,13 +275,13 @@ def director_config(cfg: ppo.PPOConfig) -> ppo.PPOConfig:
 
 def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params,
                      director_params=None, population=None, population_share: float = 0.0,
-                     gaussian_share: float = 0.0):
+                     gaussian_share: float = 0.0, gaussian_every_av: bool = False):
     """``ppo.make_update``'s (network, optimizer, init, update) for hardening the policy
     ``start_params`` (a network of ``cfg``): each update is one director update against the
     current policy, then one update of the policy under the director's attack. The director
     starts fresh, or from ``director_params`` (a trained adversary's, of ``director_config``'s
-    network; a fresh optimizer state). ``population``, ``population_share``, ``gaussian_share``:
-    the mixed hardening of ``rollout_under`` (frozen directors of ``director_config``'s network).
+    network; a fresh optimizer state). ``population``, ``population_share``, ``gaussian_share``,
+    ``gaussian_every_av``: the mixed hardening of ``rollout_under`` (frozen directors of ``director_config``'s network).
     ``env_params``: the training scenario (its attack target and K set the director's box and
     whom it attacks). The director's runner lives in the policy runner's memory, so the
     checkpoints of the run hold both and resume both."""
@@ -295,7 +299,8 @@ def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params,
 
     net, tx, v_init, v_update = ppo.make_update(cfg, env_params,
                                                 rollout_under(director_net, d_init, population,
-                                                              population_share, gaussian_share))
+                                                              population_share, gaussian_share,
+                                                              gaussian_every_av))
 
     def init(key):
         runner = v_init(key)  # fresh network: replaced by the policy being hardened

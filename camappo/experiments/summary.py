@@ -258,7 +258,8 @@ def variant_of(train: dict[str, Any]) -> str:
             options.append(f"population={len(train['population'])}"
                            f"@{_shown(train.get('population_share', 0.0))}")
         if train.get("gaussian_share"):
-            options.append(f"gaussian_share={_shown(train['gaussian_share'])}")
+            options.append(f"gaussian_share={_shown(train['gaussian_share'])}"
+                           + (" on every AV" if train.get("gaussian_every_av") else ""))
     return ", ".join(options)
 
 

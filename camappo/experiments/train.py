@@ -113,6 +113,10 @@ class TrainConfig:
     gaussian_share: float = 0.0
     """atla only: the probability that an episode is attacked by the paper's Gaussian noise
     (Eq. 13) at K = k_target instead of a director, on the same AVs (0: ATLA)."""
+    gaussian_every_av: bool = False
+    """atla only, an option beyond ATLA: the Gaussian episodes of ``gaussian_share`` perturb
+    every AV's observation instead of the training attack's target, while the directors keep
+    that target (e.g. one straight AV): one round hardens against both test conditions."""
     hardening_round: int = 0
     """atla only, derived from the victim when left 0: 1 for a hardened plain run, 1 + the
     victim's round for a hardened atla run (summaries never average two rounds)."""
@@ -160,6 +164,12 @@ class TrainConfig:
             if v and self.algo != "atla":
                 raise ScenarioError(f"{name}={v!r} is invalid for algo={self.algo!r}: only atla "
                                     "mixes attackers; allowed 0")
+        if not isinstance(self.gaussian_every_av, bool):
+            raise ScenarioError(f"gaussian_every_av={self.gaussian_every_av!r} is invalid: "
+                                "allowed true or false")
+        if self.gaussian_every_av and not self.gaussian_share:
+            raise ScenarioError("gaussian_every_av=True is invalid with gaussian_share=0: "
+                                "allowed only with Gaussian episodes (gaussian_share > 0)")
         if self.population_share + self.gaussian_share > 1:
             raise ScenarioError(f"population_share={self.population_share!r} + gaussian_share="
                                 f"{self.gaussian_share!r} is invalid: allowed a sum <= 1")
@@ -214,7 +224,7 @@ class TrainConfig:
             return make_atla_update(
                 self.ppo, attacked, victim_params,
                 None if self.director is None else load_director(self), population,
-                self.population_share, self.gaussian_share)
+                self.population_share, self.gaussian_share, self.gaussian_every_av)
         return ppo.make_update(self.ppo, scenario)
 
     def to_dict(self) -> dict[str, Any]:
@@ -233,7 +243,7 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
                      overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
                      curriculum=(), victim: str | None = None,
                      director: str | None = None, population=(), population_share: float = 0.0,
-                     gaussian_share: float = 0.0) -> TrainConfig:
+                     gaussian_share: float = 0.0, gaussian_every_av: bool = False) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
     Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
@@ -251,6 +261,7 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
                        victim=victim, director=director, population=tuple(population),
                        population_share=population_share, gaussian_share=gaussian_share,
+                       gaussian_every_av=gaussian_every_av,
                        **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
     if algo == "atla":  # the network of the policy it hardens
         conf = load_policy(victim)[2]
