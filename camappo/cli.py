@@ -134,6 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_att.add_argument("--total-env-steps", type=_positive_int, default=ADVERSARY_STEPS,
                        help=f"training budget in env decisions (default {ADVERSARY_STEPS:,})")
     p_att.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p_att.add_argument("--policy", choices=["sample", "greedy"], default="sample",
+                       help="the victim's action choice the adversary trains against: sampled "
+                            "(default) or greedy (the adversary of evaluate --policy greedy; "
+                            "kept in adversary/<target>_k<K>_greedy)")
     p_att.add_argument("--hp", dest="hp_overrides", action="append", default=[],
                        metavar="FIELD=VALUE", help="override a PPOConfig field (repeatable)")
 
@@ -261,13 +265,13 @@ def _attack(args) -> int:
 
     # train_adversary names a bad target or victim run directory
     last = train_adversary(args.run_dir, args.target, args.k, args.total_env_steps, args.seed,
-                           args.hp_overrides, resume=args.resume)
-    out = adversary_dir(args.run_dir, args.target, args.k)
+                           args.hp_overrides, resume=args.resume, policy=args.policy)
+    out = adversary_dir(args.run_dir, args.target, args.k, args.policy)
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"team success under the attack in the last rollout "
           f"{last.get('episode_success', float('nan')):.2f}; adversary in {out}; evaluate with "
           f"camappo evaluate {args.run_dir} --attack learned --target {args.target} "
-          f"--k {args.k:g}")
+          f"--k {args.k:g}" + (" --policy greedy" if args.policy == "greedy" else ""))
     return 0
 
 

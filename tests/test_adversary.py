@@ -16,7 +16,7 @@ from camappo.algos.ppo import PPOConfig
 from camappo.experiments.summary import variant_of
 from camappo.experiments.train import (Run, TrainConfig, config_from_args, load_policy,
                                        require_same_config)
-from camappo.scenario import Scenario, ScenarioError
+from camappo.scenario import SLOWER, Scenario, ScenarioError
 
 # test_train's tiny learner: the victim's compiled update comes from the compilation cache
 TINY = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 5, num_minibatches=2,
@@ -54,6 +54,42 @@ def test_rollout_rewards_the_attacked_avs_with_minus_the_team_reward(victim):
     assert bool(jnp.all(jnp.take_along_axis(t.mask, t.action[..., None], -1)))
     # observations are the clean ones, normalised: what the attacked AV would see unattacked
     assert float(jnp.max(jnp.abs(t.obs))) <= sc.obs_clip
+
+
+def test_an_adversary_trains_against_the_greedy_victim_when_asked(victim, capsys):
+    # a victim that prefers SLOWER by a hair: sampled, it acts nearly uniformly; greedy, it
+    # always slows down, so the attacked AV (slot 1) falls to the lowest target speed, 10 m/s
+    net_v, params_v, _ = load_policy(victim)
+    actor = dict(params_v["params"]["actor"])
+    last = sorted(actor)[-1]
+    actor[last] = {"bias": jnp.zeros_like(actor[last]["bias"]).at[SLOWER].set(0.05),
+                   "kernel": jnp.zeros_like(actor[last]["kernel"])}
+    slow = {"params": {**params_v["params"], "actor": actor}}
+    sc = Scenario().replace(attack_k=5.0, attack_target="second-straight")
+    net = ppo.make_network(TINY)
+    params = net.init(jax.random.key(0), ppo.init_obs(sc))
+    vx = {}
+    for greedy in (False, True):
+        reset, rollout = adversary.rollout_against(net_v, slow, greedy)(TINY, net, sc)
+        _, ro = jax.jit(rollout)(reset(jax.random.key(1), params, None), sc)
+        vx[greedy] = np.asarray(ro.traj.obs[:, :, 1, 0, 3]) * sc.obs_range[2]  # [T, E] m/s
+    assert np.all(np.diff(vx[True], axis=0) < 0.05) and np.all(vx[True][-1] < 11.0)
+    assert np.all(vx[False].max(axis=0) > 20.0)
+    # the command: --policy greedy trains into its own folder, which evaluate --policy greedy
+    # uses; without it, the message says how to train it
+    hp = ["--total-env-steps", str(4 * 16 * 2)] + TINY_HP
+    ev = ["evaluate", victim, "--attack", "learned", "--target", "first-straight", "--k", "5",
+          "--episodes", "3", "--policy", "greedy"]
+    assert cli.main(ev) == 2 and "--policy greedy" in capsys.readouterr().err
+    assert cli.main(["attack", victim, "--target", "first-straight", "--k", "5", "--policy",
+                     "greedy"] + hp) == 0
+    out = os.path.join(victim, "adversary", "first-straight_k5_greedy")
+    assert json.load(open(os.path.join(out, "config.json")))["train"]["victim_policy"] == "greedy"
+    assert cli.main(ev) == 0 and "| attack-first |" in capsys.readouterr().out
+    with pytest.raises(ScenarioError, match="victim_policy='best' is invalid: allowed sample"):
+        TrainConfig(algo="adversary", k_target=5.0, victim=victim, victim_policy="best")
+    with pytest.raises(ScenarioError, match="victim_policy='greedy' is invalid for algo='atla'"):
+        TrainConfig(algo="atla", k_target=5.0, victim=victim, victim_policy="greedy")
 
 
 def test_attack_command_trains_resumes_and_evaluates(victim, capsys):

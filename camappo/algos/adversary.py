@@ -87,14 +87,16 @@ def pushed_stack(sc: Scenario, key, victim_net: ActorCritic, victim_params, rows
     return advance_stack(stack, normalise(sc, seen), fresh)
 
 
-def rollout_against(victim_net: ActorCritic, victim_params):
+def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False):
     """``rollout_of`` for ``ppo.make_update``: the director's experience against the frozen
     victim. The director's agents are the attacked AV slots (``Transition.agent``: attacked and
     present); each is rewarded with minus the team's mean reward of the decision (the
     learner's training scenario, so its collision weight). The scenario's ``attack_target``
     and ``attack_k`` say whom it attacks and the box. The victim's parameters travel in
     ``RunnerState.memory`` (with its stack and fresh flags), ``victim_params`` from the reset
-    on: hardening (``make_atla_update``) replaces them before each update."""
+    on: hardening (``make_atla_update``) replaces them before each update. ``greedy``: the
+    victim takes its most likely action instead of sampling one (the adversary of a victim
+    evaluated greedily: one trained against sampling meets another policy there)."""
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
@@ -125,7 +127,9 @@ def rollout_against(victim_net: ActorCritic, victim_params):
                 stack = pushed_stack(sc, k_pgd, victim_net, victim_params, r.obs,
                                      r.env_state.env.attacked, r.mask, goal, stack, fresh)
                 v_logits, _ = victim_net.apply(victim_params, stack)
-                action = jax.random.categorical(k_act, masked_logits(v_logits, r.mask))
+                v_logits = masked_logits(v_logits, r.mask)
+                action = (jnp.argmax(v_logits, -1) if greedy
+                          else jax.random.categorical(k_act, v_logits))
                 rows, env_state, _, done, info = v_step(
                     jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
                 _, final_value = net.apply(r.params, normalise(sc, info["final_obs"]))

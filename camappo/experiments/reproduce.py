@@ -207,7 +207,7 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
                              s for s in preset.attack_targets if s not in PAPER_SCENARIOS))
             for attack in preset.attacks:
                 if attack == "learned":
-                    _train_adversaries(run_dir, k, preset, progress)
+                    _train_adversaries(run_dir, k, preset, progress, policy)
                 evaluate_run(run_dir, k, preset.episodes, policy, attack=attack,
                              scenarios=preset.attack_targets)
     if finished:
@@ -219,21 +219,23 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     return record
 
 
-def _train_adversaries(run_dir: str, k: float, preset: Preset, progress: bool) -> None:
-    """The learned adversaries of one run at K the preset's targets lack (resuming any that an
-    interruption left unfinished); the victims are frozen, so MAACKTR gets one too."""
+def _train_adversaries(run_dir: str, k: float, preset: Preset, progress: bool,
+                       policy: str = "sample") -> None:
+    """The learned adversaries of one run at K the preset's targets lack, against the victim
+    acting by ``policy`` (resuming any that an interruption left unfinished); the victims are
+    frozen, so MAACKTR gets one too."""
     from camappo.experiments.summary import TARGET_OF, adversary_dir, train_adversary
 
     for name in preset.attack_targets:
         if TARGET_OF[name] == "none":  # nobody is attacked in "ideal"
             continue
-        out = adversary_dir(run_dir, TARGET_OF[name], k)
+        out = adversary_dir(run_dir, TARGET_OF[name], k, policy)
         if os.path.exists(os.path.join(out, "policy.msgpack")):
             continue
         interrupted = os.path.exists(os.path.join(out, "checkpoints", "latest.msgpack"))
         train_adversary(run_dir, TARGET_OF[name], k, preset.adversary_steps,
                         overrides=_rollout_overrides(preset), resume=interrupted,
-                        progress=progress)
+                        progress=progress, policy=policy)
 
 
 def _unfinished(trials: list[Trial], root: str, preset: Preset) -> list[Trial]:

@@ -91,7 +91,7 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
                 out["results"].update(ev.evaluate_scenarios(evaluator, inputs, base, k, seed,
                                                             (name,), "gaussian"))
                 continue
-            director, d_params, _ = load_adversary(run_dir, target, k)
+            director, d_params, _ = load_adversary(run_dir, target, k, policy)
             run = run_evaluator(net, episodes, base.horizon, director=director)
             one = None if net.central_critic else run_evaluator(
                 net, episodes, base.horizon, single_target=True, director=director)
@@ -185,16 +185,18 @@ def evaluator_input(params, policy: str, director_params=None) -> dict[str, Any]
     return out
 
 
-def adversary_dir(run_dir: str, target: str, k: float) -> str:
-    """Where ``camappo attack`` keeps the learned adversary of a run for a target and K."""
-    return os.path.join(run_dir, "adversary", f"{target}_k{k:g}")
+def adversary_dir(run_dir: str, target: str, k: float, policy: str = "sample") -> str:
+    """Where ``camappo attack`` keeps the learned adversary of a run for a target and K,
+    trained against the victim's ``policy`` (sample | greedy: ``..._greedy``)."""
+    return os.path.join(run_dir, "adversary",
+                        f"{target}_k{k:g}" + ("_greedy" if policy == "greedy" else ""))
 
 
 def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_STEPS,
                     seed: int = 0, overrides=(), resume: bool = False,
-                    progress: bool = True) -> dict[str, Any]:
-    """Train the learned adversary of ``run_dir`` (the frozen victim) for ``target`` at K into
-    ``adversary_dir``; returns its last metrics line."""
+                    progress: bool = True, policy: str = "sample") -> dict[str, Any]:
+    """Train the learned adversary of ``run_dir`` (the frozen victim, acting by ``policy``) for
+    ``target`` at K into ``adversary_dir``; returns its last metrics line."""
     from camappo.experiments import evaluate as ev
     from camappo.experiments.train import Run, config_from_args, load_policy
 
@@ -206,20 +208,23 @@ def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_
         raise ScenarioError(f"run_dir={run_dir!r} is invalid: it is an adversary; name the "
                             "victim's run directory")
     cfg = config_from_args("adversary", k, seed, steps, list(overrides), target,
-                           victim=os.path.abspath(run_dir))
-    return Run(cfg, adversary_dir(run_dir, target, k), ev.scenario_of(conf), resume=resume,
+                           victim=os.path.abspath(run_dir), victim_policy=policy)
+    return Run(cfg, adversary_dir(run_dir, target, k, policy), ev.scenario_of(conf),
+               resume=resume,
                progress=progress).train()
 
 
-def load_adversary(run_dir: str, target: str, k: float):
-    """(net, params, config) of the learned adversary of ``run_dir`` for ``target`` at K."""
+def load_adversary(run_dir: str, target: str, k: float, policy: str = "sample"):
+    """(net, params, config) of the learned adversary of ``run_dir`` for ``target`` at K,
+    trained against the victim acting by ``policy``."""
     from camappo.experiments.train import CheckpointError, load_policy
 
-    path = adversary_dir(run_dir, target, k)
+    path = adversary_dir(run_dir, target, k, policy)
     if not os.path.exists(os.path.join(path, "policy.msgpack")):
+        how = " --policy greedy" if policy == "greedy" else ""
         raise CheckpointError(f"{run_dir!r} has no learned adversary for target={target!r} at "
-                              f"K = {k:g} ({path}): train it with camappo attack {run_dir} "
-                              f"--target {target} --k {k:g}")
+                              f"K = {k:g} against the {policy} policy ({path}): train it with "
+                              f"camappo attack {run_dir} --target {target} --k {k:g}{how}")
     return load_policy(path)
 
 

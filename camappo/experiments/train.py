@@ -113,6 +113,10 @@ class TrainConfig:
     gaussian_share: float = 0.0
     """atla only: the probability that an episode is attacked by the paper's Gaussian noise
     (Eq. 13) at K = k_target instead of a director, on the same AVs (0: ATLA)."""
+    victim_policy: str = "sample"
+    """adversary only: how the frozen victim chooses its action while the adversary trains:
+    ``sample`` (from its masked logits, as evaluations do by default) or ``greedy`` (the most
+    likely action: the adversary for a greedy evaluation)."""
     gaussian_every_av: bool = False
     """atla only, an option beyond ATLA: the Gaussian episodes of ``gaussian_share`` perturb
     every AV's observation instead of the training attack's target, while the directors keep
@@ -164,6 +168,13 @@ class TrainConfig:
             if v and self.algo != "atla":
                 raise ScenarioError(f"{name}={v!r} is invalid for algo={self.algo!r}: only atla "
                                     "mixes attackers; allowed 0")
+        if self.victim_policy not in ("sample", "greedy"):
+            raise ScenarioError(f"victim_policy={self.victim_policy!r} is invalid: allowed "
+                                "sample, greedy")
+        if self.victim_policy != "sample" and self.algo != "adversary":
+            raise ScenarioError(f"victim_policy={self.victim_policy!r} is invalid for algo="
+                                f"{self.algo!r}: only an adversary has a frozen victim; "
+                                "allowed sample")
         if not isinstance(self.gaussian_every_av, bool):
             raise ScenarioError(f"gaussian_every_av={self.gaussian_every_av!r} is invalid: "
                                 "allowed true or false")
@@ -204,7 +215,8 @@ class TrainConfig:
             victim_net, victim_params, _ = load_policy(self.victim)
             # its first episodes attacked too: it learns nothing where nobody is attacked
             attacked = _training_scenario(self, scenario, float(self.k_target))
-            return ppo.make_update(self.ppo, attacked, rollout_against(victim_net, victim_params))
+            return ppo.make_update(self.ppo, attacked, rollout_against(
+                victim_net, victim_params, greedy=self.victim_policy == "greedy"))
         if self.algo == "atla":
             from camappo.algos.adversary import make_atla_update
 
@@ -243,7 +255,8 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
                      overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
                      curriculum=(), victim: str | None = None,
                      director: str | None = None, population=(), population_share: float = 0.0,
-                     gaussian_share: float = 0.0, gaussian_every_av: bool = False) -> TrainConfig:
+                     gaussian_share: float = 0.0, gaussian_every_av: bool = False,
+                     victim_policy: str = "sample") -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
     Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
@@ -261,7 +274,7 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
                        victim=victim, director=director, population=tuple(population),
                        population_share=population_share, gaussian_share=gaussian_share,
-                       gaussian_every_av=gaussian_every_av,
+                       gaussian_every_av=gaussian_every_av, victim_policy=victim_policy,
                        **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
     if algo == "atla":  # the network of the policy it hardens
         conf = load_policy(victim)[2]
