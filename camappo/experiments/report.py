@@ -120,7 +120,8 @@ def robustness_tables(rows) -> list[str]:
              "(unbounded). mad: projected sign-gradient ascent on the KL divergence between the "
              "victim's clean and attacked action distributions; critic: descent on the victim "
              "critic's value; learned: a trained adversary's choice of action, reached by the "
-             "same ascent. Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
+             "same ascent (with greedy actions, an adversary trained against the greedy "
+             "victim). Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
              "the lowest success over the kinds evaluated (–: not evaluated) per seed, averaged, "
              "after the kind that is worst on average. summary.json has the collision rates and "
              "speeds.", ""]
