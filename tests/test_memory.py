@@ -333,3 +333,10 @@ def test_summaries_name_the_settings_every_run_of_a_row_shares():
                       "variant": label}])]
     assert shared_settings(runs) == [
         f"- atla (K_target 5), trained vs all-or-none, {label}: learning_rate=0.0002"]
+    # nor does "gaussian_share=G on every AV" repeat its option
+    mixed = {**mixed, "gaussian_share": 0.3, "gaussian_every_av": True}
+    label += ", gaussian_share=0.3 on every AV"
+    runs = [(mixed, [{"algo": "atla", "k_target": 5.0, "train_attack": "all-or-none",
+                      "variant": label}])]
+    assert shared_settings(runs) == [
+        f"- atla (K_target 5), trained vs all-or-none, {label}: learning_rate=0.0002"]

@@ -330,6 +330,8 @@ def shared_settings(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> 
         said = {v.split("=")[0] for v in variant.split(", ")}  # already in the label
         if "population" in said:  # "population=N@P" names its share too
             said.add("population_share")
+        if "on every AV" in variant:  # "gaussian_share=G on every AV" names the option
+            said.add("gaussian_every_av")
         shared = {n: v for n, v in sorted(settings[0].items())
                   if n not in said and _canon(v) != _canon(default.get(n))
                   and all(_canon(s.get(n)) == _canon(v) for s in settings)}
