@@ -117,6 +117,8 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     # a weight typed as 16 or as 16.0 is one setting, one label
     assert variant_of({"algo": "mappo", "ppo": {"merge_weight": 16.0}}) == \
         variant_of({"algo": "mappo", "ppo": {"merge_weight": 16}}) == "merge_weight=16"
+    assert variant_of({"algo": "mappo", "ppo": {"lane_change_weight": 4.0}}) == \
+        "lane_change_weight=4"
     with pytest.raises(ScenarioError, match="obs_stride=2 is invalid with obs_stack=1"):
         ppo.PPOConfig(obs_stride=2)
     with pytest.raises(ScenarioError, match="obs_stride=0"):

@@ -272,6 +272,22 @@ def test_merge_weight_sets_only_the_training_scenarios_merging_cost():
         ppo.PPOConfig(merge_weight=-1.0)
 
 
+def test_lane_change_weight_sets_only_the_training_scenarios_lane_change_cost():
+    from camappo.algos.actor_critic import training_scenario
+    from camappo.sim import reward
+
+    sc = Scenario()
+    dear = training_scenario(ppo.PPOConfig(lane_change_weight=5.0), sc)
+    assert (dear.w_lane_change, dear.w_collision, dear.w_merge, sc.w_lane_change) == \
+        (5.0, 1000.0, sc.w_merge, 1.0)
+    # Eq. 6: a lane change started this decision, r_l = -1, weighted by w_lane_change
+    terms = jnp.array([[0.0, 0.0, 0.0, 0.0, -1.0]])
+    assert float(reward.local_reward(dear, terms)[0]) == -5.0
+    assert float(reward.local_reward(sc, terms)[0]) == -1.0
+    with pytest.raises(ScenarioError, match="lane_change_weight=-2.0 is invalid"):
+        ppo.PPOConfig(lane_change_weight=-2.0)
+
+
 def test_smoothness_regulariser_measures_the_worst_kl_in_the_box():
     """SA-PPO's penalty: ~0 in a tiny box, above the KL of uniform noise of the same box, and
     it trains (one update with the regulariser on reports it)."""

@@ -61,6 +61,12 @@ class RolloutConfig:
     """Weight of the merging cost (Eq. 5) in the reward the learner trains on; None keeps the
     scenario's ``w_merge`` (4, MARL_CAVs'). Like ``collision_weight`` a weight the paper does
     not give; evaluations score with the scenario's weights."""
+    lane_change_weight: float | None = None
+    """Weight of the lane-change cost (Eq. 6) in the reward the learner trains on; None keeps
+    the scenario's ``w_lane_change`` (1). A larger one makes every lane change dearer than its
+    gain, so that the policy gives little probability to changing lanes where it need not (a
+    sampled lane change into a small gap is the sampled policies' commonest crash); like
+    ``merge_weight`` a weight the paper does not give, evaluations score with the scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
@@ -111,7 +117,7 @@ class RolloutConfig:
         if self.lane_features and self.critic_lane_features:
             raise ScenarioError("critic_lane_features=True is invalid with lane_features=True: "
                                 "the critic reads them already (choose one)")
-        for name in ("collision_weight", "merge_weight"):
+        for name in ("collision_weight", "merge_weight", "lane_change_weight"):
             if getattr(self, name) is not None:
                 positive(self, (name,), allow_zero=True)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
@@ -439,9 +445,11 @@ class Rollout(NamedTuple):
 
 def training_scenario(cfg: RolloutConfig, scenario: Scenario) -> Scenario:
     """The scenario the learner collects experience in: ``scenario`` with the learner's
-    collision and merging weights, where it sets them."""
+    collision, merging and lane-change weights, where it sets them."""
     weights = {field: float(w) for field, w in (("w_collision", cfg.collision_weight),
-                                                 ("w_merge", cfg.merge_weight)) if w is not None}
+                                                 ("w_merge", cfg.merge_weight),
+                                                 ("w_lane_change", cfg.lane_change_weight))
+               if w is not None}
     return scenario.replace(**weights) if weights else scenario
 
 
