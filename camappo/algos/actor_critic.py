@@ -63,10 +63,10 @@ class RolloutConfig:
     not give; evaluations score with the scenario's weights."""
     lane_change_weight: float | None = None
     """Weight of the lane-change cost (Eq. 6) in the reward the learner trains on; None keeps
-    the scenario's ``w_lane_change`` (1). A larger one makes every lane change dearer than its
-    gain, so that the policy gives little probability to changing lanes where it need not (a
-    sampled lane change into a small gap is the sampled policies' commonest crash); like
-    ``merge_weight`` a weight the paper does not give, evaluations score with the scenario's."""
+    the scenario's ``w_lane_change`` (1). Meant to make needless lane changes (a third of the
+    default's crashes happen during one) too dear to sample; measured, it loses: ramp AVs put
+    their merge off (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a weight the paper
+    does not give; evaluations score with the scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
