@@ -131,6 +131,13 @@ def test_entropy_weight_falls_linearly_then_stays():
         [0.03, 0.01, 0.0, 0.0, 0.0]
     constant = dataclasses.replace(cfg, ent_coef_final=None)
     assert float(constant.entropy_weight(9)) == pytest.approx(0.03)
+    # a negative end is an entropy cost: 0.03 -> -0.01 over 4.5 updates crosses 0 at 3.375
+    cost = dataclasses.replace(half, ent_coef_final=-0.01)
+    assert [round(float(cost.entropy_weight(u)), 6) for u in (0, 2.25, 4.5, 9)] == \
+        [0.03, 0.01, -0.01, -0.01]
+    for bad in (-2.0, float("nan"), "low"):
+        with pytest.raises(ScenarioError, match="ent_coef_final=.* is invalid"):
+            dataclasses.replace(cfg, ent_coef_final=bad)
 
 
 def test_running_observation_statistics():

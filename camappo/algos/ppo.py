@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -53,13 +54,14 @@ class PPOConfig(RolloutConfig):
     (one seed, within the seeds' spread) but 615-740 s (docs/experiments.md, 2026-12-16 night)."""
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of the actor and of the critic. 64 x 64 trains 1.6x faster on 2
-    cores and is as good for MAPPO, but CA-MAPPO loses ~0.06 success with it (README,
-    "Hyperparameters"), so the default stays 128 x 128."""
+    cores and is as good for MAPPO, but CA-MAPPO loses ~0.06 success with it
+    (docs/experiments.md, "Hyperparameters"), so the default stays 128 x 128."""
     obs_norm: bool = True
     """Standardise the networks' input with running statistics (RolloutConfig.obs_norm). On by
     default: relative speeds reach the network divided by 80 m/s, and with standardised inputs
     CA-MAPPO K_target 5 keeps 0.83 / 0.78 / 0.72 success where it kept 0.72 / 0.70 / 0.64 without
-    (README, "Standardised network inputs"). MAACKTR keeps False (K-FAC registers dense layers)."""
+    (docs/experiments.md, "Standardised network inputs"). MAACKTR keeps False (K-FAC
+    registers dense layers)."""
     value_norm: bool = True
     """The critic learns standardised returns (RolloutConfig.value_norm, Yu et al. 2022's
     ValueNorm). On by default: over three seeds MAPPO's noise-free success rose from 0.930 to
@@ -75,7 +77,10 @@ class PPOConfig(RolloutConfig):
     """Entropy bonus weight (0.01 lets the merge-lane LANE_LEFT die out before it pays off)."""
     ent_coef_final: float | None = 0.0
     """Entropy weight at the end of training, reached linearly from ent_coef (None: constant):
-    explore early, then let the policy sharpen (0.03 throughout leaves it dithering)."""
+    explore early, then let the policy sharpen (0.03 throughout leaves it dithering). A
+    negative value turns the bonus into an entropy cost once the schedule crosses 0, which
+    pushes the policy towards decisive actions, so that sampling it acts as the argmax does (a
+    method option; the default 0 only stops rewarding entropy)."""
     ent_anneal_frac: float = 1.0
     """Share of training over which the entropy weight falls from ent_coef to ent_coef_final;
     it stays there for the rest (1: the whole run). Below 1 the policy has the last part of
@@ -122,8 +127,11 @@ class PPOConfig(RolloutConfig):
         positive(self, ("learning_rate", "clip_eps", "huber_delta", "max_grad_norm"))
         positive(self, ("ent_coef", "vf_coef", "smooth_coef"), allow_zero=True)
         positive(self, ("smooth_k",))
-        if self.ent_coef_final is not None:
-            positive(self, ("ent_coef_final",), allow_zero=True)
+        final = self.ent_coef_final
+        if final is not None and not (isinstance(final, (int, float)) and math.isfinite(final)
+                                      and final >= -1.0):
+            raise ScenarioError(f"ent_coef_final={final!r} is invalid: allowed a finite number "
+                                ">= -1 (negative: an entropy cost), or None (constant)")
         if not 0.0 < self.ent_anneal_frac <= 1.0:
             raise ScenarioError(f"ent_anneal_frac={self.ent_anneal_frac!r} is invalid: allowed "
                                 "0 < ent_anneal_frac <= 1 (a share of training)")
