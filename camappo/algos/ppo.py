@@ -79,8 +79,9 @@ class PPOConfig(RolloutConfig):
     """Entropy weight at the end of training, reached linearly from ent_coef (None: constant):
     explore early, then let the policy sharpen (0.03 throughout leaves it dithering). A
     negative value turns the bonus into an entropy cost once the schedule crosses 0, which
-    pushes the policy towards decisive actions, so that sampling it acts as the argmax does (a
-    method option; the default 0 only stops rewarding entropy)."""
+    pushes the policy towards decisive actions, so that sampling it acts as the argmax does
+    (-0.01 with ent_anneal_frac 0.6: +0.04-0.06 sampled success under attack, docs/usage.md;
+    the default 0 only stops rewarding entropy)."""
     ent_anneal_frac: float = 1.0
     """Share of training over which the entropy weight falls from ent_coef to ent_coef_final;
     it stays there for the rest (1: the whole run). Below 1 the policy has the last part of
