@@ -295,6 +295,24 @@ def test_lane_change_weight_sets_only_the_training_scenarios_lane_change_cost():
         ppo.PPOConfig(lane_change_weight=-2.0)
 
 
+def test_headway_weight_sets_only_the_training_scenarios_headway_cost():
+    from camappo.algos.actor_critic import training_scenario
+    from camappo.sim import reward
+
+    sc = Scenario()
+    wary = training_scenario(ppo.PPOConfig(headway_weight=12.0), sc)
+    assert (wary.w_headway, wary.w_collision, wary.w_merge, sc.w_headway) == \
+        (12.0, 1000.0, sc.w_merge, 4.0)
+    # Eq. 4 at 20 m/s, 12 m behind the leader: r_h = log(12 / (1.2 * 20)) = log(0.5)
+    r = reward.reward_terms(sc, jnp.array([20.0]), jnp.array([False]), jnp.array([12.0]),
+                            jnp.array([False]), jnp.array([100.0]), jnp.array([False]))
+    assert float(r[0, 2]) == pytest.approx(math.log(0.5), rel=1e-6)
+    assert float(reward.local_reward(wary, r)[0] - reward.local_reward(sc, r)[0]) == \
+        pytest.approx(8.0 * math.log(0.5), rel=1e-5)
+    with pytest.raises(ScenarioError, match="headway_weight=-1.0 is invalid"):
+        ppo.PPOConfig(headway_weight=-1.0)
+
+
 def test_smoothness_regulariser_measures_the_worst_kl_in_the_box():
     """SA-PPO's penalty: ~0 in a tiny box, above the KL of uniform noise of the same box, and
     it trains (one update with the regulariser on reports it)."""

@@ -67,6 +67,12 @@ class RolloutConfig:
     default's crashes happen during one) too dear to sample; measured, it loses: ramp AVs put
     their merge off (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a weight the paper
     does not give; evaluations score with the scenario's."""
+    headway_weight: float | None = None
+    """Weight of the headway cost (Eq. 4) in the reward the learner trains on; None keeps the
+    scenario's ``w_headway`` (4, MARL_CAVs'). Meant for the crashes the best policies keep: a
+    ramp AV running into a ramp HDV that brakes before the merge lane, from a gap too short to
+    brake in. Like ``merge_weight`` a weight the paper does not give; evaluations score with
+    the scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
@@ -117,7 +123,7 @@ class RolloutConfig:
         if self.lane_features and self.critic_lane_features:
             raise ScenarioError("critic_lane_features=True is invalid with lane_features=True: "
                                 "the critic reads them already (choose one)")
-        for name in ("collision_weight", "merge_weight", "lane_change_weight"):
+        for name in ("collision_weight", "merge_weight", "lane_change_weight", "headway_weight"):
             if getattr(self, name) is not None:
                 positive(self, (name,), allow_zero=True)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
@@ -445,8 +451,9 @@ class Rollout(NamedTuple):
 
 def training_scenario(cfg: RolloutConfig, scenario: Scenario) -> Scenario:
     """The scenario the learner collects experience in: ``scenario`` with the learner's
-    collision, merging and lane-change weights, where it sets them."""
+    collision, headway, merging and lane-change weights, where it sets them."""
     weights = {field: float(w) for field, w in (("w_collision", cfg.collision_weight),
+                                                 ("w_headway", cfg.headway_weight),
                                                  ("w_merge", cfg.merge_weight),
                                                  ("w_lane_change", cfg.lane_change_weight))
                if w is not None}
