@@ -71,8 +71,9 @@ class RolloutConfig:
     """Weight of the headway cost (Eq. 4) in the reward the learner trains on; None keeps the
     scenario's ``w_headway`` (4, MARL_CAVs'). Meant for the crashes the best policies keep: a
     ramp AV running into a ramp HDV that brakes before the merge lane, from a gap too short to
-    brake in. Like ``merge_weight`` a weight the paper does not give; evaluations score with
-    the scenario's."""
+    brake in. Measured at 12 with the entropy-cost recipe (2 seeds): success within a seed's
+    spread, 0.8-1.4 m/s slower (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a
+    weight the paper does not give; evaluations score with the scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
