@@ -9,7 +9,9 @@ the evaluation's episode runner (``make_evaluator(record=True)``) on keys from j
 collision, how many crashed episodes involve the attacked AV, the crashed AVs by (spawn lane,
 lane, x bin of 50 m, whether an HDV crashed too), what each crashed AV ran into (the nearest
 other crashed vehicle: an HDV or AV ahead in the same lane, during a lane change, or the
-merge-lane obstacle) and the action mix.
+merge-lane obstacle), the action mix, and for the first crashes that end an episode (up to
+12) the last decisions before it: both vehicles' speeds, their gap along x and the AV's
+actions (0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER).
 """
 import sys
 from collections import Counter
@@ -37,7 +39,7 @@ def run(act, params, n=400, seed=1, window=1):
     print(f"success {out['success'].mean():.3f} of {n} episodes")
     print("first collision at decision (histogram, 10 bins):",
           np.histogram(length[crashed], bins=10, range=(0, 100))[0])
-    kinds, where, hit = Counter(), Counter(), 0
+    kinds, where, hit, lines = Counter(), Counter(), 0, []
     for e in np.flatnonzero(crashed):
         t = length[e] - 1
         traffic = jax.tree_util.tree_map(lambda x: x[e, t], tr["state"].traffic)
@@ -59,10 +61,20 @@ def run(act, params, n=400, seed=1, window=1):
                 before.target_lane[j] != before.lane[j])
             rel = "ahead" if traffic.x[j] > traffic.x[i] else "behind"
             kinds[f"{who} {rel}" + (", during a lane change" if changing else ", same lane")] += 1
+            past = slice(max(t - 5, 0), t)
+            speed, x = tr["state"].traffic.speed[e, past], tr["state"].traffic.x[e, past]
+            def r(v):
+                return " ".join(f"{float(u):.1f}" for u in v)
+            lines.append(f"  episode {e}, decision {t}: AV {i} (lane {int(traffic.lane[i])}, "
+                         f"x {traffic.x[i]:.0f} m) into {who} {rel}; speeds AV [{r(speed[:, i])}]"
+                         f", other [{r(speed[:, j])}] m/s, gap [{r(x[:, j] - x[:, i])}] m, AV "
+                         f"actions {tr['actions'][e, past.start:t + 1, i].tolist()}")
     print(f"crashed episodes: {int(crashed.sum())}, {hit} with the attacked AV crashed")
     print("what the crashed AVs ran into:")
     for k, v in kinds.most_common():
         print(f"  {k}: {v}")
+    print("the last 5 decisions before a crash (oldest first):")
+    print("\n".join(lines[:12]))
     print("crashed AVs by (spawn lane, lane, x bin, HDV):")
     for k, v in where.most_common(15):
         print(f"  {k}: {v}")
