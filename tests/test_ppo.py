@@ -383,6 +383,35 @@ def test_lane_neighbours_pick_the_nearest_vehicle_of_each_lane_on_hand_computed_
     np.testing.assert_allclose(h[1, 0], [1.0, 35 / 200, -1 / 80, 0.0], atol=1e-6)
 
 
+def test_lanes_by_road_follow_the_ramps_curve():
+    from camappo.algos.actor_critic import lane_neighbours, make_network
+
+    sc = Scenario()
+    # the ramp's centre line on its curve: 11.25 + 3.25 cos(pi (x - 220) / 100) m
+    ramp = lambda x: 11.25 + 3.25 * math.cos(math.pi * (x - 220.0) / 100.0)
+    # a ramp AV at x = 230 m (y 14.34) and, relative to it, a ramp HDV 40 m ahead at 20 m/s
+    # (y 11.25: 3.09 m lower, over half a lane width) and a vehicle of lane 1 (y 4) 20 m ahead
+    ego = (230.0, ramp(230.0), 25.0)
+    obs = _rows(sc, ego, (40.0, ramp(270.0) - ego[1], -5.0), (20.0, 4.0 - ego[1], 0.0))
+    by_y = np.asarray(lane_neighbours(obs, sc.obs_range, sc.lane_width)).reshape(3, 2, 4)
+    by_road = np.asarray(lane_neighbours(obs, sc.obs_range, sc.lane_width, True)).reshape(3, 2, 4)
+    none = [0.0, 1.0, 0.0, 0.0]
+    # rounded relative y: the HDV one lane over (-3.09 / 4 -> -1), the lane-1 car off the map
+    np.testing.assert_allclose(by_y[0, 0], [1.0, 40 / 200, 5 / 80, 5 / 40], atol=1e-6)
+    np.testing.assert_allclose(by_y[1, 0], none, atol=1e-6)
+    # by the road: the HDV leads in the ego's lane, the lane-1 car is in the lane beside (-1)
+    np.testing.assert_allclose(by_road[1, 0], [1.0, 40 / 200, 5 / 80, 5 / 40], atol=1e-6)
+    np.testing.assert_allclose(by_road[0, 0], [1.0, 20 / 200, 0.0, 0.0], atol=1e-6)
+    # on the straight main lanes both readings agree
+    main = _rows(sc, (100.0, 0.0, 25.0), (20.0, 0.0, -5.0), (-10.0, 4.3, 3.0))
+    np.testing.assert_allclose(lane_neighbours(main, sc.obs_range, sc.lane_width, True),
+                               lane_neighbours(main, sc.obs_range, sc.lane_width), atol=1e-6)
+    net = make_network(ppo.PPOConfig(lane_features=True, lane_by_road=True), sc)
+    assert net.lane_by_road and float(net.lanes(obs[None])[0, 8]) == 1.0
+    with pytest.raises(ScenarioError, match="lane_by_road=True is invalid without"):
+        ppo.PPOConfig(lane_by_road=True)
+
+
 def test_lane_features_join_the_standardised_rows_unstandardised():
     from camappo.algos.actor_critic import MLP, lane_neighbours, make_network, update_obs_stats
 

@@ -69,11 +69,12 @@ class RolloutConfig:
     does not give; evaluations score with the scenario's."""
     headway_weight: float | None = None
     """Weight of the headway cost (Eq. 4) in the reward the learner trains on; None keeps the
-    scenario's ``w_headway`` (4, MARL_CAVs'). Meant for the crashes the best policies keep: a
-    ramp AV running into a ramp HDV that brakes before the merge lane, from a gap too short to
-    brake in. Measured at 12 with the entropy-cost recipe (2 seeds): success within a seed's
-    spread, 0.8-1.4 m/s slower (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a
-    weight the paper does not give; evaluations score with the scenario's."""
+    scenario's ``w_headway`` (4, MARL_CAVs'). Meant for the crashes the best policies keep: an
+    AV running into the HDV ahead in its lane (a ramp AV at 27-30 m/s closing on an 18 m/s
+    ramp HDV, an AV 1 m behind a slow HDV). Measured at 12 with the entropy-cost recipe (2
+    seeds): success within a seed's spread, 0.8-1.4 m/s slower; with ``lane_features`` too it
+    spends their extra speed on safety (docs/experiments.md, 2026-12-21). Like
+    ``merge_weight`` a weight the paper does not give; evaluations score with the scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
@@ -105,6 +106,14 @@ class RolloutConfig:
     observation the AV receives, noisy where the AV is attacked. Exclusive with
     ``lane_features``; a method option, off by default."""
 
+    lane_by_road: bool = False
+    """With ``lane_features`` or ``critic_lane_features``: a row's lane is the road's lane whose
+    centre line passes nearest to the row's absolute position (the ego row's absolute x, y plus
+    the row's offsets, on the default scenario's road), and its lane offset that lane's index
+    minus the ego's, instead of its relative y over the lane width, rounded. On the ramp's curve
+    (x 220-320 m, 6.5 m down) relative y reads a ramp vehicle 40 m ahead as one lane over. A
+    method option, off by default."""
+
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
                             "obs_stride"))
@@ -117,13 +126,16 @@ class RolloutConfig:
                 raise ScenarioError(f"{name}={value!r} is invalid: must be in [0, 1]")
         positive(self, ("reward_scale",))
         for name in ("central_critic", "obs_norm", "value_norm", "lane_features",
-                     "critic_lane_features"):
+                     "critic_lane_features", "lane_by_road"):
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
                                     "False")
         if self.lane_features and self.critic_lane_features:
             raise ScenarioError("critic_lane_features=True is invalid with lane_features=True: "
                                 "the critic reads them already (choose one)")
+        if self.lane_by_road and not (self.lane_features or self.critic_lane_features):
+            raise ScenarioError("lane_by_road=True is invalid without lane_features=True or "
+                                "critic_lane_features=True: it sets how their lanes are found")
         for name in ("collision_weight", "merge_weight", "lane_change_weight", "headway_weight"):
             if getattr(self, name) is not None:
                 positive(self, (name,), allow_zero=True)
@@ -193,6 +205,7 @@ class ActorCritic(nn.Module):
     obs_stride: int = 1
     lane_features: bool = False
     critic_lane_features: bool = False
+    lane_by_road: bool = False
     obs_range: tuple[float, ...] = Scenario.obs_range
     """The scenario's normalisation (x, y, vx, vy) and lane width, for ``lane_features``."""
     lane_width: float = Scenario.lane_width
@@ -214,7 +227,8 @@ class ActorCritic(nn.Module):
         the rows into inputs of many standard deviations."""
         obs = frames_read(obs, self.obs_stack, self.obs_stride)
         frames = obs.reshape(obs.shape[:-2] + (self.obs_stack, -1, obs.shape[-1]))
-        lanes = lane_neighbours(frames, self.obs_range, self.lane_width)  # [.., A, S, 24]
+        lanes = lane_neighbours(frames, self.obs_range, self.lane_width,
+                                self.lane_by_road)  # [.., A, S, 24]
         return lanes.reshape(lanes.shape[:-2] + (-1,))
 
     @nn.compact
@@ -257,24 +271,43 @@ def make_network(cfg: RolloutConfig, scenario: Scenario | None = None) -> ActorC
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
                        bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
                        bool(cfg.lane_features), bool(cfg.critic_lane_features),
-                       tuple(float(v) for v in sc.obs_range), float(sc.lane_width))
+                       bool(cfg.lane_by_road), tuple(float(v) for v in sc.obs_range),
+                       float(sc.lane_width))
 
 
 LANE_OFFSETS = (-1, 0, 1)  # the lanes of lane_neighbours, relative to the ego's
 MAX_INV_TTC = 2.0  # 1/s: closing speed over gap is capped (a time to collision under 0.5 s)
 
 
-def lane_neighbours(rows, obs_range, lane_width: float):
+def road_lane(x, y):
+    """The default scenario's lane (0, 1 the main lanes, 2 the ramp) whose centre line at x
+    passes nearest to y (m): the lane a position is on, as far as the road's shape tells."""
+    from camappo.sim import road
+
+    sc = Scenario()
+    centres = jnp.stack([road.lane_center_y(sc, jnp.full_like(x, k, jnp.int32), x)
+                         for k in range(3)], axis=-1)
+    return jnp.argmin(jnp.abs(centres - y[..., None]), axis=-1)
+
+
+def lane_neighbours(rows, obs_range, lane_width: float, by_road: bool = False):
     """[.., 24] from normalised observations [.., N, 5] (row 0 the ego, the others relative to
     it): for each lane in ``LANE_OFFSETS`` (a row's lane is its relative y over the lane width,
-    rounded), the observed vehicle nearest ahead (relative x > 0), then the one nearest behind,
+    rounded; with ``by_road`` its ``road_lane`` minus the ego's, from their absolute positions),
+    the observed vehicle nearest ahead (relative x > 0), then the one nearest behind,
     each as (found 0/1, gap |x| / x range, closing speed / vx range, closing speed / max(gap,
     1 m) in 1/s capped at ``MAX_INV_TTC``; closing speed in m/s, positive when the two draw
     closer). Lanes without one: (0, 1, 0, 0). Centre-to-centre gaps, as the headway of Eq. 4."""
     x_range, y_range, vx_range = obs_range[0], obs_range[1], obs_range[2]
     present = rows[..., 1:, 0] > 0.5
     dx = rows[..., 1:, 1] * x_range  # m
-    lane = jnp.round(rows[..., 1:, 2] * y_range / lane_width)
+    dy = rows[..., 1:, 2] * y_range  # m
+    if by_road:  # the ego row is absolute: the others' positions are the ego's plus theirs
+        ex, ey = rows[..., 0, 1] * x_range, rows[..., 0, 2] * y_range
+        lane = (road_lane(ex[..., None] + dx, ey[..., None] + dy)
+                - road_lane(ex, ey)[..., None]).astype(rows.dtype)
+    else:
+        lane = jnp.round(dy / lane_width)
     dvx = rows[..., 1:, 3] * vx_range  # m/s, the other's speed minus the ego's
     out = []
     for k in LANE_OFFSETS:
