@@ -112,7 +112,7 @@ class RolloutConfig:
     the row's offsets, on the default scenario's road), and its lane offset that lane's index
     minus the ego's, instead of its relative y over the lane width, rounded. On the ramp's curve
     (x 220-320 m, 6.5 m down) relative y reads a ramp vehicle 40 m ahead as one lane over.
-    Measured (2 seeds): the same noise-free success, 0.82-0.86 instead of 0.64-0.79 under the
+    Measured (2 seeds): the same noise-free success, 0.81-0.86 instead of 0.64-0.79 under the
     paper's noise on one AV (docs/experiments.md, 2026-12-21). A method option, off by
     default."""
 
