@@ -408,6 +408,14 @@ def test_lanes_by_road_follow_the_ramps_curve():
                                lane_neighbours(main, sc.obs_range, sc.lane_width), atol=1e-6)
     net = make_network(ppo.PPOConfig(lane_features=True, lane_by_road=True), sc)
     assert net.lane_by_road and float(net.lanes(obs[None])[0, 8]) == 1.0
+    # the network's road is its scenario's: with the main lanes at y -10 / -6 the car at y 4
+    # lies nearer the ramp (12.9 m at x 250) than lane 1 and becomes the ego's leader, 20 m
+    far = make_network(ppo.PPOConfig(lane_features=True, lane_by_road=True),
+                       sc.replace(main_lane_y=(-10.0, -6.0)))
+    lanes = np.asarray(far.lanes(obs[None])[0])
+    assert far.road[:2] == (-10.0, -6.0) and lanes[0] == 0.0
+    assert lanes[9] == pytest.approx(20 / 200) and float(net.lanes(obs[None])[0, 9]) == \
+        pytest.approx(40 / 200)
     with pytest.raises(ScenarioError, match="lane_by_road=True is invalid without"):
         ppo.PPOConfig(lane_by_road=True)
 

@@ -109,10 +109,10 @@ class RolloutConfig:
     lane_by_road: bool = False
     """With ``lane_features`` or ``critic_lane_features``: a row's lane is the road's lane whose
     centre line passes nearest to the row's absolute position (the ego row's absolute x, y plus
-    the row's offsets, on the default scenario's road), and its lane offset that lane's index
+    the row's offsets, on the scenario's road), and its lane offset that lane's index
     minus the ego's, instead of its relative y over the lane width, rounded. On the ramp's curve
     (x 220-320 m, 6.5 m down) relative y reads a ramp vehicle 40 m ahead as one lane over.
-    Measured (2 seeds): the same noise-free success, 0.81-0.86 instead of 0.64-0.79 under the
+    Measured (3 seeds): the same noise-free success, 0.81-0.87 instead of 0.64-0.79 under the
     paper's noise on one AV (docs/experiments.md, 2026-12-21). A method option, off by
     default."""
 
@@ -211,6 +211,8 @@ class ActorCritic(nn.Module):
     obs_range: tuple[float, ...] = Scenario.obs_range
     """The scenario's normalisation (x, y, vx, vy) and lane width, for ``lane_features``."""
     lane_width: float = Scenario.lane_width
+    road: tuple[float, ...] = ()
+    """The scenario's road shape for ``lane_by_road`` (``road_shape``); () the default's."""
 
     @property
     def window(self) -> int:
@@ -230,7 +232,7 @@ class ActorCritic(nn.Module):
         obs = frames_read(obs, self.obs_stack, self.obs_stride)
         frames = obs.reshape(obs.shape[:-2] + (self.obs_stack, -1, obs.shape[-1]))
         lanes = lane_neighbours(frames, self.obs_range, self.lane_width,
-                                self.lane_by_road)  # [.., A, S, 24]
+                                self.lane_by_road, self.road)  # [.., A, S, 24]
         return lanes.reshape(lanes.shape[:-2] + (-1,))
 
     @nn.compact
@@ -274,25 +276,39 @@ def make_network(cfg: RolloutConfig, scenario: Scenario | None = None) -> ActorC
                        bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
                        bool(cfg.lane_features), bool(cfg.critic_lane_features),
                        bool(cfg.lane_by_road), tuple(float(v) for v in sc.obs_range),
-                       float(sc.lane_width))
+                       float(sc.lane_width), road_shape(sc))
 
 
 LANE_OFFSETS = (-1, 0, 1)  # the lanes of lane_neighbours, relative to the ego's
 MAX_INV_TTC = 2.0  # 1/s: closing speed over gap is capped (a time to collision under 0.5 s)
 
 
-def road_lane(x, y):
-    """The default scenario's lane (0, 1 the main lanes, 2 the ramp) whose centre line at x
-    passes nearest to y (m): the lane a position is on, as far as the road's shape tells."""
+ROAD_FIELDS = ("main_lane_y", "ramp_y", "ramp_straight_length", "sine_length", "sine_amplitude")
+
+
+def road_shape(sc: Scenario) -> tuple[float, ...]:
+    """The Scenario fields that place the lanes' centre lines, flattened (a network field)."""
+    y0, y1 = sc.main_lane_y
+    return (float(y0), float(y1)) + tuple(float(getattr(sc, f)) for f in ROAD_FIELDS[1:])
+
+
+def road_lane(x, y, shape: tuple[float, ...] = ()):
+    """The lane (0, 1 the main lanes, 2 the ramp) whose centre line at x passes nearest to y
+    (m), on the road of ``road_shape`` (() the default scenario's): the lane a position is on,
+    as far as the road's shape tells."""
     from camappo.sim import road
 
     sc = Scenario()
+    if shape:
+        sc = sc.replace(main_lane_y=tuple(shape[:2]),
+                        **dict(zip(ROAD_FIELDS[1:], shape[2:])))
     centres = jnp.stack([road.lane_center_y(sc, jnp.full_like(x, k, jnp.int32), x)
                          for k in range(3)], axis=-1)
     return jnp.argmin(jnp.abs(centres - y[..., None]), axis=-1)
 
 
-def lane_neighbours(rows, obs_range, lane_width: float, by_road: bool = False):
+def lane_neighbours(rows, obs_range, lane_width: float, by_road: bool = False,
+                    road: tuple[float, ...] = ()):
     """[.., 24] from normalised observations [.., N, 5] (row 0 the ego, the others relative to
     it): for each lane in ``LANE_OFFSETS`` (a row's lane is its relative y over the lane width,
     rounded; with ``by_road`` its ``road_lane`` minus the ego's, from their absolute positions),
@@ -306,8 +322,8 @@ def lane_neighbours(rows, obs_range, lane_width: float, by_road: bool = False):
     dy = rows[..., 1:, 2] * y_range  # m
     if by_road:  # the ego row is absolute: the others' positions are the ego's plus theirs
         ex, ey = rows[..., 0, 1] * x_range, rows[..., 0, 2] * y_range
-        lane = (road_lane(ex[..., None] + dx, ey[..., None] + dy)
-                - road_lane(ex, ey)[..., None]).astype(rows.dtype)
+        lane = (road_lane(ex[..., None] + dx, ey[..., None] + dy, road)
+                - road_lane(ex, ey, road)[..., None]).astype(rows.dtype)
     else:
         lane = jnp.round(dy / lane_width)
     dvx = rows[..., 1:, 3] * vx_range  # m/s, the other's speed minus the ego's
