@@ -120,6 +120,7 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     assert variant_of({"algo": "mappo", "ppo": {"lane_change_weight": 4.0}}) == \
         "lane_change_weight=4"
     assert variant_of({"algo": "mappo", "ppo": {"headway_weight": 12.0}}) == "headway_weight=12"
+    assert variant_of({"algo": "mappo", "ppo": {"speed_weight": 4.0}}) == "speed_weight=4"
     with pytest.raises(ScenarioError, match="obs_stride=2 is invalid with obs_stack=1"):
         ppo.PPOConfig(obs_stride=2)
     with pytest.raises(ScenarioError, match="obs_stride=0"):

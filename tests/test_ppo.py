@@ -295,6 +295,24 @@ def test_lane_change_weight_sets_only_the_training_scenarios_lane_change_cost():
         ppo.PPOConfig(lane_change_weight=-2.0)
 
 
+def test_speed_weight_sets_only_the_training_scenarios_speed_reward():
+    from camappo.algos.actor_critic import training_scenario
+    from camappo.sim import reward
+
+    sc = Scenario()
+    keen = training_scenario(ppo.PPOConfig(speed_weight=4.0), sc)
+    assert (keen.w_speed, keen.w_headway, keen.w_collision, sc.w_speed) == (4.0, 4.0, 1000.0, 1.0)
+    # Eq. 3 at 20 m/s on the range [10, 30] m/s: r_s = (20 - 10) / (30 - 10) = 0.5; no leader
+    # within the headway (60 m at 20 m/s > 1.2 s * 20 m/s), so r_h = 0
+    r = reward.reward_terms(sc, jnp.array([20.0]), jnp.array([False]), jnp.array([60.0]),
+                            jnp.array([False]), jnp.array([100.0]), jnp.array([False]))
+    assert float(r[0, 1]) == pytest.approx(0.5)
+    assert float(reward.local_reward(keen, r)[0]) == pytest.approx(4.0 * 0.5)
+    assert float(reward.local_reward(sc, r)[0]) == pytest.approx(0.5)
+    with pytest.raises(ScenarioError, match="speed_weight=-1.0 is invalid"):
+        ppo.PPOConfig(speed_weight=-1.0)
+
+
 def test_headway_weight_sets_only_the_training_scenarios_headway_cost():
     from camappo.algos.actor_critic import training_scenario
     from camappo.sim import reward

@@ -75,6 +75,12 @@ class RolloutConfig:
     seeds): success within a seed's spread, 0.8-1.4 m/s slower; with ``lane_features`` too it
     spends their extra speed on safety (docs/experiments.md, 2026-12-21). Like
     ``merge_weight`` a weight the paper does not give; evaluations score with the scenario's."""
+    speed_weight: float | None = None
+    """Weight of the speed reward (Eq. 3) in the reward the learner trains on; None keeps the
+    scenario's ``w_speed`` (1, MARL_CAVs'). Against a collision weight of 1000-2000 the whole
+    episode's speed reward between 20 and 25 m/s is worth about 1 % of a collision, and the
+    learned AVs hover near 21 m/s where a planner on the true state holds 25-27. Like
+    ``merge_weight`` a weight the paper does not give; evaluations score with the scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
@@ -138,7 +144,8 @@ class RolloutConfig:
         if self.lane_by_road and not (self.lane_features or self.critic_lane_features):
             raise ScenarioError("lane_by_road=True is invalid without lane_features=True or "
                                 "critic_lane_features=True: it sets how their lanes are found")
-        for name in ("collision_weight", "merge_weight", "lane_change_weight", "headway_weight"):
+        for name in ("collision_weight", "merge_weight", "lane_change_weight", "headway_weight",
+                     "speed_weight"):
             if getattr(self, name) is not None:
                 positive(self, (name,), allow_zero=True)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
@@ -503,8 +510,9 @@ class Rollout(NamedTuple):
 
 def training_scenario(cfg: RolloutConfig, scenario: Scenario) -> Scenario:
     """The scenario the learner collects experience in: ``scenario`` with the learner's
-    collision, headway, merging and lane-change weights, where it sets them."""
+    collision, speed, headway, merging and lane-change weights, where it sets them."""
     weights = {field: float(w) for field, w in (("w_collision", cfg.collision_weight),
+                                                 ("w_speed", cfg.speed_weight),
                                                  ("w_headway", cfg.headway_weight),
                                                  ("w_merge", cfg.merge_weight),
                                                  ("w_lane_change", cfg.lane_change_weight))
