@@ -16,6 +16,7 @@ from camappo.experiments import reproduce as rp
 TINY = rp.Preset("tiny", seeds=(0,), k_targets=(1.0,), eval_ks=(1.0,), episodes=2,
                  ppo_steps=4 * 16 * 2, acktr_steps=4 * 16 * 2, obs_sweep=(), num_envs=4,
                  num_steps=16, mpc_plans=4, mpc_horizon=2)
+THREE = rp.dataclasses.replace(TINY, algos=("mappo", "ad-mappo", "ca-mappo"))
 FEW = dict(policies=("sample",), mpc_plans=0)  # the other tests: sampled only, no planner
 STEPS = TINY.ppo_steps  # one budget: the learning-rate schedule's update count is compiled in
 # The tests that train TINY's MAPPO trial run in one pytest worker (make test's --dist
@@ -25,7 +26,9 @@ TRIAL_GROUP = pytest.mark.xdist_group("tiny-trial")
 
 @TRIAL_GROUP
 def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
-    monkeypatch.setitem(rp.PRESETS, "tiny", TINY)
+    # three learners: MAACKTR's trial is the same run_trial (its Run: test_train), and its
+    # compilation cost a fifth of this test
+    monkeypatch.setitem(rp.PRESETS, "tiny", THREE)
     out = str(tmp_path / "repro")
     trained = []
     real = rp.run_trial
@@ -47,12 +50,12 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
 
     monkeypatch.setattr(rp, "run_trial", real)
     result = rp.reproduce("tiny", out, progress=False)
-    assert result["failures"] == {} and result["trials"] == 4
+    assert result["failures"] == {} and result["trials"] == 3
     for n, t in stamps.items():  # finished trials were not redone
         assert os.path.getmtime(os.path.join(out, "trials", n, "done.json")) == t
     rows = json.load(open(os.path.join(out, "summary.json")))
-    assert len(rows) == 4 * 3 * 2 and {r["algo"] for r in rows} == {"mappo", "maacktr",
-                                                                     "ad-mappo", "ca-mappo"}
+    assert len(rows) == 3 * 3 * 2 and {r["algo"] for r in rows} == {"mappo", "ad-mappo",
+                                                                     "ca-mappo"}
     assert {r["policy"] for r in rows} == {"sample", "greedy"}
     assert json.load(open(os.path.join(out, "mpc.json")))["episodes"] == 2
     runs = json.load(open(os.path.join(out, "timing.json")))["invocations"]
@@ -68,7 +71,7 @@ def test_killed_reproduction_resumes_and_reports(tmp_path, monkeypatch):
     for png in ("fig6_reward.png", "fig7_speed.png", "fig5_speeds.png"):
         assert os.path.getsize(os.path.join(out, png)) > 1000
     # a grid whose settings changed since (here the PPO budget) refuses the old trials up front
-    monkeypatch.setitem(rp.PRESETS, "tiny", rp.dataclasses.replace(TINY, ppo_steps=4 * 16 * 3))
+    monkeypatch.setitem(rp.PRESETS, "tiny", rp.dataclasses.replace(THREE, ppo_steps=4 * 16 * 3))
     with pytest.raises(rp.ScenarioError, match=r"ppo\.total_env_steps: 128 in the run, 192 now"):
         rp.reproduce("tiny", out, progress=False)
     # the report is rebuilt from the run directories alone, with its preset's K only: an
