@@ -79,8 +79,11 @@ class RolloutConfig:
     """Weight of the speed reward (Eq. 3) in the reward the learner trains on; None keeps the
     scenario's ``w_speed`` (1, MARL_CAVs'). Against a collision weight of 1000-2000 the whole
     episode's speed reward between 20 and 25 m/s is worth about 1 % of a collision, and the
-    learned AVs hover near 21 m/s where a planner on the true state holds 25-27. Like
-    ``merge_weight`` a weight the paper does not give; evaluations score with the scenario's."""
+    learned AVs hover near 21 m/s where a planner on the true state holds 25-27. Measured on
+    the road-lane recipe (seed 0): 2 and 4 drove 23.2 and 24.5 m/s at 0.927 and 0.859 sampled
+    success, against 20.9 m/s at 0.966 with 1: speed bought with safety along the same
+    trade-off (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a weight the paper does
+    not give; evaluations score with the scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
