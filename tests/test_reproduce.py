@@ -184,6 +184,15 @@ def test_cpu_groups_split_the_cores_evenly(monkeypatch):
     assert rp.cpu_groups(6) is None  # more jobs than cores: not pinned
 
 
+def test_a_maacktr_trial_trains_with_its_own_budget_and_the_presets_rollout():
+    # the killed reproduction above runs three learners; MAACKTR's trial differs only here
+    preset = rp.dataclasses.replace(TINY, acktr_steps=4 * 16 * 7)
+    acktr = rp.train_config(rp.Trial("maacktr", None, 0), preset)
+    assert acktr.algo == "maacktr" and acktr.acktr.total_env_steps == 4 * 16 * 7
+    assert (acktr.acktr.num_envs, acktr.acktr.num_steps) == (4, 16)
+    assert rp.train_config(rp.Trial("mappo", None, 0), preset).ppo.total_env_steps == STEPS
+
+
 def test_paper_grid_runs_the_hardest_level_first():
     trials = rp.grid(rp.PRESETS["paper"])
     # 24 grid points + the sweep over N = 4..10 (with its own budget, so N = 8 included)
