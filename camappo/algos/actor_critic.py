@@ -79,8 +79,8 @@ class RolloutConfig:
     """Weight of the speed reward (Eq. 3) in the reward the learner trains on; None keeps the
     scenario's ``w_speed`` (1, MARL_CAVs'). Against a collision weight of 1000-2000 the gain of
     a whole episode at 25 m/s instead of 20 (100 decisions x 0.25) is worth 1.25-2.5 % of a
-    collision, and the
-    learned AVs hover near 21 m/s where a planner on the true state holds 25-27. Measured on
+    collision, and the learned AVs hover near 21 m/s where a planner on the true state holds
+    25-27. Measured on
     the road-lane recipe (seed 0): 2 and 4 drove 23.2 and 24.5 m/s at 0.927 and 0.859 sampled
     success, against 20.9 m/s at 0.966 with 1: speed bought with safety along the same
     trade-off (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a weight the paper does
