@@ -246,8 +246,17 @@ class ActorCritic(nn.Module):
                                 self.lane_by_road, self.road)  # [.., A, S, 24]
         return lanes.reshape(lanes.shape[:-2] + (-1,))
 
+    @property
+    def reads_lanes(self) -> bool:
+        """Whether an input of either network is ``lanes``."""
+        return self.lane_features or self.critic_lane_features
+
     @nn.compact
-    def __call__(self, obs):
+    def __call__(self, obs, lanes=None):
+        """``lanes``: ``self.lanes(obs)`` when the caller has them already (PPO's epochs read
+        each rollout's many times and compute them once); None computes them here."""
+        if lanes is None and (self.lane_features or self.critic_lane_features):
+            lanes = self.lanes(obs)
         own = self.inputs(obs)
         if self.obs_norm:
             # Running statistics live with the parameters (so checkpoints and evaluation carry
@@ -259,9 +268,9 @@ class ActorCritic(nn.Module):
             own = (own - jax.lax.stop_gradient(mean)) / jnp.sqrt(jax.lax.stop_gradient(var) + 1e-8)
             own = jnp.clip(own, -OBS_NORM_CLIP, OBS_NORM_CLIP)
         if self.lane_features:
-            own = jnp.concatenate([own, self.lanes(obs)], axis=-1)
+            own = jnp.concatenate([own, lanes], axis=-1)
         logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
-        critic_own = jnp.concatenate([own, self.lanes(obs)], axis=-1) \
+        critic_own = jnp.concatenate([own, lanes], axis=-1) \
             if self.critic_lane_features else own
         critic_in = critic_own  # the central critic reads every AV's instead
         if self.central_critic:

@@ -224,8 +224,8 @@ def _build_update(cfg: PPOConfig, env_params: Scenario, rollout_of):
         return reset(k_run, params, tx.init(params))
 
     def loss_fn(params, batch, ent_coef, key):
-        t, adv, target = batch
-        logits, value = net.apply(params, t.obs)
+        t, adv, target, lanes = batch
+        logits, value = net.apply(params, t.obs, lanes)
         logits = masked_logits(logits, t.mask)
         logp = log_prob(logits, t.action)
         w = t.agent.astype(jnp.float32)  # absent AV slots contribute nothing
@@ -249,6 +249,8 @@ def _build_update(cfg: PPOConfig, env_params: Scenario, rollout_of):
         if cfg.value_norm:  # before the epochs: the targets are standardised by these
             runner = runner._replace(params=update_return_stats(
                 runner.params, ro.targets, ro.traj.agent))
+        # The lane features depend on the observations only: once per rollout, not per epoch.
+        lanes = net.apply({}, ro.traj.obs, method=ActorCritic.lanes) if net.reads_lanes else None
 
         def epoch(carry, _):
             params, opt_state, key = carry
@@ -260,7 +262,7 @@ def _build_update(cfg: PPOConfig, env_params: Scenario, rollout_of):
                 return x.reshape((cfg.num_minibatches, -1) + x.shape[2:])
 
             data = jax.tree_util.tree_map(
-                to_minibatches, (ro.traj._replace(episode={}), ro.advantages, ro.targets)
+                to_minibatches, (ro.traj._replace(episode={}), ro.advantages, ro.targets, lanes)
             )
 
             def minibatch(carry, batch_key):
