@@ -204,7 +204,8 @@ def test_network_settings_come_back_from_a_stored_config():
     assert network_fields(stored) == {"hidden": (8, 8), "central_critic": False,
                                       "obs_norm": True, "value_norm": True, "obs_stack": 2,
                                       "obs_stride": 3, "lane_features": False,
-                                      "critic_lane_features": False, "lane_by_road": False}
+                                      "critic_lane_features": False, "lane_by_road": False,
+                                      "lane_frames": None}
     net = make_network(ppo.PPOConfig(**network_fields(stored)))
     assert (net.hidden, net.obs_norm, net.obs_stack, net.window) == ((8, 8), True, 2, 4)
     # a run stored before a field existed had that option off, whatever today's default is

@@ -544,3 +544,29 @@ def test_lane_features_computed_once_per_rollout_give_the_same_update(monkeypatc
     assert any(changed)
     np.testing.assert_allclose(float(m_once["policy_loss"]), float(m_every["policy_loss"]),
                                rtol=1e-5, atol=1e-7)
+
+
+def test_lane_frames_keeps_the_newest_frames_lane_features_only():
+    from camappo.algos.actor_critic import lane_neighbours, make_network
+
+    sc = Scenario()
+    frame = _rows(sc, (100.0, 4.0, 25.0), (20.0, 0.0, -5.0))
+    older = _rows(sc, (90.0, 4.0, 25.0), (30.0, 4.0, -5.0))
+    stack = jnp.concatenate([older, frame])[None]  # one AV, two frames, oldest first
+    newest = make_network(ppo.PPOConfig(hidden=(8,), lane_features=True, obs_stack=2,
+                                        lane_frames=1), sc)
+    lanes = newest.lanes(stack)
+    assert lanes.shape == (1, 24)
+    np.testing.assert_allclose(lanes[0], lane_neighbours(frame, sc.obs_range, sc.lane_width))
+    # the actor's first layer reads the 2 frames' rows and one frame's lane features
+    params = newest.init(jax.random.key(0), stack)["params"]
+    assert params["actor"]["Dense_0"]["kernel"].shape[0] == 2 * sc.obs_vehicles * 5 + 24
+    both = make_network(ppo.PPOConfig(lane_features=True, obs_stack=2, lane_frames=2), sc)
+    assert both.lanes(stack).shape == (1, 48)
+    for bad, match in [(dict(lane_frames=1), "lane_frames=1 is invalid without"),
+                       (dict(lane_features=True, obs_stack=2, lane_frames=3),
+                        "lane_frames=3 is invalid: allowed an integer from 1 to obs_stack=2"),
+                       (dict(lane_features=True, obs_stack=2, lane_frames=0),
+                        "lane_frames=0 is invalid")]:
+        with pytest.raises(ScenarioError, match=match):
+            ppo.PPOConfig(**bad)

@@ -126,9 +126,24 @@ class RolloutConfig:
     paper's noise on one AV (docs/experiments.md, 2026-12-21). A method option, off by
     default."""
 
+    lane_frames: int | None = None
+    """With ``lane_features`` or ``critic_lane_features`` and ``obs_stack`` S > 1: the
+    networks read the lane features of the newest ``lane_frames`` frames only (24 inputs each),
+    not of all S; None reads all S. The older frames' rows stay in the input, and a frame's
+    closing speeds are in its own lane features already, so the oldest ones repeat what the
+    rows tell, at 24 inputs each (a method option)."""
+
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
                             "obs_stride"))
+        if self.lane_frames is not None:
+            if not (self.lane_features or self.critic_lane_features):
+                raise ScenarioError(f"lane_frames={self.lane_frames!r} is invalid without "
+                                    "lane_features=True or critic_lane_features=True")
+            if (not isinstance(self.lane_frames, int) or isinstance(self.lane_frames, bool)
+                    or not 1 <= self.lane_frames <= self.obs_stack):
+                raise ScenarioError(f"lane_frames={self.lane_frames!r} is invalid: allowed an "
+                                    f"integer from 1 to obs_stack={self.obs_stack}, or None")
         if self.obs_stride > 1 and self.obs_stack == 1:
             raise ScenarioError(f"obs_stride={self.obs_stride} is invalid with obs_stack=1: "
                                 "allowed 1 (a stride needs at least two stacked observations)")
@@ -219,6 +234,8 @@ class ActorCritic(nn.Module):
     lane_features: bool = False
     critic_lane_features: bool = False
     lane_by_road: bool = False
+    lane_frames: int = 0
+    """The newest frames whose lane features the networks read; 0 all ``obs_stack``."""
     obs_range: tuple[float, ...] = Scenario.obs_range
     """The scenario's normalisation (x, y, vx, vy) and lane width, for ``lane_features``."""
     lane_width: float = Scenario.lane_width
@@ -236,12 +253,14 @@ class ActorCritic(nn.Module):
         return obs.reshape(obs.shape[:-2] + (-1,))
 
     def lanes(self, obs):
-        """[.., A, S * 24] each frame's ``lane_neighbours`` (``lane_features``). They join the
+        """[.., A, F * 24] the ``lane_neighbours`` of each of the newest F = ``lane_frames`` (0:
+        all S) frames read (``lane_features``), oldest first. They join the
         input after the standardisation: they are scaled already, and a rare one (a closing
         rate that is 0 in most states) standardised by its tiny variance would turn noise in
         the rows into inputs of many standard deviations."""
         obs = frames_read(obs, self.obs_stack, self.obs_stride)
         frames = obs.reshape(obs.shape[:-2] + (self.obs_stack, -1, obs.shape[-1]))
+        frames = frames[..., self.obs_stack - (self.lane_frames or self.obs_stack):, :, :]
         lanes = lane_neighbours(frames, self.obs_range, self.lane_width,
                                 self.lane_by_road, self.road)  # [.., A, S, 24]
         return lanes.reshape(lanes.shape[:-2] + (-1,))
@@ -295,8 +314,9 @@ def make_network(cfg: RolloutConfig, scenario: Scenario | None = None) -> ActorC
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
                        bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
                        bool(cfg.lane_features), bool(cfg.critic_lane_features),
-                       bool(cfg.lane_by_road), tuple(float(v) for v in sc.obs_range),
-                       float(sc.lane_width), road_shape(sc))
+                       bool(cfg.lane_by_road), int(cfg.lane_frames or 0),
+                       tuple(float(v) for v in sc.obs_range), float(sc.lane_width),
+                       road_shape(sc))
 
 
 LANE_OFFSETS = (-1, 0, 1)  # the lanes of lane_neighbours, relative to the ego's

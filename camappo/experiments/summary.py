@@ -38,7 +38,7 @@ ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (e
 METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1,
                   "merge_weight": None, "lane_change_weight": None, "headway_weight": None,
                   "speed_weight": None, "lane_features": False, "critic_lane_features": False,
-                  "lane_by_road": False}
+                  "lane_by_road": False, "lane_frames": None}
 
 
 _EVALUATORS: dict[tuple, Any] = {}

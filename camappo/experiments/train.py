@@ -47,7 +47,7 @@ ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
 PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
 # the PPOConfig fields that shape the network: a hardened policy keeps its victim's
 NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
-                  "obs_stride", "lane_features", "critic_lane_features", "lane_by_road")
+                  "obs_stride", "lane_features", "critic_lane_features", "lane_by_road", "lane_frames")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
