@@ -123,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
                          metavar="FIELD=VALUE",
                          help="override a field of the learner's config: PPOConfig, or "
                               "ACKTRConfig for maacktr (repeatable)")
+    p_train.add_argument("--recipe", default=None, metavar="NAME",
+                         help="a named bundle of --hp options, applied before the --hp given "
+                              "(mappo, ad-mappo, ca-mappo): road-lanes, road-lanes-fast "
+                              "(docs/usage.md)")
     _add_scenario(p_train)
 
     p_att = sub.add_parser("attack", help="train a learned adversary against a trained run")
@@ -252,7 +256,7 @@ def _train(args) -> int:
                            population=[os.path.abspath(p) for p in args.population],
                            population_share=args.population_share,
                            gaussian_share=args.gaussian_share,
-                           gaussian_every_av=args.gaussian_every_av)
+                           gaussian_every_av=args.gaussian_every_av, recipe=args.recipe)
     last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "

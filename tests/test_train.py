@@ -328,6 +328,34 @@ def test_curriculum_settings_from_the_command_line():
         config_from_args("ca-mappo", 2.0, curriculum=["k0=3"])  # K0 above K_target
 
 
+def test_a_recipe_is_its_overrides_and_a_given_hp_wins(capsys):
+    from camappo.algos.ppo import RECIPES
+    from camappo.experiments.train import config_from_args
+
+    fast = config_from_args("ca-mappo", 5.0, recipe="road-lanes-fast").ppo
+    spelled = config_from_args("ca-mappo", 5.0, overrides=RECIPES["road-lanes-fast"]).ppo
+    assert fast == spelled
+    assert (fast.obs_stack, fast.lane_features, fast.lane_by_road, fast.update_epochs,
+            fast.collision_weight, fast.headway_weight, fast.merge_weight) == \
+        (4, True, True, 2, 2000, 12, 16)
+    assert config_from_args("mappo", None, recipe="road-lanes").ppo.update_epochs == 4
+    mine = config_from_args("mappo", None, overrides=["update_epochs=3", "obs_stack=2"],
+                            recipe="road-lanes-fast").ppo
+    assert (mine.update_epochs, mine.obs_stack, mine.lane_features) == (3, 2, True)
+    with pytest.raises(ScenarioError, match="recipe='fast' is invalid: allowed road-lanes, "
+                                            "road-lanes-fast"):
+        config_from_args("mappo", None, recipe="fast")
+    with pytest.raises(ScenarioError, match="invalid for algo='maacktr'"):
+        config_from_args("maacktr", None, recipe="road-lanes")
+    # the command line lists every recipe in its help and refuses others by name
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    helptext = " ".join(capsys.readouterr().out.split())
+    assert all(name in helptext for name in RECIPES)
+    assert cli.main(["train", "--algo", "mappo", "--recipe", "fast", "--out", "x"]) != 0
+    assert "recipe='fast' is invalid" in capsys.readouterr().err
+
+
 def test_config_json_records_the_curriculum_in_force():
     from camappo.experiments.train import config_from_args
 

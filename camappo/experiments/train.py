@@ -256,12 +256,22 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
                      curriculum=(), victim: str | None = None,
                      director: str | None = None, population=(), population_share: float = 0.0,
                      gaussian_share: float = 0.0, gaussian_every_av: bool = False,
-                     victim_policy: str = "sample") -> TrainConfig:
+                     victim_policy: str = "sample", recipe: str | None = None) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
     the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
     Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
-    the tests' action choice)."""
+    the tests' action choice). ``recipe`` names a bundle of PPOConfig overrides
+    (``ppo.RECIPES``) applied before ``overrides``."""
     from camappo.util import parse_overrides
+
+    if recipe is not None:
+        if recipe not in ppo.RECIPES:
+            raise ScenarioError(f"recipe={recipe!r} is invalid: allowed {', '.join(ppo.RECIPES)}")
+        if algo not in ("mappo", "ad-mappo", "ca-mappo"):
+            raise ScenarioError(f"recipe={recipe!r} is invalid for algo={algo!r}: recipes are "
+                                "for mappo, ad-mappo and ca-mappo (atla keeps its victim's "
+                                "network; maacktr has no such options)")
+        overrides = list(ppo.RECIPES[recipe]) + list(overrides)
 
     cur = parse_overrides(list(curriculum))
     for name in cur:
