@@ -93,7 +93,9 @@ class PPOConfig(RolloutConfig):
     max_grad_norm: float = 0.5
     """Global gradient-norm clip."""
     update_epochs: int = 4
-    """Passes over each rollout."""
+    """Passes over each rollout. 2 costs the defaults 0.11-0.13 success (docs/experiments.md,
+    2026-12-16); on the ``road-lanes`` recipe it keeps the success and drives 1.4 m/s slower in
+    about half the time (``road-lanes-fast``, 3 seeds, 2026-12-21)."""
     num_minibatches: int = 4
     """Minibatches per pass (the rollout is split over environments)."""
     smooth_coef: float = 0.0
