@@ -234,8 +234,8 @@ class ActorCritic(nn.Module):
     lane_features: bool = False
     critic_lane_features: bool = False
     lane_by_road: bool = False
-    lane_frames: int = 0
-    """The newest frames whose lane features the networks read; 0 all ``obs_stack``."""
+    lane_frames: int | None = None
+    """The newest frames whose lane features the networks read; None all ``obs_stack``."""
     obs_range: tuple[float, ...] = Scenario.obs_range
     """The scenario's normalisation (x, y, vx, vy) and lane width, for ``lane_features``."""
     lane_width: float = Scenario.lane_width
@@ -253,7 +253,7 @@ class ActorCritic(nn.Module):
         return obs.reshape(obs.shape[:-2] + (-1,))
 
     def lanes(self, obs):
-        """[.., A, F * 24] the ``lane_neighbours`` of each of the newest F = ``lane_frames`` (0:
+        """[.., A, F * 24] the ``lane_neighbours`` of each of the newest F = ``lane_frames`` (None:
         all S) frames read (``lane_features``), oldest first. They join the
         input after the standardisation: they are scaled already, and a rare one (a closing
         rate that is 0 in most states) standardised by its tiny variance would turn noise in
@@ -314,7 +314,7 @@ def make_network(cfg: RolloutConfig, scenario: Scenario | None = None) -> ActorC
     return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
                        bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
                        bool(cfg.lane_features), bool(cfg.critic_lane_features),
-                       bool(cfg.lane_by_road), int(cfg.lane_frames or 0),
+                       bool(cfg.lane_by_road), cfg.lane_frames,
                        tuple(float(v) for v in sc.obs_range), float(sc.lane_width),
                        road_shape(sc))
 
