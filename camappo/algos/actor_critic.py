@@ -129,9 +129,10 @@ class RolloutConfig:
     lane_frames: int | None = None
     """With ``lane_features`` or ``critic_lane_features`` and ``obs_stack`` S > 1: the
     networks read the lane features of the newest ``lane_frames`` frames only (24 inputs each),
-    not of all S; None reads all S. The older frames' rows stay in the input, and a frame's
-    closing speeds are in its own lane features already, so the oldest ones repeat what the
-    rows tell, at 24 inputs each (a method option)."""
+    not of all S; None reads all S. The older frames' rows stay in the input; a frame's lane
+    features already hold its closing speeds, so the older frames' may add little for their 24
+    inputs each (measured, one seed: within a seed's spread, docs/experiments.md, 2026-12-21;
+    a method option)."""
 
     def __post_init__(self) -> None:
         require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
@@ -274,7 +275,7 @@ class ActorCritic(nn.Module):
     def __call__(self, obs, lanes=None):
         """``lanes``: ``self.lanes(obs)`` when the caller has them already (PPO's epochs read
         each rollout's many times and compute them once); None computes them here."""
-        if lanes is None and (self.lane_features or self.critic_lane_features):
+        if lanes is None and (self.lane_features or self.critic_lane_features):  # reads_lanes
             lanes = self.lanes(obs)
         own = self.inputs(obs)
         if self.obs_norm:

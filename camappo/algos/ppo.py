@@ -151,19 +151,19 @@ class PPOConfig(RolloutConfig):
 # Named bundles of PPOConfig overrides (``camappo train --recipe NAME``): method options that
 # were measured together, spelled once. A run stores the fields they set, not the name; a
 # ``--hp`` given beside a recipe overrides its value of that field.
+# 4 frames of memory, lane features with lanes found from the road's shape, an entropy cost
+# after 60 % of training, dearer merging, short headways and collisions. MAPPO, 3 seeds: 0.962 /
+# 0.946 noise-free success sampled / greedy at 21.0 m/s, 0.85 with one AV under the paper's
+# noise; ~2x the defaults' time per update (docs/experiments.md, 2026-12-21).
+_ROAD_LANES = ("obs_stack=4", "merge_weight=16", "ent_anneal_frac=0.6", "ent_coef_final=-0.01",
+               "lane_features=True", "headway_weight=12", "collision_weight=2000",
+               "lane_by_road=True")
 RECIPES: dict[str, tuple[str, ...]] = {
-    # 4 frames of memory, lane features with lanes found from the road's shape, an entropy cost
-    # after 60 % of training, dearer merging, short headways and collisions. MAPPO, 3 seeds:
-    # 0.962 / 0.946 noise-free success sampled / greedy at 21.0 m/s, 0.85 with one AV under
-    # the paper's noise; ~2x the defaults' time per update (docs/experiments.md, 2026-12-21).
-    "road-lanes": ("obs_stack=4", "merge_weight=16", "ent_anneal_frac=0.6",
-                   "ent_coef_final=-0.01", "lane_features=True", "headway_weight=12",
-                   "collision_weight=2000", "lane_by_road=True"),
-    # The same on 2 epochs per rollout: about the defaults' time per update. MAPPO, 3 seeds:
-    # 0.955 / 0.946 at 19.5 m/s, 0.81-0.86 under noise (docs/experiments.md, 2026-12-21).
-    "road-lanes-fast": ("obs_stack=4", "merge_weight=16", "ent_anneal_frac=0.6",
-                        "ent_coef_final=-0.01", "lane_features=True", "headway_weight=12",
-                        "collision_weight=2000", "lane_by_road=True", "update_epochs=2"),
+    "road-lanes": _ROAD_LANES,
+    # The same on 2 epochs per rollout: about the defaults' time per update. 3 seeds: MAPPO
+    # 0.955 / 0.946 at 19.5 m/s, 0.81-0.86 under noise; CA-MAPPO (K_target 5, either straight)
+    # 0.93-0.97 sampled and greedy in all three test scenarios at 17.9 m/s (2026-12-21).
+    "road-lanes-fast": _ROAD_LANES + ("update_epochs=2",),
 }
 
 
