@@ -154,7 +154,7 @@ class PPOConfig(RolloutConfig):
 # 4 frames of memory, lane features with lanes found from the road's shape, an entropy cost
 # after 60 % of training, dearer merging, short headways and collisions. MAPPO, 3 seeds: 0.962 /
 # 0.946 noise-free success sampled / greedy at 21.0 m/s, 0.85 with one AV under the paper's
-# noise; ~2x the defaults' time per update (docs/experiments.md, 2026-12-21).
+# noise; ~1.5x the defaults' time per update (BENCHMARKS.md; docs/experiments.md, 2026-12-21).
 _ROAD_LANES = ("obs_stack=4", "merge_weight=16", "ent_anneal_frac=0.6", "ent_coef_final=-0.01",
                "lane_features=True", "headway_weight=12", "collision_weight=2000",
                "lane_by_road=True")
