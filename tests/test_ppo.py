@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from camappo.algos import ppo
-from camappo.algos.actor_critic import ActorCritic, make_rollout
+from camappo.algos.actor_critic import make_rollout
 from camappo.algos.curriculum import Curriculum, CurriculumConfig
 from camappo.scenario import Scenario, ScenarioError
 
@@ -525,16 +525,16 @@ def test_a_stored_policy_with_lane_features_reads_its_scenarios_lanes(tmp_path):
 
 def test_lane_features_computed_once_per_rollout_give_the_same_update(monkeypatch):
     # The epochs read lane features computed once from the rollout's observations; computed in
-    # every minibatch's forward pass instead (reads_lanes False: the network computes its own),
-    # one update must give the same parameters: the precomputed ones follow the minibatches'
-    # permutation of the observations.
+    # every minibatch's forward pass instead (no precomputed ones: the network computes its
+    # own), one update must give the same parameters: the precomputed ones follow the
+    # minibatches' permutation of the observations.
     cfg = ppo.PPOConfig(num_envs=4, num_steps=8, total_env_steps=4 * 8 * 2, num_minibatches=2,
                         update_epochs=2, hidden=(8,), obs_stack=2, lane_features=True)
     sc = Scenario()
     _, _, init, update = ppo._build_update(cfg, sc, make_rollout)
     runner = init(jax.random.key(3))
     once, m_once = update(runner, sc)
-    monkeypatch.setattr(ActorCritic, "reads_lanes", property(lambda self: False))
+    monkeypatch.setattr(ppo, "epoch_lanes", lambda net, obs: None)
     _, _, init2, update2 = ppo._build_update(cfg, sc, make_rollout)
     every, m_every = update2(init2(jax.random.key(3)), sc)
     for a, b in zip(jax.tree_util.tree_leaves(once.params), jax.tree_util.tree_leaves(every.params)):

@@ -263,7 +263,7 @@ class ActorCritic(nn.Module):
         frames = obs.reshape(obs.shape[:-2] + (self.obs_stack, -1, obs.shape[-1]))
         frames = frames[..., self.obs_stack - (self.lane_frames or self.obs_stack):, :, :]
         lanes = lane_neighbours(frames, self.obs_range, self.lane_width,
-                                self.lane_by_road, self.road)  # [.., A, S, 24]
+                                self.lane_by_road, self.road)  # [.., A, F, 24]
         return lanes.reshape(lanes.shape[:-2] + (-1,))
 
     @property
@@ -275,7 +275,7 @@ class ActorCritic(nn.Module):
     def __call__(self, obs, lanes=None):
         """``lanes``: ``self.lanes(obs)`` when the caller has them already (PPO's epochs read
         each rollout's many times and compute them once); None computes them here."""
-        if lanes is None and (self.lane_features or self.critic_lane_features):  # reads_lanes
+        if lanes is None and self.reads_lanes:
             lanes = self.lanes(obs)
         own = self.inputs(obs)
         if self.obs_norm:

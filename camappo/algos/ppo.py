@@ -270,8 +270,7 @@ def _build_update(cfg: PPOConfig, env_params: Scenario, rollout_of):
         if cfg.value_norm:  # before the epochs: the targets are standardised by these
             runner = runner._replace(params=update_return_stats(
                 runner.params, ro.targets, ro.traj.agent))
-        # The lane features depend on the observations only: once per rollout, not per epoch.
-        lanes = net.apply({}, ro.traj.obs, method=ActorCritic.lanes) if net.reads_lanes else None
+        lanes = epoch_lanes(net, ro.traj.obs)
 
         def epoch(carry, _):
             params, opt_state, key = carry
@@ -312,6 +311,13 @@ def _build_update(cfg: PPOConfig, env_params: Scenario, rollout_of):
         return runner, metrics
 
     return net, tx, jax.jit(init), jax.jit(update)
+
+
+def epoch_lanes(net: ActorCritic, obs):
+    """The lane features of a rollout's policy inputs [T, E, A, W * N, 5] for the epochs' loss
+    (None where the network reads none). They depend on the observations only, so they are
+    computed once per rollout, not in every minibatch's forward pass."""
+    return net.apply({}, obs, method=ActorCritic.lanes) if net.reads_lanes else None
 
 
 def init_obs(env_params: Scenario, window: int = 1):

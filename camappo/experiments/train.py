@@ -47,7 +47,8 @@ ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
 PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
 # the PPOConfig fields that shape the network: a hardened policy keeps its victim's
 NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
-                  "obs_stride", "lane_features", "critic_lane_features", "lane_by_road", "lane_frames")
+                  "obs_stride", "lane_features", "critic_lane_features", "lane_by_road",
+                  "lane_frames")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
@@ -267,7 +268,7 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     if recipe is not None:
         if recipe not in ppo.RECIPES:
             raise ScenarioError(f"recipe={recipe!r} is invalid: allowed {', '.join(ppo.RECIPES)}")
-        if algo not in ("mappo", "ad-mappo", "ca-mappo"):
+        if algo not in PPO_FAMILY or algo == "atla":
             raise ScenarioError(f"recipe={recipe!r} is invalid for algo={algo!r}: recipes are "
                                 "for mappo, ad-mappo and ca-mappo (atla keeps its victim's "
                                 "network; maacktr has no such options)")
