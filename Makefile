@@ -43,16 +43,19 @@ test-all: $(VENV)/.installed-test
 bench: $(VENV)/.installed
 	$(BIN)/camappo bench --json runs/bench.json
 
-# What results/ holds: MAPPO, MAACKTR, Ad-MAPPO and CA-MAPPO (K_target 5), 3 seeds, evaluated
-# at K = 5, and CA-MAPPO trained against the second straight (75 minutes to 2 hours on 2 cores,
-# by machine, two trials at a time, one core each; rerun to resume). Trials already in
-# runs/results/trials (e.g. the paper grid's, copied there) are only evaluated. The run
+# What results/ holds: MAPPO, MAACKTR, Ad-MAPPO and CA-MAPPO (K_target 5, trained against either
+# straight), CA-MAPPO trained against the paper's first straight, 3 seeds, evaluated at K = 5;
+# the PPO family on the road-lanes-fast recipe. One trial at a time on both cores, so that each
+# run's training time is the learner's alone (about 2 hours; rerun to resume). Trials already in
+# runs/results/trials (e.g. the paper grid's MAACKTR, copied there) are only evaluated. The run
 # directories stay in runs/results.
 results: $(VENV)/.installed
-	$(BIN)/camappo reproduce --preset results --out runs/results --jobs 2
+	$(BIN)/camappo reproduce --preset results --out runs/results --jobs 1
+	rm -rf results/trials
 	mkdir -p results
 	cp runs/results/REPORT.md runs/results/summary.json runs/results/runs.json \
-	   runs/results/curves.json runs/results/mpc.json runs/results/*.png results/
+	   runs/results/curves.json runs/results/mpc.json runs/results/preset.json \
+	   runs/results/*.png results/
 	$(call copy_policies,results,results)
 
 # What results/curriculum holds: Ad-MAPPO and CA-MAPPO at K_target 3, 3 seeds, tested at K = 3
@@ -77,8 +80,9 @@ paper: $(VENV)/.installed
 
 # What results/robustness holds: the four learners at K_target 5 under every attack kind and
 # target at K = 5 (the robustness preset restricted to K = 5; without --eval-k also K = 3 and 1).
-# Its trials are the results preset's: copy runs/results/trials/* into runs/robustness/trials/
-# first to reuse them.
+# Its trials are the paper's method at K_target 5 (the paper grid's, not the results preset's,
+# whose PPO family trains on a recipe): copy those of runs/paper/trials/ into
+# runs/robustness/trials/ first to reuse them.
 robustness: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset robustness --out runs/robustness --eval-k 5 --jobs 2
 	mkdir -p results/robustness

@@ -159,7 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep.add_argument("--preset", choices=["quick", "paper", "results", "curriculum", "robustness"],
                        default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
-                            "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5), "
+                            "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5, "
+                            "the PPO family on the road-lanes-fast recipe), "
                             "curriculum (Ad-/CA-MAPPO at K_target 3, tested at K = 3), "
                             "robustness (the four learners at K_target 5 under every attack "
                             "and target, K = 1, 3, 5)")
@@ -172,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep.add_argument("--eval-k", type=float, nargs="+", default=None, metavar="K",
                        help="evaluate at these K only (default: the preset's); rerunning with "
                             "more K adds their evaluations to the finished trials")
+    p_rep.add_argument("--recipe", default=None, metavar="NAME",
+                       help="train the PPO family with this recipe (road-lanes, road-lanes-fast) "
+                            "or none (the paper's method) instead of the preset's")
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
                             "cores (2 finishes a grid ~1.3x sooner on 2 cores; default 1)")
@@ -390,7 +394,8 @@ def _reproduce(args) -> int:
     out = args.out or f"runs/{args.preset}"
     result = reproduce(args.preset, out, args.executor,
                        cpus_per_trial=getattr(args, "cpus_per_trial", None),
-                       jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None))
+                       jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None),
+                       recipe=getattr(args, "recipe", None))
     print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/REPORT.md")
     return 1 if result["failures"] else 0
 

@@ -10,6 +10,7 @@ import time
 import pytest
 
 from camappo import cli
+from camappo.algos import ppo
 from camappo.experiments import reproduce as rp
 
 # Sampled and greedy evaluations, and a planner row of 4 plans x 2 decisions
@@ -207,13 +208,21 @@ def test_paper_grid_runs_the_hardest_level_first():
     assert [t.obs_vehicles for t in trials[24:]] == list(range(4, 11))
     same = rp.dataclasses.replace(rp.PRESETS["paper"], sweep_steps=rp.PRESETS["paper"].ppo_steps)
     assert [t.obs_vehicles for t in rp.grid(same) if t.sweep] == [4, 5, 6, 7, 9, 10]
-    # the results preset's trials are the paper's (shared run directories are reused)
+    # the results preset: the PPO family on a recipe, Ad-/CA-MAPPO against either straight,
+    # CA-MAPPO also against the paper's first straight; MAACKTR (no recipe) is the paper's
     results = rp.grid(rp.PRESETS["results"])
-    shared = {t.name for t in results if t.train_attack == "first-straight"}
-    assert len(shared) == 12 and shared == {t.name for t in first}
-    # trained against the second straight too: CA-MAPPO only (variant_algos)
-    assert {t.name for t in results} - shared == {
-        f"ca-mappo_k5_vs-second-straight_s{s}" for s in (0, 1, 2)}
+    assert len(results) == 3 * 5
+    assert {t.name for t in results if t.seed == 0} == {
+        "mappo_s0", "maacktr_s0", "ad-mappo_k5_vs-either-straight_s0",
+        "ca-mappo_k5_vs-either-straight_s0", "ca-mappo_k5_s0"}
+    recipe = dict(o.split("=") for o in ppo.RECIPES["road-lanes-fast"])
+    for t in results:
+        config = rp.train_config(t, rp.PRESETS["results"])
+        if t.algo == "maacktr":  # the paper grid's run, reusable there and here
+            assert config == rp.train_config(t, rp.PRESETS["paper"])
+        else:
+            assert config.ppo.update_epochs == int(recipe["update_epochs"]) == 2
+            assert config.ppo.lane_features and config.ppo.obs_stack == 4
 
 
 @TRIAL_GROUP
@@ -232,6 +241,38 @@ def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_pat
     assert (run_dir / "done.json").stat().st_mtime == stamp  # not retrained
 
 
+def test_a_recipe_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(tmp_path):
+    import json as json_
+
+    from camappo.experiments.train import config_record
+    from camappo.scenario import ScenarioError
+
+    plain = rp.PRESETS["quick"]
+    fast = rp.dataclasses.replace(plain, recipe="road-lanes-fast")
+    mappo, acktr = rp.Trial("mappo", None, 0), rp.Trial("maacktr", None, 0)
+    with_, without = rp.train_config(mappo, fast).ppo, rp.train_config(mappo, plain).ppo
+    assert (with_.update_epochs, with_.lane_features, with_.collision_weight) == (2, True, 2000)
+    assert (without.update_epochs, without.lane_features) == (4, False)
+    fields = [o.split("=")[0] for o in ppo.RECIPES["road-lanes-fast"]]
+    # nothing but the recipe's fields differs
+    assert rp.dataclasses.replace(with_, **{f: getattr(without, f) for f in fields}) == without
+    assert rp.train_config(acktr, fast) == rp.train_config(acktr, plain)  # no recipe there
+    # a run trained without the recipe is not reused by the preset with it, before any work
+    run_dir = tmp_path / "trials" / mappo.name
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json_.dumps(config_record(
+        rp.train_config(mappo, plain), rp.trial_scenario(mappo)), default=str))
+    rp.PRESETS["quick-fast"] = rp.dataclasses.replace(fast, name="quick-fast")
+    try:
+        with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
+            rp.reproduce("quick-fast", str(tmp_path), progress=False)
+        with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
+            rp.reproduce("quick", str(tmp_path), progress=False, recipe="road-lanes-fast")
+    finally:
+        del rp.PRESETS["quick-fast"]
+    assert not (tmp_path / "preset.json").exists()
+
+
 def test_bad_preset_and_executor_are_named(tmp_path):
     from camappo.scenario import ScenarioError
 
@@ -248,6 +289,9 @@ def test_bad_preset_and_executor_are_named(tmp_path):
         with pytest.raises(ScenarioError, match="eval_ks=.* is invalid"):
             rp.reproduce("quick", str(tmp_path / "ks"), eval_ks=ks)
     assert not (tmp_path / "ks").exists()  # refused before any work
+    with pytest.raises(ScenarioError, match="recipe='fast' is invalid: allowed none, road-lanes"):
+        rp.reproduce("quick", str(tmp_path / "r"), recipe="fast")
+    assert not (tmp_path / "r").exists()
     with pytest.raises(SystemExit) as exit_:  # argparse: "argument --jobs: 0 is invalid"
         cli.main(["reproduce", "--jobs", "0", "--out", str(tmp_path / "x")])
     assert exit_.value.code == 2
@@ -281,6 +325,17 @@ def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
     for a, b in zip(sorted(lrows, key=key), sorted(rrows, key=key)):
         assert a["success_rate"] == b["success_rate"] and a["avg_reward"] == pytest.approx(
             b["avg_reward"], rel=1e-4)
+
+
+def test_report_names_the_recipe_and_each_of_its_options():
+    from camappo.experiments.report import recipe_text
+
+    text = recipe_text("road-lanes-fast")
+    assert "`road-lanes-fast`" in text
+    assert all(f"--hp {o}" in text for o in ppo.RECIPES["road-lanes-fast"])
+    assert "--hp update_epochs=2" in text and "--hp update_epochs=2" not in recipe_text(
+        "road-lanes")
+    assert recipe_text(None) == ""  # the paper's method: nothing to say
 
 
 def test_report_lists_the_ca_mappo_cells_below_the_bar():

@@ -352,6 +352,17 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
                    "`results/`; `benchmarks/diagnose_crashes.py` shows where a run crashes).", ""]
 
 
+def recipe_text(recipe: str | None) -> str:
+    """" The PPO family trained with the recipe ..." for a preset's line ("" without one)."""
+    if not recipe:
+        return ""
+    from camappo.algos.ppo import RECIPES
+
+    options = " ".join(f"--hp {o}" for o in RECIPES.get(recipe, ()))
+    return (f" The PPO family trained with the recipe `{recipe}` (`{options}`: options beyond "
+            "the paper's method and training reward; MAACKTR has none).")
+
+
 def curriculum_lines(trials) -> list[str]:
     """Markdown lines: when each CA-MAPPO run's curriculum reached K_target (from the K that
     metrics.jsonl logs per update), and where it could not move at all (K0 = K_target: the run
@@ -526,7 +537,8 @@ def report(out: str, progress: bool = True) -> str:
                   f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
                   f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "
                   f"disjoint from training's), {preset['ppo_steps']:,} env steps (PPO family), "
-                  f"{preset['acktr_steps']:,} (MAACKTR).", ""]
+                  f"{preset['acktr_steps']:,} (MAACKTR)." + recipe_text(preset.get("recipe")),
+                  ""]
     lines += [CELLS + (" The planner row (`camappo plan`, one evaluation stream, Wilson "
                        "intervals) is the ceiling: it acts on the true state, so the attacks do "
                        "not reach it." if os.path.exists(os.path.join(out, "mpc.json")) else ""),

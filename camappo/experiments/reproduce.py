@@ -97,17 +97,22 @@ class Preset:
     """Override of the learners' num_envs (small budgets need small rollouts)."""
     num_steps: int | None = None
     """Override of the learners' num_steps."""
+    recipe: str | None = None
+    """Named bundle of method options (``ppo.RECIPES``, ``camappo train --recipe``) that the
+    PPO-family learners train with; MAACKTR takes none. None: the paper's method."""
 
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
-    # What results/ holds: the hardest level only; CA-MAPPO also trained against the second
-    # straight, and Ad-MAPPO beside it (does the curriculum help?).
+    # What results/ holds: the hardest level only, the PPO family on the road-lane recipe (the
+    # best drivers measured, at about the defaults' time per update). Ad- and CA-MAPPO train
+    # against either straight (does the curriculum help?), CA-MAPPO also against the paper's
+    # first straight alone.
     "results": Preset("results", seeds=(0, 1, 2),
                       algos=("mappo", "maacktr", "ad-mappo", "ca-mappo"),
-                      train_attacks=(PAPER_TRAIN_ATTACK, "second-straight"),
+                      train_attacks=("either-straight", PAPER_TRAIN_ATTACK),
                       variant_algos=("ca-mappo",),
-                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=()),
+                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), recipe="road-lanes-fast"),
     # Does the curriculum help at K_target 3? Ad- and CA-MAPPO tested at K = 3 (Table 4's
     # setting); K_target 5 is the results preset's.
     "curriculum": Preset("curriculum", seeds=(0, 1, 2), algos=("ad-mappo", "ca-mappo"),
@@ -166,13 +171,14 @@ def grid(preset: Preset) -> list[Trial]:
 
 
 def train_config(trial: Trial, preset: Preset):
-    from camappo.experiments.train import config_from_args
+    from camappo.experiments.train import PPO_FAMILY, config_from_args
 
     steps = preset.acktr_steps if trial.algo == "maacktr" else preset.ppo_steps
     if trial.sweep:
         steps = preset.sweep_steps
+    recipe = preset.recipe if trial.algo in PPO_FAMILY else None
     return config_from_args(trial.algo, trial.k_target, trial.seed, steps,
-                            _rollout_overrides(preset), trial.train_attack)
+                            _rollout_overrides(preset), trial.train_attack, recipe=recipe)
 
 
 def _rollout_overrides(preset: Preset) -> list[str]:
@@ -476,10 +482,12 @@ def planner_row(out: str, preset: Preset, progress: bool = True) -> None:
 
 def reproduce(preset_name: str, out: str, executor: str = "local",
               progress: bool = True, cpus_per_trial: int | None = None,
-              jobs: int = 1, eval_ks: tuple[float, ...] | None = None) -> dict[str, Any]:
+              jobs: int = 1, eval_ks: tuple[float, ...] | None = None,
+              recipe: str | None = None) -> dict[str, Any]:
     """Run (or resume) the preset's grid into ``out`` and write its report; ``jobs`` trials at a
     time with the local executor, each pinned to its share of the cores; ``eval_ks`` replaces
-    the preset's evaluation K (preset.json records what ran)."""
+    the preset's evaluation K, ``recipe`` its recipe ("none": the paper's method; preset.json
+    records what ran)."""
     if preset_name not in PRESETS:
         raise ScenarioError(f"preset={preset_name!r} is invalid: allowed {', '.join(PRESETS)}")
     if executor not in EXECUTORS:
@@ -495,13 +503,21 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
         if not ks or not all(math.isfinite(k) and k >= 0 for k in ks):
             raise ScenarioError(f"eval_ks={eval_ks!r} is invalid: one or more finite K >= 0")
         preset = dataclasses.replace(preset, eval_ks=ks)
+    if recipe is not None:
+        from camappo.algos.ppo import RECIPES
+
+        if recipe != "none" and recipe not in RECIPES:
+            raise ScenarioError(f"recipe={recipe!r} is invalid: allowed none, "
+                                f"{', '.join(RECIPES)}")
+        preset = dataclasses.replace(preset, recipe=None if recipe == "none" else recipe)
     trials = grid(preset)
     from camappo.experiments.train import require_same_config
 
     for trial in trials:  # before any work: a run of other settings must not be reused or resumed
         run_dir = os.path.join(out, "trials", trial.name)
-        if os.path.exists(os.path.join(run_dir, "config.json")):  # (an invalid trial fails alone)
-            require_same_config(run_dir, train_config(trial, preset), trial_scenario(trial))
+        config = train_config(trial, preset)  # (raises for an invalid recipe or option)
+        if os.path.exists(os.path.join(run_dir, "config.json")):
+            require_same_config(run_dir, config, trial_scenario(trial))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "preset.json"),
                       json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
