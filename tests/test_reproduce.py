@@ -242,8 +242,6 @@ def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_pat
 
 
 def test_a_recipe_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(tmp_path):
-    import json as json_
-
     from camappo.experiments.train import config_record
     from camappo.scenario import ScenarioError
 
@@ -260,7 +258,7 @@ def test_a_recipe_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(tmp_p
     # a run trained without the recipe is not reused by the preset with it, before any work
     run_dir = tmp_path / "trials" / mappo.name
     run_dir.mkdir(parents=True)
-    (run_dir / "config.json").write_text(json_.dumps(config_record(
+    (run_dir / "config.json").write_text(json.dumps(config_record(
         rp.train_config(mappo, plain), rp.trial_scenario(mappo)), default=str))
     rp.PRESETS["quick-fast"] = rp.dataclasses.replace(fast, name="quick-fast")
     try:
