@@ -241,7 +241,8 @@ def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_pat
     assert (run_dir / "done.json").stat().st_mtime == stamp  # not retrained
 
 
-def test_a_recipe_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(tmp_path):
+def test_a_recipe_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(tmp_path,
+                                                                            monkeypatch):
     from camappo.experiments.train import config_record
     from camappo.scenario import ScenarioError
 
@@ -260,14 +261,11 @@ def test_a_recipe_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(tmp_p
     run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text(json.dumps(config_record(
         rp.train_config(mappo, plain), rp.trial_scenario(mappo)), default=str))
-    rp.PRESETS["quick-fast"] = rp.dataclasses.replace(fast, name="quick-fast")
-    try:
-        with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
-            rp.reproduce("quick-fast", str(tmp_path), progress=False)
-        with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
-            rp.reproduce("quick", str(tmp_path), progress=False, recipe="road-lanes-fast")
-    finally:
-        del rp.PRESETS["quick-fast"]
+    monkeypatch.setitem(rp.PRESETS, "quick-fast", rp.dataclasses.replace(fast, name="quick-fast"))
+    with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
+        rp.reproduce("quick-fast", str(tmp_path), progress=False)
+    with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
+        rp.reproduce("quick", str(tmp_path), progress=False, recipe="road-lanes-fast")
     assert not (tmp_path / "preset.json").exists()
 
 
