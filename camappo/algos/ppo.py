@@ -167,6 +167,17 @@ RECIPES: dict[str, tuple[str, ...]] = {
 }
 
 
+def recipe_options(name: str, allow_none: bool = False) -> tuple[str, ...]:
+    """The FIELD=VALUE overrides of the recipe ``name``; with ``allow_none`` the name "none"
+    (the paper's method) has none. An unknown name fails, naming the allowed ones."""
+    if allow_none and name == "none":
+        return ()
+    if name not in RECIPES:
+        allowed = ("none",) * allow_none + tuple(RECIPES)
+        raise ScenarioError(f"recipe={name!r} is invalid: allowed {', '.join(allowed)}")
+    return RECIPES[name]
+
+
 # ---------------------------------------------------------------------------------------------
 # Losses (each a plain function of arrays, so that tests can check them on known numbers)
 # ---------------------------------------------------------------------------------------------

@@ -504,11 +504,9 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
             raise ScenarioError(f"eval_ks={eval_ks!r} is invalid: one or more finite K >= 0")
         preset = dataclasses.replace(preset, eval_ks=ks)
     if recipe is not None:
-        from camappo.algos.ppo import RECIPES
+        from camappo.algos.ppo import recipe_options
 
-        if recipe != "none" and recipe not in RECIPES:
-            raise ScenarioError(f"recipe={recipe!r} is invalid: allowed none, "
-                                f"{', '.join(RECIPES)}")
+        recipe_options(recipe, allow_none=True)  # fails for an unknown name, before any work
         preset = dataclasses.replace(preset, recipe=None if recipe == "none" else recipe)
     trials = grid(preset)
     from camappo.experiments.train import require_same_config

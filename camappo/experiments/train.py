@@ -266,13 +266,12 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     from camappo.util import parse_overrides
 
     if recipe is not None:
-        if recipe not in ppo.RECIPES:
-            raise ScenarioError(f"recipe={recipe!r} is invalid: allowed {', '.join(ppo.RECIPES)}")
+        options = ppo.recipe_options(recipe)
         if algo not in PPO_FAMILY or algo == "atla":
             raise ScenarioError(f"recipe={recipe!r} is invalid for algo={algo!r}: recipes are "
                                 "for mappo, ad-mappo and ca-mappo (atla keeps its victim's "
                                 "network; maacktr has no such options)")
-        overrides = list(ppo.RECIPES[recipe]) + list(overrides)
+        overrides = list(options) + list(overrides)
 
     cur = parse_overrides(list(curriculum))
     for name in cur:
