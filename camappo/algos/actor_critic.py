@@ -37,7 +37,8 @@ class RolloutConfig:
     total_env_steps: int = 2_000_000
     """Training budget in environment decisions (all environments together)."""
     gamma: float = 0.99
-    """Discount factor."""
+    """Discount factor per decision (5 a second: a horizon of ~20 s). 0.995 on
+    ``road-lanes-fast`` lost 0.01-0.07 success on both seeds tried (results/probes/fast_learner)."""
     gae_lambda: float = 0.95
     """GAE lambda (Eq. 12); 1 gives Monte-Carlo / n-step returns."""
     reward_scale: float = 20.0

@@ -68,7 +68,8 @@ class PPOConfig(RolloutConfig):
     0.942 sampled and 0.950 greedy, and 0.05-0.07 under attack (docs/experiments.md,
     2026-12-16 evening). MAACKTR keeps False (K-FAC registers dense layers only)."""
     learning_rate: float = 5e-4
-    """Adam step size (at the start; see anneal_lr)."""
+    """Adam step size (at the start; see anneal_lr). 1e-3 on ``road-lanes-fast`` (seed 0):
+    1.7 m/s faster for 0.02-0.03 less success (results/probes/fast_learner)."""
     anneal_lr: bool = True
     """Decay the learning rate linearly to 0 over training."""
     clip_eps: float = 0.2
