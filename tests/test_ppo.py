@@ -37,6 +37,19 @@ def test_gae_bootstraps_through_truncation_only():
     assert float(trunc[0]) == pytest.approx(1.0 + 0.9 * 4.0)
 
 
+def test_truncation_bootstrap_is_the_value_where_truncated_and_zero_elsewhere():
+    from camappo.algos.actor_critic import make_network, truncation_bootstrap
+
+    net = make_network(ppo.PPOConfig(hidden=(8,)))
+    inputs = jax.random.normal(jax.random.key(3), (4, 2, 8, 5))
+    params = net.init(jax.random.key(0), inputs[:1])
+    full = np.asarray(net.apply(params, inputs)[1])
+    trunc = jnp.array([False, True, False, True])
+    got = np.asarray(truncation_bootstrap(net, params, inputs, trunc))
+    np.testing.assert_allclose(got[[1, 3]], full[[1, 3]], rtol=1e-6)
+    assert np.all(got[[0, 2]] == 0.0) and np.all(full[[0, 2]] != 0.0)
+
+
 def test_clipped_objective_on_known_numbers():
     w = jnp.ones(2)
     # ratio e^0.5 = 1.6487 > 1.2 with A > 0: clipped to 1.2; ratio e^-0.5 < 0.8 with A < 0: min

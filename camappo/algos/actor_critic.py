@@ -521,7 +521,7 @@ class Transition(NamedTuple):
     reward: jnp.ndarray  # [E, A] scaled regional reward
     done: jnp.ndarray  # [E]
     trunc: jnp.ndarray  # [E]
-    final_value: jnp.ndarray  # [E, A] V(final observation)
+    final_value: jnp.ndarray  # [E, A] V(final observation) where truncated, else 0
     episode: dict  # finished-episode statistics (wrappers.step)
 
 
@@ -586,7 +586,8 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
             )
             # r.obs is the policy input (the stacked frames); the final observation extends the
             # finished episode's stack, a fresh episode starts its own
-            _, final_value = net.apply(r.params, advance_stack(r.obs, info["final_obs"], False))
+            final_value = truncation_bootstrap(
+                net, r.params, advance_stack(r.obs, info["final_obs"], False), info["truncated"])
             t = Transition(
                 obs=r.obs, mask=r.mask, agent=r.agent, action=action,
                 logp=log_prob(logits, action), value=value, reward=reward / cfg.reward_scale,
@@ -602,6 +603,14 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         return runner, with_advantages(cfg, net, runner.params, traj, runner.obs)
 
     return reset, rollout
+
+
+def truncation_bootstrap(net: ActorCritic, params, final_input, trunc):
+    """[E, A] the value of each environment's final policy input where it reached the time limit
+    (``trunc`` [E]), 0 elsewhere: GAE bootstraps through those only. One pass over the batch:
+    gathering the few truncated environments saved 0-15 % of a rollout, as large as the
+    machine's noise (benchmarks/rollout_parts.py, BENCHMARKS.md)."""
+    return jnp.where(trunc[:, None], net.apply(params, final_input)[1], 0.0)
 
 
 def with_advantages(cfg: RolloutConfig, net: ActorCritic, params, traj: Transition, last_obs

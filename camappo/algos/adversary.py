@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from camappo.algos import ppo
 from camappo.algos.actor_critic import (
     ActorCritic, RolloutConfig, RunnerState, Transition, advance_stack, log_prob, make_network,
-    masked_logits, stacked, training_scenario, with_advantages,
+    masked_logits, stacked, training_scenario, truncation_bootstrap, with_advantages,
 )
 from camappo.envs import wrappers
 from camappo.scenario import Scenario
@@ -132,7 +132,8 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
                           else jax.random.categorical(k_act, v_logits))
                 rows, env_state, _, done, info = v_step(
                     jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
-                _, final_value = net.apply(r.params, normalise(sc, info["final_obs"]))
+                final_value = truncation_bootstrap(
+                    net, r.params, normalise(sc, info["final_obs"]), info["truncated"])
                 reward = -jnp.broadcast_to(info["mean_reward"][:, None], goal.shape)
                 t = transition(cfg, clean, r, goal, logits, value, reward, done, info,
                                final_value)
@@ -248,8 +249,9 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
                 action = jax.random.categorical(k_act, logits)
                 rows, env_state, reward, done, info = v_step(
                     jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
-                _, final_value = net.apply(
-                    r.params, advance_stack(obs, normalise(sc, info["final_obs"]), False))
+                final_value = truncation_bootstrap(
+                    net, r.params, advance_stack(obs, normalise(sc, info["final_obs"]), False),
+                    info["truncated"])
                 t = transition(cfg, obs, r, action, logits, value, reward, done, info,
                                final_value)
                 who = jnp.where(done, draw(k_env), who)  # a new episode, a new attacker

@@ -1,0 +1,108 @@
+"""Where a rollout of the road-lane recipe spends its time, and a candidate that was dropped.
+
+    python benchmarks/rollout_parts.py [REPEATS]
+
+One process, the `road-lanes-fast` recipe's MAPPO (128 environments x 64 decisions), the
+CA-MAPPO training scenario (attack on the first straight at K = 5), after 6 rollouts so that the
+episodes no longer end together. Times (seconds per 64 decisions, mean of 5 calls, REPEATS
+alternations, default 3):
+- `sim`: the vmapped auto-resetting step and the stack update alone (fixed actions);
+- `forward`: one pass of the actor-critic over the batch, per decision;
+- `rollout`: the rollout as training runs it (a second pass for the truncation bootstrap);
+- `gathered`: the same with the bootstrap computed only for the environments that reached the
+  time limit (at most 16 gathered, the whole batch otherwise, under `lax.cond`), defined here:
+  on 2 CPU cores its gain was as large as the machine's noise (BENCHMARKS.md), so
+  `actor_critic.truncation_bootstrap` keeps the plain pass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from camappo.algos import actor_critic as ac
+from camappo.algos import ppo
+from camappo.envs import wrappers
+from camappo.scenario import ATTACK_FIRST, Scenario
+from camappo.util import parse_overrides
+
+GATHERED = 16
+
+
+def gathered_values(net, params, final_input, trunc):
+    """[E, A] V(final input) where truncated, 0 elsewhere, from at most GATHERED envs."""
+    num_envs = final_input.shape[0]
+
+    def everyone():
+        return jnp.where(trunc[:, None], net.apply(params, final_input)[1], 0.0)
+
+    def few():
+        idx = jnp.nonzero(trunc, size=GATHERED, fill_value=num_envs)[0]
+        value = net.apply(params, final_input[jnp.minimum(idx, num_envs - 1)])[1]
+        return jnp.zeros((num_envs,) + value.shape[1:], value.dtype).at[idx].set(
+            value, mode="drop")
+
+    return jax.lax.cond(jnp.sum(trunc) <= GATHERED, few, everyone)
+
+
+def _time(fn, *args, calls=5):
+    jax.block_until_ready(fn(*args))  # compile
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / calls
+
+
+def main() -> None:
+    repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 3
+    cfg = dataclasses.replace(ppo.PPOConfig(),
+                              **parse_overrides(list(ppo.RECIPES["road-lanes-fast"])))
+    sc = Scenario().replace(attack_k=5.0, attack_target=ATTACK_FIRST)
+    train_sc = ac.training_scenario(cfg, sc)
+    net, _, init, _ = ppo.make_update(cfg, sc)
+    _, rollout = ac.make_rollout(cfg, net, sc)
+    plain = jax.jit(lambda r, s: rollout(r, s))
+
+    runner = init(jax.random.key(0))
+    for _ in range(6):
+        runner, _ = plain(runner, sc)
+
+    v_step = jax.vmap(wrappers.step, in_axes=(0, 0, 0, None))
+    num_envs, n_av = cfg.num_envs, sc.max_avs
+
+    def sim_body(r, _):
+        key, k = jax.random.split(r.key)
+        obs, state, _, done, _ = v_step(jax.random.split(k, num_envs), r.env_state,
+                                        jnp.ones((num_envs, n_av), jnp.int32), train_sc)
+        return r._replace(env_state=state, key=key, obs=ac.advance_stack(r.obs, obs, done)), None
+
+    def fwd_body(r, _):
+        logits, value = net.apply(r.params, r.obs)
+        # feed the outputs back so that the pass is not hoisted out of the loop
+        nudge = 1e-6 * (value[..., None, None] + logits.sum(-1)[..., None, None])
+        return r._replace(obs=r.obs + nudge), None
+
+    sim = jax.jit(lambda r: jax.lax.scan(sim_body, r, None, length=cfg.num_steps)[0])
+    fwd = jax.jit(lambda r: jax.lax.scan(fwd_body, r, None, length=cfg.num_steps)[0])
+    original = ac.truncation_bootstrap  # make_rollout's traced call reads the module's name
+    ac.truncation_bootstrap = gathered_values
+    try:
+        _, rollout_g = ac.make_rollout(cfg, net, sc)
+        gathered = jax.jit(lambda r, s: rollout_g(r, s))
+        jax.block_until_ready(gathered(runner, sc))  # traced with the candidate
+    finally:
+        ac.truncation_bootstrap = original
+    print(f"road-lanes-fast: {num_envs} envs x {cfg.num_steps} decisions; seconds per rollout")
+    for i in range(repeats):
+        print(f"[{i + 1}] sim {_time(sim, runner):.3f}  forward {_time(fwd, runner):.3f}  "
+              f"rollout {_time(plain, runner, sc):.3f}  gathered {_time(gathered, runner, sc):.3f}",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
