@@ -366,3 +366,42 @@ def test_config_json_records_the_curriculum_in_force():
     c = config_from_args("ca-mappo", 3.0, curriculum=["k0=0.5", "k_step=0.5"])
     assert c.to_dict()["curriculum"] == {"k0": 0.5, "k_step": 0.5, "k_target": 3.0}
     assert TrainConfig(algo="ad-mappo", k_target=3.0).to_dict()["curriculum"] is None
+
+
+def test_the_late_speed_phase_trains_with_its_weight_from_its_first_update_on(tmp_path):
+    from camappo.algos.actor_critic import training_scenario
+    from camappo.scenario import Scenario
+
+    # 3 updates; the late phase from round(0.4 * 3) = 1 on, the speed weight 1 -> 3
+    c = cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(
+        TINY, total_env_steps=4 * 16 * 3, speed_weight_late=3.0, late_frac=0.4))
+    first, late_cfg = c.ppo.late_phase()
+    assert first == 1 and late_cfg.speed_weight_late is None
+    assert training_scenario(late_cfg, Scenario()).w_speed == 3.0
+    assert training_scenario(c.ppo, Scenario()).w_speed == 1.0
+    assert late_cfg.learning_rate == c.ppo.learning_rate and late_cfg.num_updates == 3
+    run = Run(c, str(tmp_path / "run"), progress=False)
+    calls = []
+
+    def recorded(name, fn):
+        def call(runner, sc):
+            calls.append((name, int(runner.update)))
+            return fn(runner, sc)
+        return call
+
+    run._update = recorded("early", run._update)
+    run._late = (run._late[0], recorded("late", run._late[1]))
+    run.train()
+    assert calls == [("early", 0), ("late", 1), ("late", 2)]
+
+
+@pytest.mark.parametrize("kw, algo, message", [
+    (dict(late_frac=1.0, speed_weight_late=2.0), "mappo", "late_frac=1.0 is invalid"),
+    (dict(late_frac=0.5), "mappo", "late_frac=0.5 is invalid without speed_weight_late"),
+    (dict(speed_weight_late=-1.0), "mappo", "speed_weight_late=-1.0 is invalid"),
+    (dict(speed_weight_late=2.0), "atla", "speed_weight_late=2.0 is invalid for algo='atla'"),
+])
+def test_the_late_speed_phase_refuses_what_it_cannot_do(kw, algo, message):
+    with pytest.raises(ScenarioError, match=message):
+        extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
+        cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)

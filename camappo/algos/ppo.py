@@ -40,6 +40,9 @@ from camappo.sim.observation import normalise
 # ---------------------------------------------------------------------------------------------
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
+_LATE_FRAC = 0.6  # the default share of training before the late speed phase
+
+
 @dataclasses.dataclass(frozen=True)
 class PPOConfig(RolloutConfig):
     """PPO's hyperparameters (the rollout fields are documented on RolloutConfig)."""
@@ -119,9 +122,27 @@ class PPOConfig(RolloutConfig):
     (-0.04) at 24.4 m/s, 0.24 under attack. Off by default: it changes the paper's method and
     helps unevenly. With ``obs_stack`` the student reads its stack of observations."""
 
+    speed_weight_late: float | None = None
+    """Eq. 3's weight in the training reward from ``late_frac`` of training on (an option, None
+    = one weight throughout as in the paper): the AVs learn to merge at ``speed_weight`` (or
+    the scenario's 1), then are asked for speed. The second phase is a second compiled update,
+    its compilation inside the run's time. Like ``speed_weight`` a training weight only;
+    evaluations score with the scenario's."""
+    late_frac: float = _LATE_FRAC
+    """Share of the updates after which ``speed_weight_late`` applies (0 < late_frac < 1)."""
+
     def __post_init__(self) -> None:
         super().__post_init__()
         require_ints(self, ("update_epochs", "num_minibatches"))
+        if self.speed_weight_late is not None:
+            positive(self, ("speed_weight_late",), allow_zero=True)
+        if not (isinstance(self.late_frac, (int, float)) and 0.0 < self.late_frac < 1.0):
+            raise ScenarioError(f"late_frac={self.late_frac!r} is invalid: allowed 0 < late_frac "
+                                "< 1 (a share of training)")
+        if self.speed_weight_late is None and self.late_frac != _LATE_FRAC:
+            raise ScenarioError(f"late_frac={self.late_frac!r} is invalid without "
+                                "speed_weight_late: it says when that weight applies; allowed "
+                                "0.6 (the default) or a speed_weight_late")
         require_ints(self, ("distill_decisions",), minimum=0)
         if self.num_envs % self.num_minibatches:
             raise ScenarioError(
@@ -139,6 +160,16 @@ class PPOConfig(RolloutConfig):
         if not 0.0 < self.ent_anneal_frac <= 1.0:
             raise ScenarioError(f"ent_anneal_frac={self.ent_anneal_frac!r} is invalid: allowed "
                                 "0 < ent_anneal_frac <= 1 (a share of training)")
+
+    def late_phase(self) -> tuple[int, "PPOConfig"] | None:
+        """(the first update of the late phase, the configuration it trains with), or None
+        without ``speed_weight_late``. The two configurations differ in the speed weight only,
+        so that the schedules of the step size and the entropy run on across the switch."""
+        if self.speed_weight_late is None:
+            return None
+        start = min(max(round(self.late_frac * self.num_updates), 1), self.num_updates)
+        return start, dataclasses.replace(self, speed_weight=self.speed_weight_late,
+                                          speed_weight_late=None, late_frac=_LATE_FRAC)
 
     def entropy_weight(self, update):
         """The entropy bonus weight at ``update`` (0-based) of ``num_updates``."""

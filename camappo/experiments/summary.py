@@ -37,7 +37,8 @@ ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (e
 # policy's input.
 METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1,
                   "merge_weight": None, "lane_change_weight": None, "headway_weight": None,
-                  "speed_weight": None, "lane_features": False, "critic_lane_features": False,
+                  "speed_weight": None, "speed_weight_late": None, "late_frac": 0.6,
+                  "lane_features": False, "critic_lane_features": False,
                   "lane_by_road": False, "lane_frames": None}
 
 

@@ -150,6 +150,10 @@ class TrainConfig:
             raise ScenarioError(f"distill_decisions={self.ppo.distill_decisions} is invalid for "
                                 f"algo={self.algo!r}: planner distillation pre-trains the AVs' "
                                 "policy of mappo, ad-mappo and ca-mappo only")
+        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.speed_weight_late is not None:
+            raise ScenarioError(f"speed_weight_late={self.ppo.speed_weight_late!r} is invalid "
+                                f"for algo={self.algo!r}: the late speed phase trains the AVs' "
+                                "policy of mappo, ad-mappo and ca-mappo only; allowed None")
         if self.algo == "adversary" and self.ppo.obs_stack != 1:
             raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
                                 " the adversary reads the attacked AV's current observation; "
@@ -398,6 +402,10 @@ class Run:
             require_same_config(out, cfg, self.scenario)
         self.resume = resume
         self.net, _, self._init, self._update = cfg.make_update(self.scenario)
+        late = cfg.ppo.late_phase() if cfg.algo != "maacktr" else None
+        # (first update, update function) of the late speed phase: compiled when first called
+        self._late = None if late is None else (
+            late[0], dataclasses.replace(cfg, ppo=late[1]).make_update(self.scenario)[3])
         self.curriculum = Curriculum(cfg.curriculum_config()) if cfg.algo == "ca-mappo" else None
 
     # -- persistence ------------------------------------------------------------------------
@@ -509,7 +517,8 @@ class Run:
         t0 = time.perf_counter()
         last: dict[str, Any] = {}
         for u in range(start, total):
-            runner, metrics = self._update(runner, _training_scenario(cfg, self.scenario, k))
+            update = self._late[1] if self._late and u >= self._late[0] else self._update
+            runner, metrics = update(runner, _training_scenario(cfg, self.scenario, k))
             metrics = {name: float(v) for name, v in jax.device_get(metrics).items()}
             done = u + 1
             elapsed = time.perf_counter() - t0
