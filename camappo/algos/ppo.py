@@ -127,7 +127,9 @@ class PPOConfig(RolloutConfig):
     = one weight throughout as in the paper): the AVs learn to merge at ``speed_weight`` (or
     the scenario's 1), then are asked for speed. The second phase is a second compiled update,
     its compilation inside the run's time. Like ``speed_weight`` a training weight only;
-    evaluations score with the scenario's."""
+    evaluations score with the scenario's. Measured on ``road-lanes-fast``
+    (results/probes/speed_schedule): 1 -> 2 lost 0.05 / 0.11 success (sampled / greedy); 2 -> 1
+    over 3 seeds +1.2 m/s for -0.007 / -0.012, along the frontier of speed and success."""
     late_frac: float = _LATE_FRAC
     """Share of the updates after which ``speed_weight_late`` applies (0 < late_frac < 1)."""
 
