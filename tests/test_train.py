@@ -405,3 +405,60 @@ def test_the_late_speed_phase_refuses_what_it_cannot_do(kw, algo, message):
     with pytest.raises(ScenarioError, match=message):
         extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
         cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)
+
+
+def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_it(tmp_path):
+    from flax import serialization
+
+    # 6 updates, validations at updates 4 and 6 (after 0.5 of training, every 2), 2 episodes
+    sel = dataclasses.replace(TINY, total_env_steps=4 * 16 * 6, select_every=2,
+                              select_from=0.5, select_episodes=2)
+    c = cfg(algo="mappo", k_target=None, ppo=sel)
+    out = str(tmp_path / "run")
+    run = Run(c, out, progress=False)
+    scores = iter([(0.5, 0.75), (0.25, 0.5)])  # update 4 validates best, update 6 worse
+    seen = []
+
+    def validate(params, k):
+        seen.append(jax.device_get(params))
+        return next(scores)
+
+    run._validate = validate
+    run.train()
+    rows = lines(f"{out}/metrics.jsonl")
+    assert [l["validation_success"] for l in rows] == [None] * 3 + [[0.5, 0.75], None,
+                                                                     [0.25, 0.5]]
+    from camappo.experiments.summary import variant_of
+
+    # a selected policy is another learner's row in the summaries; the default share is not named
+    assert variant_of(json.load(open(f"{out}/config.json"))["train"]) == \
+        "select_every=2, select_episodes=2"
+    chosen = json.load(open(f"{out}/selection.json"))
+    assert chosen["update"] == 4 and chosen["score"] == pytest.approx(0.625)
+    as_bytes = lambda p: serialization.to_bytes(p)  # noqa: E731
+    assert open(f"{out}/policy.msgpack", "rb").read() == as_bytes(seen[0])
+    assert open(f"{out}/policy_last.msgpack", "rb").read() == as_bytes(seen[1])
+    assert as_bytes(seen[0]) != as_bytes(seen[1])
+    # the checkpoint of update 6 carries the best policy: a resumed run still knows it
+    restored = Run(c, out, resume=True, progress=False)
+    restored._load(restored._init(jax.random.key(1)))
+    assert restored.best["update"] == 4 and restored.best["score"] == pytest.approx(0.625)
+    assert as_bytes(restored.best["params"]) == as_bytes(seen[0])
+    # without the stand-in the validation plays the same episodes each time: the chosen
+    # policy scores what it scored, the success rates are shares of 2 episodes
+    real = Run(c, str(tmp_path / "other"), progress=False)
+    a, b = real._validate(seen[0], 0.0), real._validate(seen[0], 0.0)
+    assert a == b and all(2 * v == int(2 * v) for v in a)
+
+
+@pytest.mark.parametrize("kw, algo, message", [
+    (dict(select_from=0.7), "mappo", "select_from and select_episodes are invalid without"),
+    (dict(select_every=2, select_from=1.0), "mappo", "select_from=1.0 is invalid"),
+    (dict(select_every=-1), "mappo", "select_every=-1 is invalid"),
+    (dict(select_every=2, select_episodes=0), "mappo", "select_episodes=0 is invalid"),
+    (dict(select_every=2), "atla", "select_every=2 is invalid for algo='atla'"),
+])
+def test_checkpoint_selection_refuses_what_it_cannot_do(kw, algo, message):
+    with pytest.raises(ScenarioError, match=message):
+        extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
+        cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)

@@ -41,6 +41,7 @@ from camappo.sim.observation import normalise
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
 _LATE_FRAC = 0.6  # the default share of training before the late speed phase
+_SELECT_FROM, _SELECT_EPISODES = 0.5, 256  # checkpoint selection's defaults (select_every)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,6 +134,21 @@ class PPOConfig(RolloutConfig):
     late_frac: float = _LATE_FRAC
     """Share of the updates after which ``speed_weight_late`` applies (0 < late_frac < 1)."""
 
+    select_every: int = 0
+    """Checkpoint selection (an option, 0 = off: the run keeps its last policy, as in the
+    paper): from ``select_from`` of the updates on, every ``select_every`` updates the policy
+    plays ``select_episodes`` validation episodes with sampled and again with greedy actions
+    in the scenario it trains in at that moment, and ``policy.msgpack`` is the policy of the
+    best validation (score: the mean of the two success rates; a tie keeps the later). The
+    validation episodes are the same at every validation, so that policies are compared on
+    the same traffic, and their keys come from the training stream, never the evaluation's.
+    The last policy is kept beside it (``policy_last.msgpack``); the validations run inside
+    the run's time."""
+    select_from: float = _SELECT_FROM
+    """Share of the updates after which ``select_every``'s validations start (0 <= . < 1)."""
+    select_episodes: int = _SELECT_EPISODES
+    """Episodes per action choice of each validation of ``select_every``."""
+
     def __post_init__(self) -> None:
         super().__post_init__()
         require_ints(self, ("update_epochs", "num_minibatches"))
@@ -145,7 +161,17 @@ class PPOConfig(RolloutConfig):
             raise ScenarioError(f"late_frac={self.late_frac!r} is invalid without "
                                 "speed_weight_late: it says when that weight applies; allowed "
                                 "0.6 (the default) or a speed_weight_late")
-        require_ints(self, ("distill_decisions",), minimum=0)
+        require_ints(self, ("distill_decisions", "select_every"), minimum=0)
+        require_ints(self, ("select_episodes",))
+        if not (isinstance(self.select_from, (int, float)) and 0.0 <= self.select_from < 1.0):
+            raise ScenarioError(f"select_from={self.select_from!r} is invalid: allowed 0 <= "
+                                "select_from < 1 (a share of training)")
+        if not self.select_every and (self.select_from != _SELECT_FROM
+                                      or self.select_episodes != _SELECT_EPISODES):
+            raise ScenarioError("select_from and select_episodes are invalid without "
+                                "select_every: they set checkpoint selection; allowed their "
+                                f"defaults ({_SELECT_FROM}, {_SELECT_EPISODES}) or a "
+                                "select_every > 0")
         if self.num_envs % self.num_minibatches:
             raise ScenarioError(
                 f"num_minibatches={self.num_minibatches} is invalid: must divide "

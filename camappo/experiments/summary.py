@@ -39,7 +39,8 @@ METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "o
                   "merge_weight": None, "lane_change_weight": None, "headway_weight": None,
                   "speed_weight": None, "speed_weight_late": None, "late_frac": 0.6,
                   "lane_features": False, "critic_lane_features": False,
-                  "lane_by_road": False, "lane_frames": None}
+                  "lane_by_road": False, "lane_frames": None, "select_every": 0,
+                  "select_from": 0.5, "select_episodes": 256}
 
 
 _EVALUATORS: dict[tuple, Any] = {}

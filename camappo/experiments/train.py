@@ -154,6 +154,10 @@ class TrainConfig:
             raise ScenarioError(f"speed_weight_late={self.ppo.speed_weight_late!r} is invalid "
                                 f"for algo={self.algo!r}: the late speed phase trains the AVs' "
                                 "policy of mappo, ad-mappo and ca-mappo only; allowed None")
+        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.select_every:
+            raise ScenarioError(f"select_every={self.ppo.select_every!r} is invalid for "
+                                f"algo={self.algo!r}: checkpoint selection keeps the best AV "
+                                "policy of mappo, ad-mappo and ca-mappo only; allowed 0")
         if self.algo == "adversary" and self.ppo.obs_stack != 1:
             raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
                                 " the adversary reads the attacked AV's current observation; "
@@ -407,6 +411,9 @@ class Run:
         self._late = None if late is None else (
             late[0], dataclasses.replace(cfg, ppo=late[1]).make_update(self.scenario)[3])
         self.curriculum = Curriculum(cfg.curriculum_config()) if cfg.algo == "ca-mappo" else None
+        # checkpoint selection (PPOConfig.select_every): the best validation so far
+        self.selecting = cfg.algo != "maacktr" and bool(cfg.ppo.select_every)
+        self.best: dict[str, Any] = {"update": None, "score": -math.inf, "params": None}
 
     # -- persistence ------------------------------------------------------------------------
     def _save(self, runner: RunnerState) -> None:
@@ -418,6 +425,11 @@ class Run:
             "leaves": {str(i): np.asarray(leaf) for i, leaf in enumerate(jax.device_get(leaves))},
             "curriculum": self.curriculum.state_dict() if self.curriculum else {},
         }
+        if self.selecting and self.best["params"] is not None:
+            state["selection"] = {
+                "update": self.best["update"], "score": self.best["score"],
+                "leaves": {str(i): np.asarray(leaf) for i, leaf in
+                           enumerate(jax.tree_util.tree_leaves(self.best["params"]))}}
         atomic_write_bytes(self.ckpt_path, serialization.msgpack_serialize(state))
 
     def _load(self, template: RunnerState) -> RunnerState:
@@ -445,7 +457,15 @@ class Run:
             ) from None
         if self.curriculum and raw.get("curriculum"):
             self.curriculum.load_state_dict(raw["curriculum"])
-        return jax.tree_util.tree_unflatten(treedef, leaves)
+        runner = jax.tree_util.tree_unflatten(treedef, leaves)
+        if self.selecting and raw.get("selection"):
+            sel = raw["selection"]
+            p_leaves, p_def = jax.tree_util.tree_flatten(runner.params)
+            best = [np.asarray(sel["leaves"][str(i)], dtype=np.asarray(t).dtype)
+                    for i, t in enumerate(p_leaves)]
+            self.best = {"update": int(sel["update"]), "score": float(sel["score"]),
+                         "params": jax.tree_util.tree_unflatten(p_def, best)}
+        return runner
 
     def _trim_metrics(self, upto: int) -> None:
         if not os.path.exists(self.metrics_path):
@@ -489,6 +509,23 @@ class Run:
             rewards.append(float(np.mean(jax.device_get(evaluator(key, inputs, sc))["return"])))
         return float(np.mean(rewards))
 
+    # -- checkpoint selection -----------------------------------------------------------------
+    def _validate(self, params, k: float) -> tuple[float, float]:
+        """Success rates (sampled, greedy) of ``params`` on the run's validation episodes: the
+        same keys at every validation (from the training stream, apart from the curriculum
+        tests' and the evaluation's), in the scenario the run trains in at K."""
+        evaluator = run_evaluator(self.net, self.cfg.ppo.select_episodes, self.scenario.horizon)
+        sc = _training_scenario(self.cfg, self.scenario, k)
+        key = jax.random.fold_in(ev.train_key(self.cfg.seed), 2_000_000)
+        return tuple(float(np.mean(jax.device_get(
+            evaluator(key, evaluator_input(params, policy), sc))["success"]))
+            for policy in ("sample", "greedy"))
+
+    def _selects_at(self, done: int) -> bool:
+        ppo_cfg = self.cfg.ppo
+        return (self.selecting and done % ppo_cfg.select_every == 0
+                and done > ppo_cfg.select_from * self.cfg.learner.num_updates)
+
     # -- the loop ---------------------------------------------------------------------------
     def train(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -526,9 +563,19 @@ class Run:
             if self.curriculum and done % cfg.test_every == 0:
                 test_reward = self._test_reward(runner.params, k, done)
                 k = self.curriculum.update(test_reward)
+            validation = None
+            if self._selects_at(done):
+                validation = self._validate(runner.params, k)
+                score = float(np.mean(validation))
+                if score >= self.best["score"]:
+                    self.best = {"update": done, "score": score,
+                                 "params": jax.device_get(runner.params)}
+                elapsed = time.perf_counter() - t0
             line = {"update": done, "env_steps": done * steps_per_update, "wall_s": elapsed,
                     "steps_per_s": (done - start) * steps_per_update / max(elapsed, 1e-9),
                     "k": metrics.pop("k"), "test_reward": test_reward, **metrics}
+            if self.selecting:
+                line["validation_success"] = None if validation is None else list(validation)
             with open(self.metrics_path, "a") as f:
                 f.write(json.dumps(line) + "\n")
             if done % cfg.checkpoint_every == 0 or done == total:
@@ -540,8 +587,17 @@ class Run:
             last = line
         if bar is not None:
             bar.close()
+        final = jax.device_get(runner.params)
+        if self.selecting:
+            atomic_write_bytes(os.path.join(self.out, "policy_last.msgpack"),
+                               serialization.to_bytes(final))
+            if self.best["params"] is not None:  # no validation: a run shorter than its period
+                final = self.best["params"]
+            atomic_write_text(os.path.join(self.out, "selection.json"), json.dumps(
+                {"update": self.best["update"], "score": self.best["score"],
+                 "last_update": total, "episodes": cfg.ppo.select_episodes}, indent=1) + "\n")
         atomic_write_bytes(os.path.join(self.out, "policy.msgpack"),
-                           serialization.to_bytes(jax.device_get(runner.params)))
+                           serialization.to_bytes(final))
         return last
 
 
