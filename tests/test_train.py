@@ -462,3 +462,61 @@ def test_checkpoint_selection_refuses_what_it_cannot_do(kw, algo, message):
     with pytest.raises(ScenarioError, match=message):
         extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
         cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)
+
+
+def test_weight_averaging_keeps_the_mean_of_the_late_parameters_across_a_resume(tmp_path):
+    from flax import serialization
+
+    # 6 updates, the mean over updates 4, 5, 6 (after 0.5 of training); checkpoints every 2
+    avg = dataclasses.replace(TINY, total_env_steps=4 * 16 * 6, average_from=0.5)
+    c = cfg(algo="mappo", k_target=None, ppo=avg)
+    whole = str(tmp_path / "whole")
+    run = Run(c, whole, progress=False)
+    real_update, after = run._update, []
+
+    def recorded(runner, sc):
+        runner, metrics = real_update(runner, sc)
+        after.append(jax.device_get(runner.params))
+        return runner, metrics
+
+    run._update = recorded
+    run.train()
+    read = lambda path: serialization.msgpack_restore(open(path, "rb").read())  # noqa: E731
+    mean = jax.tree_util.tree_map(lambda *p: np.mean(p, axis=0), *after[3:])
+    stored = read(f"{whole}/policy_average.msgpack")
+    for got, want in zip(jax.tree_util.tree_leaves(stored), jax.tree_util.tree_leaves(mean)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # without selection the average is the run's policy; the last one is kept beside it
+    assert open(f"{whole}/policy.msgpack", "rb").read() == \
+        open(f"{whole}/policy_average.msgpack", "rb").read()
+    assert open(f"{whole}/policy_last.msgpack", "rb").read() == serialization.to_bytes(after[-1])
+    # killed in update 6 (its checkpoint of update 4 holds one averaged update): the resumed
+    # run averages the same three updates
+    cut = str(tmp_path / "cut")
+    run = Run(c, cut, progress=False)
+    real_update, calls = run._update, [0]
+
+    def flaky(runner, sc):
+        calls[0] += 1
+        if calls[0] == 6:
+            raise KeyboardInterrupt
+        return real_update(runner, sc)
+
+    run._update = flaky
+    with pytest.raises(KeyboardInterrupt):
+        run.train()
+    Run(c, cut, resume=True, progress=False).train()
+    for got, want in zip(jax.tree_util.tree_leaves(read(f"{cut}/policy_average.msgpack")),
+                         jax.tree_util.tree_leaves(stored)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("kw, algo, message", [
+    (dict(average_from=1.0), "mappo", "average_from=1.0 is invalid"),
+    (dict(average_from=True), "mappo", "average_from=True is invalid"),
+    (dict(average_from=0.5), "atla", "average_from=0.5 is invalid for algo='atla'"),
+])
+def test_weight_averaging_refuses_what_it_cannot_do(kw, algo, message):
+    with pytest.raises(ScenarioError, match=message):
+        extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
+        cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)

@@ -148,6 +148,13 @@ class PPOConfig(RolloutConfig):
     """Share of the updates after which ``select_every``'s validations start (0 <= . < 1)."""
     select_episodes: int = _SELECT_EPISODES
     """Episodes per action choice of each validation of ``select_every``."""
+    average_from: float | None = None
+    """Weight averaging (an option, None = off, as in the paper): from this share of the updates
+    on, the run keeps the mean of the parameters after each update (every update's weight
+    equal, as stochastic weight averaging does) and writes it as ``policy_average.msgpack``;
+    that average is the run's ``policy.msgpack`` unless ``select_every`` chooses one, and the
+    last policy is kept as ``policy_last.msgpack``. The input and return statistics of
+    ``obs_norm`` / ``value_norm`` are averaged with the weights."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -166,6 +173,11 @@ class PPOConfig(RolloutConfig):
         if not (isinstance(self.select_from, (int, float)) and 0.0 <= self.select_from < 1.0):
             raise ScenarioError(f"select_from={self.select_from!r} is invalid: allowed 0 <= "
                                 "select_from < 1 (a share of training)")
+        avg = self.average_from
+        if avg is not None and not (isinstance(avg, (int, float)) and not isinstance(avg, bool)
+                                    and 0.0 <= avg < 1.0):
+            raise ScenarioError(f"average_from={avg!r} is invalid: allowed 0 <= average_from "
+                                "< 1 (a share of training) or None (off)")
         if not self.select_every and (self.select_from != _SELECT_FROM
                                       or self.select_episodes != _SELECT_EPISODES):
             raise ScenarioError("select_from and select_episodes are invalid without "

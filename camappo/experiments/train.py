@@ -158,6 +158,10 @@ class TrainConfig:
             raise ScenarioError(f"select_every={self.ppo.select_every!r} is invalid for "
                                 f"algo={self.algo!r}: checkpoint selection keeps the best AV "
                                 "policy of mappo, ad-mappo and ca-mappo only; allowed 0")
+        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.average_from is not None:
+            raise ScenarioError(f"average_from={self.ppo.average_from!r} is invalid for "
+                                f"algo={self.algo!r}: weight averaging keeps the AV policy of "
+                                "mappo, ad-mappo and ca-mappo only; allowed None")
         if self.algo == "adversary" and self.ppo.obs_stack != 1:
             raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
                                 " the adversary reads the attacked AV's current observation; "
@@ -414,6 +418,9 @@ class Run:
         # checkpoint selection (PPOConfig.select_every): the best validation so far
         self.selecting = cfg.algo != "maacktr" and bool(cfg.ppo.select_every)
         self.best: dict[str, Any] = {"update": None, "score": -math.inf, "params": None}
+        # weight averaging (PPOConfig.average_from): the mean of the parameters and its count
+        self.averaging = cfg.algo != "maacktr" and cfg.ppo.average_from is not None
+        self.average: dict[str, Any] = {"count": 0, "params": None}
 
     # -- persistence ------------------------------------------------------------------------
     def _save(self, runner: RunnerState) -> None:
@@ -425,6 +432,11 @@ class Run:
             "leaves": {str(i): np.asarray(leaf) for i, leaf in enumerate(jax.device_get(leaves))},
             "curriculum": self.curriculum.state_dict() if self.curriculum else {},
         }
+        if self.averaging and self.average["params"] is not None:
+            state["average"] = {
+                "count": self.average["count"],
+                "leaves": {str(i): np.asarray(leaf) for i, leaf in enumerate(
+                    jax.device_get(jax.tree_util.tree_leaves(self.average["params"])))}}
         if self.selecting and self.best["params"] is not None:
             state["selection"] = {
                 "update": self.best["update"], "score": self.best["score"],
@@ -458,9 +470,14 @@ class Run:
         if self.curriculum and raw.get("curriculum"):
             self.curriculum.load_state_dict(raw["curriculum"])
         runner = jax.tree_util.tree_unflatten(treedef, leaves)
+        p_leaves, p_def = jax.tree_util.tree_flatten(runner.params)
+        if self.averaging and raw.get("average"):
+            mean = [jnp.asarray(raw["average"]["leaves"][str(i)], dtype=jnp.asarray(t).dtype)
+                    for i, t in enumerate(p_leaves)]
+            self.average = {"count": int(raw["average"]["count"]),
+                            "params": jax.tree_util.tree_unflatten(p_def, mean)}
         if self.selecting and raw.get("selection"):
             sel = raw["selection"]
-            p_leaves, p_def = jax.tree_util.tree_flatten(runner.params)
             best = [np.asarray(sel["leaves"][str(i)], dtype=np.asarray(t).dtype)
                     for i, t in enumerate(p_leaves)]
             self.best = {"update": int(sel["update"]), "score": float(sel["score"]),
@@ -563,6 +580,12 @@ class Run:
             if self.curriculum and done % cfg.test_every == 0:
                 test_reward = self._test_reward(runner.params, k, done)
                 k = self.curriculum.update(test_reward)
+            if self.averaging and done > cfg.ppo.average_from * total:
+                n = self.average["count"] + 1
+                mean = self.average["params"]
+                self.average = {"count": n, "params": runner.params if mean is None else
+                                jax.tree_util.tree_map(lambda m, p: m + (p - m) / n, mean,
+                                                       runner.params)}
             validation = None
             if self._selects_at(done):
                 validation = self._validate(runner.params, k)
@@ -588,9 +611,14 @@ class Run:
         if bar is not None:
             bar.close()
         final = jax.device_get(runner.params)
-        if self.selecting:
+        if self.selecting or self.averaging:
             atomic_write_bytes(os.path.join(self.out, "policy_last.msgpack"),
                                serialization.to_bytes(final))
+        if self.averaging and self.average["params"] is not None:
+            final = jax.device_get(self.average["params"])
+            atomic_write_bytes(os.path.join(self.out, "policy_average.msgpack"),
+                               serialization.to_bytes(final))
+        if self.selecting:
             if self.best["params"] is not None:  # no validation: a run shorter than its period
                 final = self.best["params"]
             atomic_write_text(os.path.join(self.out, "selection.json"), json.dumps(
