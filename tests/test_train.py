@@ -26,20 +26,25 @@ def lines(path):
     return [json.loads(l) for l in open(path)]
 
 
-def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
-    out = str(tmp_path / "run")
-    run = Run(cfg(), out, progress=False)
-    real_update, calls = run._update, [0]
+def train_until_killed(run, update: int) -> None:
+    """Train ``run`` and kill it (KeyboardInterrupt) during its ``update``-th update call."""
+    real, calls = run._update, [0]
 
     def flaky(runner, sc):
         calls[0] += 1
-        if calls[0] == 4:
-            raise KeyboardInterrupt  # killed during update 4 (checkpoint at 2)
-        return real_update(runner, sc)
+        if calls[0] == update:
+            raise KeyboardInterrupt
+        return real(runner, sc)
 
     run._update = flaky
     with pytest.raises(KeyboardInterrupt):
         run.train()
+
+
+def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
+    out = str(tmp_path / "run")
+    run = Run(cfg(), out, progress=False)
+    train_until_killed(run, 4)  # killed during update 4 (checkpoint at 2)
     assert [l["update"] for l in lines(f"{out}/metrics.jsonl")] == [1, 2, 3]
     # resuming under other settings (another override, a changed default) is refused by name
     changed = r"ppo\.learning_rate: 0\.0005 in the run, 0\.001 now"
@@ -179,17 +184,7 @@ def test_maacktr_uses_the_same_run_directory_checkpoints_and_evaluation(tmp_path
     out = str(tmp_path / "acktr")
     c = TrainConfig(algo="maacktr", acktr=tiny, checkpoint_every=2)
     run = Run(c, out, progress=False)
-    real, calls = run._update, [0]
-
-    def flaky(runner, sc):
-        calls[0] += 1
-        if calls[0] == 4:
-            raise KeyboardInterrupt
-        return real(runner, sc)
-
-    run._update = flaky
-    with pytest.raises(KeyboardInterrupt):
-        run.train()
+    train_until_killed(run, 4)
     last = Run(c, out, resume=True, progress=False).train()  # K-FAC state restored from msgpack
     assert [l["update"] for l in lines(f"{out}/metrics.jsonl")] == [1, 2, 3, 4]
     assert last["update"] == 4 and np.isfinite(last["loss"])
@@ -400,8 +395,17 @@ def test_the_late_speed_phase_trains_with_its_weight_from_its_first_update_on(tm
     (dict(late_frac=0.5), "mappo", "late_frac=0.5 is invalid without speed_weight_late"),
     (dict(speed_weight_late=-1.0), "mappo", "speed_weight_late=-1.0 is invalid"),
     (dict(speed_weight_late=2.0), "atla", "speed_weight_late=2.0 is invalid for algo='atla'"),
+    (dict(select_from=0.7), "mappo", "select_from and select_episodes are invalid without"),
+    (dict(select_every=2, select_from=1.0), "mappo", "select_from=1.0 is invalid"),
+    (dict(select_every=-1), "mappo", "select_every=-1 is invalid"),
+    (dict(select_every=2, select_episodes=0), "mappo", "select_episodes=0 is invalid"),
+    (dict(select_every=2), "atla", "select_every=2 is invalid for algo='atla'"),
+    (dict(average_from=1.0), "mappo", "average_from=1.0 is invalid"),
+    (dict(average_from=True), "mappo", "average_from=True is invalid"),
+    (dict(average_from=0.5), "atla", "average_from=0.5 is invalid for algo='atla'"),
 ])
-def test_the_late_speed_phase_refuses_what_it_cannot_do(kw, algo, message):
+def test_the_late_speed_phase_selection_and_averaging_refuse_what_they_cannot_do(kw, algo,
+                                                                                 message):
     with pytest.raises(ScenarioError, match=message):
         extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
         cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)
@@ -451,19 +455,6 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert a == b and all(2 * v == int(2 * v) for v in a)
 
 
-@pytest.mark.parametrize("kw, algo, message", [
-    (dict(select_from=0.7), "mappo", "select_from and select_episodes are invalid without"),
-    (dict(select_every=2, select_from=1.0), "mappo", "select_from=1.0 is invalid"),
-    (dict(select_every=-1), "mappo", "select_every=-1 is invalid"),
-    (dict(select_every=2, select_episodes=0), "mappo", "select_episodes=0 is invalid"),
-    (dict(select_every=2), "atla", "select_every=2 is invalid for algo='atla'"),
-])
-def test_checkpoint_selection_refuses_what_it_cannot_do(kw, algo, message):
-    with pytest.raises(ScenarioError, match=message):
-        extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
-        cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)
-
-
 def test_weight_averaging_keeps_the_mean_of_the_late_parameters_across_a_resume(tmp_path):
     from flax import serialization
 
@@ -494,29 +485,8 @@ def test_weight_averaging_keeps_the_mean_of_the_late_parameters_across_a_resume(
     # run averages the same three updates
     cut = str(tmp_path / "cut")
     run = Run(c, cut, progress=False)
-    real_update, calls = run._update, [0]
-
-    def flaky(runner, sc):
-        calls[0] += 1
-        if calls[0] == 6:
-            raise KeyboardInterrupt
-        return real_update(runner, sc)
-
-    run._update = flaky
-    with pytest.raises(KeyboardInterrupt):
-        run.train()
+    train_until_killed(run, 6)
     Run(c, cut, resume=True, progress=False).train()
     for got, want in zip(jax.tree_util.tree_leaves(read(f"{cut}/policy_average.msgpack")),
                          jax.tree_util.tree_leaves(stored)):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-
-
-@pytest.mark.parametrize("kw, algo, message", [
-    (dict(average_from=1.0), "mappo", "average_from=1.0 is invalid"),
-    (dict(average_from=True), "mappo", "average_from=True is invalid"),
-    (dict(average_from=0.5), "atla", "average_from=0.5 is invalid for algo='atla'"),
-])
-def test_weight_averaging_refuses_what_it_cannot_do(kw, algo, message):
-    with pytest.raises(ScenarioError, match=message):
-        extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
-        cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)

@@ -57,6 +57,15 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, unreadable or does not match the run."""
 
 
+# PPOConfig options that only the AVs' own learners have: (field, its "off" value, what it does)
+_AV_POLICY_OPTIONS = (
+    ("distill_decisions", 0, "planner distillation pre-trains the AVs' policy"),
+    ("speed_weight_late", None, "the late speed phase trains the AVs' policy"),
+    ("select_every", 0, "checkpoint selection keeps the best AV policy"),
+    ("average_from", None, "weight averaging keeps the mean AV policy"),
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     algo: str = "mappo"
@@ -146,22 +155,13 @@ class TrainConfig:
         if self.test_policy not in ("greedy", "sample"):
             raise ScenarioError(f"test_policy={self.test_policy!r} is invalid: allowed greedy, "
                                 "sample")
-        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.distill_decisions:
-            raise ScenarioError(f"distill_decisions={self.ppo.distill_decisions} is invalid for "
-                                f"algo={self.algo!r}: planner distillation pre-trains the AVs' "
-                                "policy of mappo, ad-mappo and ca-mappo only")
-        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.speed_weight_late is not None:
-            raise ScenarioError(f"speed_weight_late={self.ppo.speed_weight_late!r} is invalid "
-                                f"for algo={self.algo!r}: the late speed phase trains the AVs' "
-                                "policy of mappo, ad-mappo and ca-mappo only; allowed None")
-        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.select_every:
-            raise ScenarioError(f"select_every={self.ppo.select_every!r} is invalid for "
-                                f"algo={self.algo!r}: checkpoint selection keeps the best AV "
-                                "policy of mappo, ad-mappo and ca-mappo only; allowed 0")
-        if self.algo in ("maacktr", "adversary", "atla") and self.ppo.average_from is not None:
-            raise ScenarioError(f"average_from={self.ppo.average_from!r} is invalid for "
-                                f"algo={self.algo!r}: weight averaging keeps the AV policy of "
-                                "mappo, ad-mappo and ca-mappo only; allowed None")
+        if self.algo in ("maacktr", "adversary", "atla"):
+            for name, off, what in _AV_POLICY_OPTIONS:
+                value = getattr(self.ppo, name)
+                if value != off:
+                    raise ScenarioError(f"{name}={value!r} is invalid for algo={self.algo!r}: "
+                                        f"{what} of mappo, ad-mappo and ca-mappo only; "
+                                        f"allowed {off!r}")
         if self.algo == "adversary" and self.ppo.obs_stack != 1:
             raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
                                 " the adversary reads the attacked AV's current observation; "
