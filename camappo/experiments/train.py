@@ -584,8 +584,7 @@ class Run:
                 n = self.average["count"] + 1
                 mean = self.average["params"]
                 self.average = {"count": n, "params": runner.params if mean is None else
-                                jax.tree_util.tree_map(lambda m, p: m + (p - m) / n, mean,
-                                                       runner.params)}
+                                _running_mean(mean, runner.params, jnp.float32(n))}
             validation = None
             if self._selects_at(done):
                 validation = self._validate(runner.params, k)
@@ -627,6 +626,13 @@ class Run:
         atomic_write_bytes(os.path.join(self.out, "policy.msgpack"),
                            serialization.to_bytes(final))
         return last
+
+
+@jax.jit
+def _running_mean(mean, params, count):
+    """The mean of ``count`` parameter sets from the mean of the first count - 1 and the newest:
+    one compiled program per network (``count`` is traced), not one dispatch per leaf."""
+    return jax.tree_util.tree_map(lambda m, p: m + (p - m) / count, mean, params)
 
 
 def _is_key(leaf) -> bool:
