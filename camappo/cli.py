@@ -125,8 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
                               "ACKTRConfig for maacktr (repeatable)")
     p_train.add_argument("--recipe", default=None, metavar="NAME",
                          help="a named bundle of --hp options, applied before the --hp given "
-                              "(mappo, ad-mappo, ca-mappo): road-lanes, road-lanes-fast "
-                              "(docs/usage.md)")
+                              "(mappo, ad-mappo, ca-mappo): road-lanes, road-lanes-fast, "
+                              "road-lanes-select (docs/usage.md)")
     _add_scenario(p_train)
 
     p_att = sub.add_parser("attack", help="train a learned adversary against a trained run")
@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
                        default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
                             "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5, "
-                            "the PPO family on the road-lanes-fast recipe), "
+                            "the PPO family on the road-lanes-select recipe), "
                             "curriculum (Ad-/CA-MAPPO at K_target 3, tested at K = 3), "
                             "robustness (the four learners at K_target 5 under every attack "
                             "and target, K = 1, 3, 5)")
@@ -174,8 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="evaluate at these K only (default: the preset's); rerunning with "
                             "more K adds their evaluations to the finished trials")
     p_rep.add_argument("--recipe", default=None, metavar="NAME",
-                       help="train the PPO family with this recipe (road-lanes, road-lanes-fast) "
-                            "or none (the paper's method) instead of the preset's")
+                       help="train the PPO family with this recipe (road-lanes, road-lanes-fast, "
+                            "road-lanes-select) or none (the paper's method) instead of the preset's")
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
                             "cores (2 finishes a grid ~1.3x sooner on 2 cores; default 1)")

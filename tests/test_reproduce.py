@@ -215,7 +215,7 @@ def test_paper_grid_runs_the_hardest_level_first():
     assert {t.name for t in results if t.seed == 0} == {
         "mappo_s0", "maacktr_s0", "ad-mappo_k5_vs-either-straight_s0",
         "ca-mappo_k5_vs-either-straight_s0", "ca-mappo_k5_s0"}
-    recipe = dict(o.split("=") for o in ppo.RECIPES["road-lanes-fast"])
+    recipe = dict(o.split("=") for o in ppo.RECIPES["road-lanes-select"])
     for t in results:
         config = rp.train_config(t, rp.PRESETS["results"])
         if t.algo == "maacktr":  # the paper grid's run, reusable there and here
@@ -223,6 +223,7 @@ def test_paper_grid_runs_the_hardest_level_first():
         else:
             assert config.ppo.update_epochs == int(recipe["update_epochs"]) == 2
             assert config.ppo.lane_features and config.ppo.obs_stack == 4
+            assert config.ppo.select_every == int(recipe["select_every"]) == 20
 
 
 @TRIAL_GROUP

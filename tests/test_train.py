@@ -448,6 +448,10 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     restored._load(restored._init(jax.random.key(1)))
     assert restored.best["update"] == 4 and restored.best["score"] == pytest.approx(0.625)
     assert as_bytes(restored.best["params"]) == as_bytes(seen[0])
+    # validations every 4 updates of 6: at update 4, and after the last (it always competes)
+    spaced = Run(cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(sel, select_every=4)),
+                 str(tmp_path / "spaced"), progress=False)
+    assert [d for d in range(1, 7) if spaced._selects_at(d)] == [4, 6]
     # without the stand-in the validation plays the same episodes each time: the chosen
     # policy scores what it scored, the success rates are shares of 2 episodes
     real = Run(c, str(tmp_path / "other"), progress=False)

@@ -136,9 +136,10 @@ class PPOConfig(RolloutConfig):
 
     select_every: int = 0
     """Checkpoint selection (an option, 0 = off: the run keeps its last policy, as in the
-    paper): from ``select_from`` of the updates on, every ``select_every`` updates the policy
-    plays ``select_episodes`` validation episodes with sampled and again with greedy actions
-    in the scenario it trains in at that moment, and ``policy.msgpack`` is the policy of the
+    paper): from ``select_from`` of the updates on, every ``select_every`` updates and after
+    the last one the policy plays ``select_episodes`` validation episodes with sampled and
+    again with greedy actions in the scenario it trains in at that moment, and
+    ``policy.msgpack`` is the policy of the
     best validation (score: the mean of the two success rates; a tie keeps the later). The
     validation episodes are the same at every validation, so that policies are compared on
     the same traffic, and their keys come from the training stream, never the evaluation's.
@@ -236,6 +237,11 @@ RECIPES: dict[str, tuple[str, ...]] = {
     # 0.955 / 0.946 at 19.5 m/s, 0.81-0.86 under noise; CA-MAPPO (K_target 5, either straight)
     # 0.93-0.97 sampled and greedy in all three test scenarios at 17.9 m/s (2026-12-21).
     "road-lanes-fast": _ROAD_LANES + ("update_epochs=2",),
+    # The same keeping the best of its late checkpoints (11 validations of 256 + 256 episodes,
+    # ~20 s on 2 cores). With every 10 updates, 3 seeds: MAPPO 0.969 / 0.969 at 18.8 m/s (last
+    # policy 0.955 / 0.946 at 19.5); CA-MAPPO 0.94-0.98 in all three test scenarios
+    # (results/probes/selection, 2026-12-23); every 20 keeps the slowest run under 10 minutes.
+    "road-lanes-select": _ROAD_LANES + ("update_epochs=2", "select_every=20"),
 }
 
 

@@ -540,8 +540,10 @@ class Run:
 
     def _selects_at(self, done: int) -> bool:
         ppo_cfg = self.cfg.ppo
-        return (self.selecting and done % ppo_cfg.select_every == 0
-                and done > ppo_cfg.select_from * self.cfg.learner.num_updates)
+        # the last policy always competes, whatever the spacing
+        last = self.cfg.learner.num_updates
+        return (self.selecting and (done % ppo_cfg.select_every == 0 or done == last)
+                and done > ppo_cfg.select_from * last)
 
     # -- the loop ---------------------------------------------------------------------------
     def train(self) -> dict[str, Any]:
