@@ -18,11 +18,14 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $@ $(VENV)/.installed
 
-# The trained policies of a reproduction (config.json + policy.msgpack of every trial, ~180 kB
-# each) into results/<name>/trials: run directories camappo evaluate / attack / render accept.
+# The trained policies of a reproduction (config.json + policy.msgpack of every trial, ~180-400
+# kB each; with checkpoint selection also the last policy and selection.json) into
+# results/<name>/trials: run directories camappo evaluate / attack / render accept.
 define copy_policies
 	for d in runs/$(1)/trials/*/; do n=$$(basename $$d); mkdir -p $(2)/trials/$$n; \
-	  cp $$d/config.json $$d/policy.msgpack $(2)/trials/$$n/; done
+	  cp $$d/config.json $$d/policy.msgpack $(2)/trials/$$n/; \
+	  for f in policy_last.msgpack selection.json; do \
+	    if [ -f $$d/$$f ]; then cp $$d/$$f $(2)/trials/$$n/; fi; done; done
 endef
 
 run: $(VENV)/.installed

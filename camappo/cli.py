@@ -23,7 +23,7 @@ import os
 import sys
 
 from camappo import stats
-from camappo.experiments.summary import ADVERSARY_STEPS
+from camappo.experiments.summary import ADVERSARY_STEPS, WEIGHT_FILES
 from camappo.scenario import (
     ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
     ScenarioError,
@@ -209,6 +209,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
     p_eval.add_argument("--policy", choices=["sample", "greedy"], default="sample",
                         help="sample actions from the policy (default) or take the most likely")
+    p_eval.add_argument("--weights", choices=list(WEIGHT_FILES), default="kept",
+                        help="which of the run's weights: kept (policy.msgpack, default), last "
+                             "(policy_last.msgpack: the last update's, beside a selected or "
+                             "averaged policy) or average (policy_average.msgpack); results go "
+                             "to eval_k<K>_<policy>_<weights>.json")
     _add_scenario(p_eval)
 
     p_plan = sub.add_parser("plan", help="the model-predictive planner baseline (true state)")
@@ -308,9 +313,7 @@ def rate(r: dict, name: str) -> str:
 
 
 def _evaluate(args) -> int:
-    import os
-
-    from camappo.experiments.summary import evaluate_run
+    from camappo.experiments.summary import eval_path, evaluate_run
     from camappo.experiments.train import load_policy
     from camappo.util import atomic_write_text, parse_overrides
 
@@ -320,17 +323,19 @@ def _evaluate(args) -> int:
     scenarios = ("ideal",) + tuple(EVAL_TARGETS[t] for t in (
         args.target or ("first-straight", "second-straight")))
     overrides = parse_overrides(args.overrides)
-    load_policy(args.run_dir)  # clear errors for a missing or corrupt run before any work
+    # clear errors for a missing or corrupt run (or weights it lacks) before any work
+    load_policy(args.run_dir, args.weights)
     how = ("greedy (argmax of the masked logits)" if args.policy == "greedy"
            else "sampled from the masked logits")
-    head = (f"policy: {how}; attack {args.attack}, K = {args.k:g}; "
+    which = "" if args.weights == "kept" else f" ({WEIGHT_FILES[args.weights]})"
+    head = (f"policy{which}: {how}; attack {args.attack}, K = {args.k:g}; "
             + "".join(f"{k}={v!r}; " for k, v in overrides.items()))
     if args.backend == "highway-env":
         return _evaluate_backends(args, scenarios, overrides, head)
     episodes = args.episodes or 1000
     results = evaluate_run(args.run_dir, args.k, episodes, args.policy, args.seed, cache=False,
                            attack=args.attack, scenarios=scenarios,
-                           overrides=overrides)["results"]
+                           overrides=overrides, weights=args.weights)["results"]
     lines = [head + f"{episodes} episodes per scenario; evaluation stream seed {args.seed}",
              "", "| scenario | success rate | avg. speed [m/s] | avg. reward | collision rate | "
              "episode length |", "|---|---|---|---|---|---|"]
@@ -346,8 +351,8 @@ def _evaluate(args) -> int:
     print(table)
     if overrides:  # a changed scenario: the run directory keeps only its own scenario's results
         return 0
-    kind = "" if args.attack == "gaussian" else f"{args.attack}_"
-    stem = os.path.join(args.run_dir, f"eval_{kind}k{args.k:g}_{args.policy}")
+    stem = os.path.splitext(eval_path(args.run_dir, args.k, args.policy, args.attack,
+                                      args.weights))[0]
     atomic_write_text(stem + ".md", table + "\n")
     print(f"wrote {stem}.json and {stem}.md")
     return 0
@@ -365,7 +370,8 @@ def _evaluate_backends(args, scenarios, overrides, head) -> int:
     for name in scenarios:
         with tqdm(total=2 * episodes, desc=name, unit="episode") as bar:
             r = evaluate_backends(args.run_dir, name, args.k, episodes, args.policy, args.seed,
-                                  args.attack, overrides, lambda done: bar.update(1))
+                                  args.attack, overrides, lambda done: bar.update(1),
+                                  args.weights)
         for m, a in r["metrics"].items():
             lines.append(f"| {name} | {m} | {stats.fmt(a['jax'], a['jax_ci95'])} | "
                          f"{stats.fmt(a['highway_env'], a['highway_env_ci95'])} | "

@@ -457,6 +457,32 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     real = Run(c, str(tmp_path / "other"), progress=False)
     a, b = real._validate(seen[0], 0.0), real._validate(seen[0], 0.0)
     assert a == b and all(2 * v == int(2 * v) for v in a)
+    # the last weights are evaluated beside the kept ones, into their own file: the numbers of
+    # a run whose kept policy they are; a run without averaging has no average to evaluate.
+    # Two updates apart, this tiny run's policies drive alike: the last is made a sharp one
+    import shutil
+
+    from camappo.experiments.summary import evaluate_run
+
+    sharp = jax.tree_util.tree_map(lambda x: 50.0 * x, load_policy(out)[1])
+    open(f"{out}/policy_last.msgpack", "wb").write(as_bytes(sharp))
+    twin = tmp_path / "twin"
+    twin.mkdir()
+    shutil.copy(f"{out}/config.json", twin / "config.json")
+    shutil.copy(f"{out}/policy_last.msgpack", twin / "policy.msgpack")
+    last = evaluate_run(out, 1.0, 4, weights="last", scenarios=("ideal",))["results"]
+    assert Path(f"{out}/eval_k1_sample_last.json").exists()
+    assert not Path(f"{out}/eval_k1_sample.json").exists()
+    assert last == evaluate_run(str(twin), 1.0, 4, scenarios=("ideal",))["results"]
+    assert last != evaluate_run(out, 1.0, 4, scenarios=("ideal",))["results"]
+    assert cli.main(["evaluate", out, "--weights", "average", "--episodes", "2"]) == 2
+    # a report reads the kept policy's evaluations only
+    from camappo.experiments.report import load_trials
+
+    (tmp_path / "grid" / "trials").mkdir(parents=True)
+    shutil.copytree(out, tmp_path / "grid" / "trials" / "run")
+    [trial] = load_trials(str(tmp_path / "grid"))
+    assert [e.get("weights") for e in trial["evals"]] == [None]
 
 
 def test_weight_averaging_keeps_the_mean_of_the_late_parameters_across_a_resume(tmp_path):

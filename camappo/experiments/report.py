@@ -62,7 +62,9 @@ def load_trials(out: str) -> list[dict[str, Any]]:
         evals = []
         for e in sorted(glob.glob(os.path.join(run_dir, "eval_*k*_*.json"))):
             with open(e) as f:
-                evals.append(json.load(f))
+                record = json.load(f)
+            if "weights" not in record:  # the run's kept policy (not ``--weights last``)
+                evals.append(record)
         # Fig. 3's sweep runs are named ..._n<N>_s<seed> (reproduce.Trial.name): their budget is
         # the sweep's, so they stay out of the tables and curves of the main grid
         trials.append({"dir": run_dir, "conf": conf, "metrics": metrics, "evals": evals,

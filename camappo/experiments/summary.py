@@ -46,23 +46,34 @@ METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "o
 _EVALUATORS: dict[tuple, Any] = {}
 
 
-def eval_path(run_dir: str, k: float, policy: str, attack: str = "gaussian") -> str:
+# The weights a finished run keeps, by name: the policy it stands for (its last, or what
+# checkpoint selection or weight averaging chose) and, beside it, what those options set aside.
+WEIGHT_FILES = {"kept": "policy.msgpack", "last": "policy_last.msgpack",
+                "average": "policy_average.msgpack"}
+
+
+def eval_path(run_dir: str, k: float, policy: str, attack: str = "gaussian",
+              weights: str = "kept") -> str:
     """Where a run's evaluation at K is cached (the paper's Gaussian attack: eval_k5_sample.json;
-    another attack kind: eval_mad_k5_sample.json)."""
+    another attack kind: eval_mad_k5_sample.json; weights other than the kept policy's:
+    eval_k5_sample_last.json)."""
     kind = "" if attack == "gaussian" else f"{attack}_"
-    return os.path.join(run_dir, f"eval_{kind}k{k:g}_{policy}.json")
+    which = "" if weights == "kept" else f"_{weights}"
+    return os.path.join(run_dir, f"eval_{kind}k{k:g}_{policy}{which}.json")
 
 
 def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
                  seed: int = 0, cache: bool = True, attack: str = "gaussian",
                  scenarios: tuple[str, ...] | None = None,
-                 overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+                 overrides: dict[str, Any] | None = None,
+                 weights: str = "kept") -> dict[str, Any]:
     """The evaluation of one run at K under ``attack`` in ``scenarios`` (default: the paper's
     three) on the fast backend, kept in ``eval_path`` in the run directory together with the
     other scenarios evaluated there. With ``cache``, scenarios already there with the same
     episodes and seed are reused and only the missing ones run; without, the requested ones are
     evaluated again. ``overrides`` (Scenario fields) evaluate in a changed scenario: nothing is
-    read from or written to the run directory then."""
+    read from or written to the run directory then. ``weights``: which of the run's weights
+    (``WEIGHT_FILES``; the kept policy by default)."""
     from camappo.experiments import evaluate as ev
     from camappo.experiments.train import load_policy
 
@@ -70,16 +81,21 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     ev.check_attack(attack, k, scenarios)
     if policy not in ("sample", "greedy"):
         raise ScenarioError(f"policy={policy!r} is invalid: allowed sample, greedy")
-    path = eval_path(run_dir, k, policy, attack)
+    if attack == "learned" and weights != "kept":
+        raise ScenarioError(f"weights={weights!r} is invalid with attack='learned': the "
+                            "adversaries were trained against the kept policy; allowed: kept")
+    path = eval_path(run_dir, k, policy, attack, weights)
     out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "attack": attack,
            "results": {}}
+    if weights != "kept":
+        out["weights"] = weights
     kept = None if overrides else kept_evaluation(path, episodes, seed)
     if kept:
         out["results"] = kept["results"]
     todo = tuple(s for s in scenarios if not cache or s not in out["results"])
     if not todo:
         return out
-    net, params, conf = load_policy(run_dir)
+    net, params, conf = load_policy(run_dir, weights)
     base = ev.scenario_of(conf)
     if overrides:
         base = base.with_overrides(**overrides)
@@ -121,7 +137,8 @@ def kept_evaluation(path: str, episodes: int, seed: int = 0) -> dict[str, Any] |
 
 def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
                       policy: str = "sample", seed: int = 0, attack: str = "gaussian",
-                      overrides: dict[str, Any] | None = None, progress=None) -> dict[str, Any]:
+                      overrides: dict[str, Any] | None = None, progress=None,
+                      weights: str = "kept") -> dict[str, Any]:
     """A trained policy on both backends from the same initial states (episode i of either
     starts from the same spawn; ``envs.single.run_episodes``), in one scenario: per metric the
     two means with their intervals (``fidelity.agreement``: Wilson for the rates, t for the
@@ -140,7 +157,7 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
         raise ScenarioError(f"attack={attack!r} is invalid with the highway-env backend: the "
                             "adaptive attacks run in the fast backend's jitted evaluation; "
                             "allowed: gaussian, uniform")
-    net, params, conf = load_policy(run_dir)
+    net, params, conf = load_policy(run_dir, weights)
     sc = ev.eval_scenario(ev.scenario_of(conf).with_overrides(**(overrides or {})), scenario, k,
                           attack)
     play = numpy_policy(net, params, policy == "greedy")

@@ -35,7 +35,7 @@ from camappo.algos import acktr, distill, ppo
 from camappo.algos.actor_critic import RolloutConfig, RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig, default_curriculum
 from camappo.experiments import evaluate as ev
-from camappo.experiments.summary import evaluator_input, run_evaluator
+from camappo.experiments.summary import WEIGHT_FILES, evaluator_input, run_evaluator
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS,
     ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
@@ -613,11 +613,11 @@ class Run:
             bar.close()
         final = jax.device_get(runner.params)
         if self.selecting or self.averaging:
-            atomic_write_bytes(os.path.join(self.out, "policy_last.msgpack"),
+            atomic_write_bytes(os.path.join(self.out, WEIGHT_FILES["last"]),
                                serialization.to_bytes(final))
         if self.averaging and self.average["params"] is not None:
             final = jax.device_get(self.average["params"])
-            atomic_write_bytes(os.path.join(self.out, "policy_average.msgpack"),
+            atomic_write_bytes(os.path.join(self.out, WEIGHT_FILES["average"]),
                                serialization.to_bytes(final))
         if self.selecting:
             if self.best["params"] is not None:  # no validation: a run shorter than its period
@@ -732,8 +732,13 @@ def network_fields(learner: dict[str, Any]) -> dict[str, Any]:
     return {**fields, "hidden": tuple(fields["hidden"])}
 
 
-def load_policy(run_dir: str):
-    """(net, params, config dict) of a finished run's ``policy.msgpack``."""
+def load_policy(run_dir: str, weights: str = "kept"):
+    """(net, params, config dict) of a finished run's ``policy.msgpack``, or of the weights
+    ``WEIGHT_FILES`` names (``last``: written with ``select_every`` or ``average_from``;
+    ``average``: with ``average_from``)."""
+    if weights not in WEIGHT_FILES:
+        raise ScenarioError(f"weights={weights!r} is invalid: allowed "
+                            f"{', '.join(WEIGHT_FILES)}")
     cfg_path = os.path.join(run_dir, "config.json")
     if not os.path.exists(cfg_path):
         raise CheckpointError(f"{run_dir!r} is not a run directory: no config.json")
@@ -750,8 +755,13 @@ def load_policy(run_dir: str):
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
     template = net.init(jax.random.key(0), obs)
-    path = os.path.join(run_dir, "policy.msgpack")
+    path = os.path.join(run_dir, WEIGHT_FILES[weights])
     if not os.path.exists(path):
+        if weights != "kept" and os.path.exists(os.path.join(run_dir, WEIGHT_FILES["kept"])):
+            options = "select_every or average_from" if weights == "last" else "average_from"
+            raise ScenarioError(f"weights={weights!r} is invalid for {run_dir!r}: it has no "
+                                f"{WEIGHT_FILES[weights]} (only runs with {options} write it); "
+                                "allowed: kept")
         raise CheckpointError(f"{path} is missing: the run has not finished (resume it first)")
     try:
         with open(path, "rb") as f:
