@@ -476,6 +476,8 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert last == evaluate_run(str(twin), 1.0, 4, scenarios=("ideal",))["results"]
     assert last != evaluate_run(out, 1.0, 4, scenarios=("ideal",))["results"]
     assert cli.main(["evaluate", out, "--weights", "average", "--episodes", "2"]) == 2
+    with pytest.raises(ScenarioError, match="no policy_average.msgpack .* allowed: kept, last"):
+        load_policy(out, "average")
     # a report reads the kept policy's evaluations only
     from camappo.experiments.report import load_trials
 

@@ -759,9 +759,11 @@ def load_policy(run_dir: str, weights: str = "kept"):
     if not os.path.exists(path):
         if weights != "kept" and os.path.exists(os.path.join(run_dir, WEIGHT_FILES["kept"])):
             options = "select_every or average_from" if weights == "last" else "average_from"
+            allowed = [w for w, f in WEIGHT_FILES.items()
+                       if os.path.exists(os.path.join(run_dir, f))]
             raise ScenarioError(f"weights={weights!r} is invalid for {run_dir!r}: it has no "
                                 f"{WEIGHT_FILES[weights]} (only runs with {options} write it); "
-                                "allowed: kept")
+                                f"allowed: {', '.join(allowed)}")
         raise CheckpointError(f"{path} is missing: the run has not finished (resume it first)")
     try:
         with open(path, "rb") as f:
