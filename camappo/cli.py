@@ -175,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "more K adds their evaluations to the finished trials")
     p_rep.add_argument("--recipe", default=None, metavar="NAME",
                        help="train the PPO family with this recipe (road-lanes, road-lanes-fast, "
-                            "road-lanes-select) or none (the paper's method) instead of the preset's")
+                            "road-lanes-select) or none (the paper's method) instead of the "
+                            "preset's")
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
                             "cores (2 finishes a grid ~1.3x sooner on 2 cores; default 1)")

@@ -478,6 +478,14 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert cli.main(["evaluate", out, "--weights", "average", "--episodes", "2"]) == 2
     with pytest.raises(ScenarioError, match="no policy_average.msgpack .* allowed: kept, last"):
         load_policy(out, "average")
+    with pytest.raises(ScenarioError, match="weights='last' is invalid with attack='learned'"):
+        evaluate_run(out, 1.0, 2, weights="last", attack="learned", scenarios=("attack-first",))
+    # the highway-env backend plays the same weights
+    from camappo.experiments.summary import evaluate_backends
+
+    on_both = evaluate_backends(out, "ideal", 1.0, 1, weights="last")["metrics"]
+    assert on_both == evaluate_backends(str(twin), "ideal", 1.0, 1)["metrics"]
+    assert on_both != evaluate_backends(out, "ideal", 1.0, 1)["metrics"]
     # a report reads the kept policy's evaluations only
     from camappo.experiments.report import load_trials
 

@@ -139,8 +139,8 @@ class PPOConfig(RolloutConfig):
     paper): from ``select_from`` of the updates on, every ``select_every`` updates and after
     the last one the policy plays ``select_episodes`` validation episodes with sampled and
     again with greedy actions in the scenario it trains in at that moment, and
-    ``policy.msgpack`` is the policy of the
-    best validation (score: the mean of the two success rates; a tie keeps the later). The
+    ``policy.msgpack`` is the policy of the best validation (score: the mean of the two
+    success rates; a tie keeps the later). The
     validation episodes are the same at every validation, so that policies are compared on
     the same traffic, and their keys come from the training stream, never the evaluation's.
     The last policy is kept beside it (``policy_last.msgpack``); the validations run inside
@@ -238,9 +238,9 @@ RECIPES: dict[str, tuple[str, ...]] = {
     # 0.93-0.97 sampled and greedy in all three test scenarios at 17.9 m/s (2026-12-21).
     "road-lanes-fast": _ROAD_LANES + ("update_epochs=2",),
     # The same keeping the best of its late checkpoints (11 validations of 256 + 256 episodes,
-    # ~20 s on 2 cores). With every 10 updates, 3 seeds: MAPPO 0.969 / 0.969 at 18.8 m/s (last
-    # policy 0.955 / 0.946 at 19.5); CA-MAPPO 0.94-0.98 in all three test scenarios
-    # (results/probes/selection, 2026-12-23); every 20 keeps the slowest run under 10 minutes.
+    # ~30 s of a run on 2 cores; every 10 would cost twice that). results/ (3 seeds, both
+    # cores, 2026-12-23): MAPPO 0.951 / 0.959 at 19.2 m/s, CA-MAPPO (K_target 5, either
+    # straight) 0.973 / 0.967 / 0.931 sampled; its runs took 535-632 s.
     "road-lanes-select": _ROAD_LANES + ("update_epochs=2", "select_every=20"),
 }
 

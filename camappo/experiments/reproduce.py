@@ -105,9 +105,9 @@ class Preset:
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
     # What results/ holds: the hardest level only, the PPO family on the road-lane recipe with
-    # checkpoint selection (the best drivers measured within 10 minutes a run). Ad- and CA-MAPPO train
-    # against either straight (does the curriculum help?), CA-MAPPO also against the paper's
-    # first straight alone.
+    # checkpoint selection (the best drivers measured at about 10 minutes a run). Ad- and
+    # CA-MAPPO train against either straight (does the curriculum help?), CA-MAPPO also against
+    # the paper's first straight alone.
     "results": Preset("results", seeds=(0, 1, 2),
                       algos=("mappo", "maacktr", "ad-mappo", "ca-mappo"),
                       train_attacks=("either-straight", PAPER_TRAIN_ATTACK),
