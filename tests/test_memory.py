@@ -121,6 +121,10 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
         "lane_change_weight=4"
     assert variant_of({"algo": "mappo", "ppo": {"headway_weight": 12.0}}) == "headway_weight=12"
     assert variant_of({"algo": "mappo", "ppo": {"speed_weight": 4.0}}) == "speed_weight=4"
+    # the observation option is a scenario field: named from the run's scenario
+    assert variant_of({"algo": "mappo", "ppo": {"speed_weight": 2}}, {"obs_is_av": True}) == \
+        "speed_weight=2, obs_is_av=True"
+    assert variant_of({"algo": "mappo", "ppo": {}}, {"obs_is_av": False}) == ""
     with pytest.raises(ScenarioError, match="obs_stride=2 is invalid with obs_stack=1"):
         ppo.PPOConfig(obs_stride=2)
     with pytest.raises(ScenarioError, match="obs_stride=0"):

@@ -175,6 +175,23 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     assert cli.main(["render", out, "--out", str(tmp_path / "ep.avi")]) == 2
 
 
+def test_a_run_that_observes_which_vehicles_are_avs_loads_evaluates_and_is_named(tmp_path):
+    from camappo.experiments.summary import evaluate_run, rows_of
+    from camappo.scenario import Scenario
+
+    out = str(tmp_path / "av")
+    Run(cfg(algo="mappo", k_target=None), out, Scenario(obs_is_av=True), progress=False).train()
+    net, params, conf = load_policy(out)
+    assert conf["scenario"]["obs_is_av"] is True
+    # the standardiser holds 8 rows x 6 features; the is_av column of the ego row is always 1
+    mean = np.asarray(params["params"]["obs_mean"]).reshape(-1, 6)
+    assert mean[0, 5] == pytest.approx(1.0) and 0 <= mean[1:, 5].min() <= mean[1:, 5].max() < 1
+    evaluation = evaluate_run(out, 1.0, 3, scenarios=("ideal", "attack-first"))
+    rows = rows_of(out, evaluation)
+    assert {r["variant"] for r in rows} == {"obs_is_av=True"}
+    assert all(r["episodes"] == 3 for r in rows)
+
+
 def test_maacktr_uses_the_same_run_directory_checkpoints_and_evaluation(tmp_path):
     from camappo.algos.acktr import ACKTRConfig
     from camappo.experiments.train import config_from_args

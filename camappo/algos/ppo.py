@@ -34,7 +34,7 @@ from camappo.algos.actor_critic import (
 )
 from camappo.scenario import Scenario, ScenarioError, require_ints
 from camappo.sim import attack
-from camappo.sim.observation import normalise
+from camappo.sim.observation import feature_scale, normalise
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,7 +279,7 @@ def smoothness_penalty(sc: Scenario, logits_of, obs, logits, mask, weight, key, 
     ``obs`` (the loss's, so the clean side costs no second forward pass); ``logits_of``: the
     policy's raw logits of a normalised input. The perturbation is searched on the observation
     in physical units (``attack.pgd``) and is a constant for the gradient."""
-    scale = jnp.asarray((1.0,) + tuple(sc.obs_range), obs.dtype)
+    scale = feature_scale(sc, obs.dtype)
     lead = obs.shape[:-3]
     flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
     keys = jax.random.split(key, int(np.prod(lead)) if lead else 1)
@@ -410,8 +410,9 @@ def epoch_lanes(net: ActorCritic, obs):
 
 
 def init_obs(env_params: Scenario, window: int = 1):
-    """A zero policy input [A, window * N, 5] of one environment, to initialise the network."""
-    return jnp.zeros((env_params.max_avs, window * env_params.obs_vehicles, 5), jnp.float32)
+    """A zero policy input [A, window * N, F] of one environment, to initialise the network."""
+    return jnp.zeros((env_params.max_avs, window * env_params.obs_vehicles,
+                      env_params.obs_shape[1]), jnp.float32)
 
 
 def numpy_policy(net: ActorCritic, params, greedy: bool = False):

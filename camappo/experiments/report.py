@@ -181,7 +181,8 @@ def curves(trials, metric: str):
         label = tr["algo"]
         if tr["k_target"] is not None:
             label += trained_against(tr.get("train_attack"))
-        label += f", {variant_of(tr)}" if variant_of(tr) else ""
+        variant = variant_of(tr, t["conf"].get("scenario"))
+        label += f", {variant}" if variant else ""
         out[(label, tr["k_target"])].append(
             (np.array([m["env_steps"] for m in t["metrics"]]),
              np.array([m[metric] for m in t["metrics"]])))
@@ -378,7 +379,8 @@ def curriculum_lines(trials) -> list[str]:
         # the first update, which precedes the first test)
         k0 = (c.get("curriculum") or {}).get("k0", t["metrics"][0]["k"])
         reached = next((m["env_steps"] for m in t["metrics"] if m["k"] >= c["k_target"]), None)
-        groups[(c["k_target"], c.get("train_attack", PAPER_TRAIN_ATTACK), variant_of(c))].append(
+        groups[(c["k_target"], c.get("train_attack", PAPER_TRAIN_ATTACK),
+                variant_of(c, t["conf"].get("scenario")))].append(
             (k0, reached, t["metrics"][-1]["env_steps"]))
     if not groups:
         return []

@@ -43,6 +43,10 @@ METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "o
                   "select_from": 0.5, "select_episodes": 256, "average_from": None}
 
 
+# The scenario fields that change what the policy observes (options of the project, off as in
+# the paper): like METHOD_OPTIONS, a run with one on is another learner.
+OBSERVATION_OPTIONS = {"obs_is_av": False}
+
 _EVALUATORS: dict[tuple, Any] = {}
 
 
@@ -268,13 +272,16 @@ def training_time(run_dir: str) -> dict[str, float]:
             "train_steps_per_s": last.get("steps_per_s")}
 
 
-def variant_of(train: dict[str, Any]) -> str:
+def variant_of(train: dict[str, Any], scenario: dict[str, Any] | None = None) -> str:
     """The method options a run's ``config.json`` ("train") turned on, as "field=value, ..."
-    ("" for the paper's learner; fields a config predates count as off), and a hardened run's
-    ATLA round (and whether its director started from a trained adversary)."""
+    ("" for the paper's learner; fields a config predates count as off), the observation
+    options of its ``scenario`` (OBSERVATION_OPTIONS), and a hardened run's ATLA round (and
+    whether its director started from a trained adversary)."""
     learner = train.get("acktr" if train.get("algo") == "maacktr" else "ppo") or {}
     options = [f"{name}={_shown(learner[name])}" for name, off in METHOD_OPTIONS.items()
                if learner.get(name, off) != off]
+    options += [f"{name}={_shown(scenario[name])}" for name, off in OBSERVATION_OPTIONS.items()
+                if (scenario or {}).get(name, off) != off]
     if train.get("algo") == "atla":  # a second round is another learner than the first
         options.append(f"hardening_round={train.get('hardening_round', 1)}")
         if train.get("director") is not None:
@@ -403,7 +410,7 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
                "train_attack": (train.get("train_attack", PAPER_TRAIN_ATTACK)
                                 if train["k_target"] is not None else None),
-               "variant": variant_of(train), "scenario": scenario,
+               "variant": variant_of(train, config.get("scenario")), "scenario": scenario,
                "attack": evaluation.get("attack", "gaussian"),
                "target": TARGET_OF[scenario], "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}

@@ -38,7 +38,8 @@ from camappo.experiments import evaluate as ev
 from camappo.experiments.summary import WEIGHT_FILES, evaluator_input, run_evaluator
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS,
-    ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
+    ATTACK_NONE, ATTACK_TARGETS, FEATURES, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario,
+    ScenarioError,
     require_ints,
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
@@ -751,7 +752,8 @@ def load_policy(run_dir: str, weights: str = "kept"):
         net = make_network(ppo.PPOConfig(**network_fields(learner)),
                            Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
                                     lane_width=sc.get("lane_width", Scenario.lane_width)))
-        obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"], 5))
+        n_features = len(FEATURES) + bool(sc.get("obs_is_av", False))
+        obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"], n_features))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
     template = net.init(jax.random.key(0), obs)

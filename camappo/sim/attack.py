@@ -97,8 +97,9 @@ def project(sc: Scenario, delta, obs, attacked, k):
 
 
 def apply(obs, delta):
-    """The perturbed observation: ``delta`` added to x, y, vx, vy; presence untouched."""
-    return obs.at[..., 1:].add(delta)
+    """The perturbed observation: ``delta`` added to x, y, vx, vy; the flags (presence, and
+    is_av with the scenario's obs_is_av) untouched."""
+    return obs.at[..., 1:5].add(delta)
 
 
 def perturb(sc: Scenario, key, obs, attacked, k, target=None):
