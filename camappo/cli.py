@@ -24,6 +24,7 @@ import sys
 
 from camappo import stats
 from camappo.experiments.summary import ADVERSARY_STEPS, WEIGHT_FILES
+from camappo.recipes import RECIPES
 from camappo.scenario import (
     ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
     ScenarioError,
@@ -125,8 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                               "ACKTRConfig for maacktr (repeatable)")
     p_train.add_argument("--recipe", default=None, metavar="NAME",
                          help="a named bundle of --hp options, applied before the --hp given "
-                              "(mappo, ad-mappo, ca-mappo): road-lanes, road-lanes-fast, "
-                              "road-lanes-select (docs/usage.md)")
+                              f"(mappo, ad-mappo, ca-mappo): {', '.join(RECIPES)} "
+                              "(docs/usage.md)")
     _add_scenario(p_train)
 
     p_att = sub.add_parser("attack", help="train a learned adversary against a trained run")
@@ -174,9 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="evaluate at these K only (default: the preset's); rerunning with "
                             "more K adds their evaluations to the finished trials")
     p_rep.add_argument("--recipe", default=None, metavar="NAME",
-                       help="train the PPO family with this recipe (road-lanes, road-lanes-fast, "
-                            "road-lanes-select) or none (the paper's method) instead of the "
-                            "preset's")
+                       help=f"train the PPO family with this recipe ({', '.join(RECIPES)}) or "
+                            "none (the paper's method) instead of the preset's")
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
                             "cores (2 finishes a grid ~1.3x sooner on 2 cores; default 1)")
