@@ -3,7 +3,8 @@
     python benchmarks/diagnose_crashes.py RUN_DIR [greedy] [K TARGET]   # a trained run
     python benchmarks/diagnose_crashes.py scripted                      # SLOWER, ramp AVs merge
 
-400 episodes of the default scenario (or the attack TARGET, e.g. second-straight, at K) from
+400 episodes of the default scenario (a trained run: the scenario it trained in, so that its
+observation options hold; or the attack TARGET, e.g. second-straight, at K) from
 the evaluation's episode runner (``make_evaluator(record=True)``) on keys from jax.random.key(1)
 (not the training stream). Prints the success rate, a histogram of the decision of the first AV
 collision, how many crashed episodes involve the attacked AV, the crashed AVs by (spawn lane,
@@ -98,5 +99,6 @@ if __name__ == "__main__":
         run(act, None)
     else:
         net, params, conf = load_policy(sys.argv[1])
+        sc = ev.scenario_of(conf).replace(attack_k=sc.attack_k, attack_target=sc.attack_target)
         run(ppo.policy_fn(net, greedy=len(sys.argv) > 2 and sys.argv[2] == "greedy"), params,
             window=net.window)  # a policy with memory gets its stack
