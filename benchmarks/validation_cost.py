@@ -36,7 +36,7 @@ def main() -> None:
         k = 0.0 if args.algo == "mappo" else 5.0
         for i in range(args.repeats):
             t0 = time.perf_counter()
-            rates = run._validate(params, k)
+            rates = run._validate(params, k)["success"]
             kind = "compile + run" if i == 0 else "run"
             print(f"call {i + 1} ({kind}): {time.perf_counter() - t0:.2f} s, "
                   f"success sampled / greedy {rates[0]:.3f} / {rates[1]:.3f}", flush=True)

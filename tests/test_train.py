@@ -437,18 +437,20 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     c = cfg(algo="mappo", k_target=None, ppo=sel)
     out = str(tmp_path / "run")
     run = Run(c, out, progress=False)
-    scores = iter([(0.5, 0.75), (0.25, 0.5)])  # update 4 validates best, update 6 worse
+    scores = iter([[0.5, 0.75], [0.25, 0.5]])  # update 4 validates best, update 6 worse
     seen = []
 
     def validate(params, k):
         seen.append(jax.device_get(params))
-        return next(scores)
+        return {"success": next(scores), "avg_speed": [20.0 + len(seen), 19.0]}
 
     run._validate = validate
     run.train()
     rows = lines(f"{out}/metrics.jsonl")
     assert [l["validation_success"] for l in rows] == [None] * 3 + [[0.5, 0.75], None,
                                                                      [0.25, 0.5]]
+    assert [l["validation_speed"] for l in rows] == [None] * 3 + [[21.0, 19.0], None,
+                                                                   [22.0, 19.0]]
     from camappo.experiments.summary import variant_of
 
     # a selected policy is another learner's row in the summaries; the default share is not named
@@ -473,7 +475,8 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     # policy scores what it scored, the success rates are shares of 2 episodes
     real = Run(c, str(tmp_path / "other"), progress=False)
     a, b = real._validate(seen[0], 0.0), real._validate(seen[0], 0.0)
-    assert a == b and all(2 * v == int(2 * v) for v in a)
+    assert a == b and all(2 * v == int(2 * v) for v in a["success"])
+    assert all(0.0 < v < 40.0 for v in a["avg_speed"])  # m/s, below the kinematic clip
     # the last weights are evaluated beside the kept ones, into their own file: the numbers of
     # a run whose kept policy they are; a run without averaging has no average to evaluate.
     # Two updates apart, this tiny run's policies drive alike: the last is made a sharp one

@@ -528,16 +528,20 @@ class Run:
         return float(np.mean(rewards))
 
     # -- checkpoint selection -----------------------------------------------------------------
-    def _validate(self, params, k: float) -> tuple[float, float]:
-        """Success rates (sampled, greedy) of ``params`` on the run's validation episodes: the
-        same keys at every validation (from the training stream, apart from the curriculum
-        tests' and the evaluation's), in the scenario the run trains in at K."""
+    def _validate(self, params, k: float) -> dict[str, list[float]]:
+        """Success rates and mean speeds (m/s), [sampled, greedy], of ``params`` on the run's
+        validation episodes: the same keys at every validation (from the training stream, apart
+        from the curriculum tests' and the evaluation's), in the scenario the run trains in at
+        K. Selection scores the success rates; the speeds are logged beside them."""
         evaluator = run_evaluator(self.net, self.cfg.ppo.select_episodes, self.scenario.horizon)
         sc = _training_scenario(self.cfg, self.scenario, k)
         key = jax.random.fold_in(ev.train_key(self.cfg.seed), 2_000_000)
-        return tuple(float(np.mean(jax.device_get(
-            evaluator(key, evaluator_input(params, policy), sc))["success"]))
-            for policy in ("sample", "greedy"))
+        out = {"success": [], "avg_speed": []}
+        for policy in ("sample", "greedy"):
+            episodes = jax.device_get(evaluator(key, evaluator_input(params, policy), sc))
+            for name in out:
+                out[name].append(float(np.mean(episodes[name])))
+        return out
 
     def _selects_at(self, done: int) -> bool:
         ppo_cfg = self.cfg.ppo
@@ -591,7 +595,7 @@ class Run:
             validation = None
             if self._selects_at(done):
                 validation = self._validate(runner.params, k)
-                score = float(np.mean(validation))
+                score = float(np.mean(validation["success"]))
                 if score >= self.best["score"]:
                     self.best = {"update": done, "score": score,
                                  "params": jax.device_get(runner.params)}
@@ -600,7 +604,8 @@ class Run:
                     "steps_per_s": (done - start) * steps_per_update / max(elapsed, 1e-9),
                     "k": metrics.pop("k"), "test_reward": test_reward, **metrics}
             if self.selecting:
-                line["validation_success"] = None if validation is None else list(validation)
+                line["validation_success"] = None if validation is None else validation["success"]
+                line["validation_speed"] = None if validation is None else validation["avg_speed"]
             with open(self.metrics_path, "a") as f:
                 f.write(json.dumps(line) + "\n")
             if done % cfg.checkpoint_every == 0 or done == total:
