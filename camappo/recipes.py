@@ -6,8 +6,8 @@ programs; :func:`camappo.algos.ppo.recipe_options` resolves a name.
 
 from __future__ import annotations
 
-# Method options that were measured together, spelled once. A run stores the fields they set, not the name; a
-# ``--hp`` given beside a recipe overrides its value of that field.
+# Method options that were measured together, spelled once. A run stores the fields they set,
+# not the name; a ``--hp`` given beside a recipe overrides its value of that field.
 # 4 frames of memory, lane features with lanes found from the road's shape, an entropy cost
 # after 60 % of training, dearer merging, short headways and collisions. MAPPO, 3 seeds: 0.962 /
 # 0.946 noise-free success sampled / greedy at 21.0 m/s, 0.85 with one AV under the paper's

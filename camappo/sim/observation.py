@@ -1,11 +1,12 @@
 """The AV observation (Section 3.2; highway-env ``KinematicObservation``), written once.
 
 Per AV: N rows x (presence, x, y, vx, vy), and a 6th column ``is_av`` with the scenario's
-``obs_is_av`` option (1 where the row's vehicle is an AV; the ego's row always). Row 0 is the ego in absolute coordinates; rows 1..N-1
-are the nearest other vehicles within ``perception_distance`` (Euclidean, nearest first), relative
-to the ego; rows beyond what is seen are zero with presence 0. The merge-end obstacle is not a
-vehicle and is not observed. Features are built in physical units (so that the attack of Eq. 13
-adds noise in metres and m/s) and then normalised by ``normalise``.
+``obs_is_av`` option (1 where the row's vehicle is an AV; the ego's row always). Row 0 is the
+ego in absolute coordinates; rows 1..N-1 are the nearest other vehicles within
+``perception_distance`` (Euclidean, nearest first), relative to the ego; rows beyond what is
+seen are zero with presence 0. The merge-end obstacle is not a vehicle and is not observed.
+Features are built in physical units (so that the attack of Eq. 13 adds noise in metres and
+m/s) and then normalised by ``normalise``.
 
 These functions take plain arrays (NumPy or JAX) so that every backend calls the same code.
 """
