@@ -38,8 +38,7 @@ from camappo.experiments import evaluate as ev
 from camappo.experiments.summary import WEIGHT_FILES, evaluator_input, run_evaluator
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS,
-    ATTACK_NONE, ATTACK_TARGETS, FEATURES, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario,
-    ScenarioError,
+    ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
     require_ints,
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
@@ -754,11 +753,14 @@ def load_policy(run_dir: str, weights: str = "kept"):
         train = conf["train"]
         learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
         sc = conf["scenario"]
-        net = make_network(ppo.PPOConfig(**network_fields(learner)),
-                           Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
-                                    lane_width=sc.get("lane_width", Scenario.lane_width)))
-        n_features = len(FEATURES) + bool(sc.get("obs_is_av", False))
-        obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"], n_features))
+        # the fields the network and its input shape depend on (a run's other fields may
+        # predate the current Scenario)
+        shape = Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
+                         lane_width=sc.get("lane_width", Scenario.lane_width),
+                         obs_is_av=sc.get("obs_is_av", False))
+        net = make_network(ppo.PPOConfig(**network_fields(learner)), shape)
+        obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"],
+                         shape.obs_shape[1]))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
     template = net.init(jax.random.key(0), obs)
