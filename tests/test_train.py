@@ -412,7 +412,11 @@ def test_the_late_speed_phase_trains_with_its_weight_from_its_first_update_on(tm
     (dict(late_frac=0.5), "mappo", "late_frac=0.5 is invalid without speed_weight_late"),
     (dict(speed_weight_late=-1.0), "mappo", "speed_weight_late=-1.0 is invalid"),
     (dict(speed_weight_late=2.0), "atla", "speed_weight_late=2.0 is invalid for algo='atla'"),
-    (dict(select_from=0.7), "mappo", "select_from and select_episodes are invalid without"),
+    (dict(select_from=0.7), "mappo", "select_from, select_episodes and select_min_speed are "
+     "invalid without"),
+    (dict(select_min_speed=22.0), "mappo", "select_min_speed are invalid without select_every"),
+    (dict(select_every=2, select_min_speed=-1.0), "mappo", "select_min_speed=-1.0 is invalid"),
+    (dict(select_every=2, select_min_speed=True), "mappo", "select_min_speed=True is invalid"),
     (dict(select_every=2, select_from=1.0), "mappo", "select_from=1.0 is invalid"),
     (dict(select_every=-1), "mappo", "select_every=-1 is invalid"),
     (dict(select_every=2, select_episodes=0), "mappo", "select_episodes=0 is invalid"),
@@ -467,6 +471,19 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     restored._load(restored._init(jax.random.key(1)))
     assert restored.best["update"] == 4 and restored.best["score"] == pytest.approx(0.625)
     assert as_bytes(restored.best["params"]) == as_bytes(seen[0])
+    assert chosen["min_speed"] == 0.0 and chosen["reaches_min_speed"]
+    # with a speed floor of 20.5 m/s the slower update 4 (mean 20.0) ranks after update 6
+    # (mean 20.5), however much more it succeeds
+    floor = Run(cfg(algo="mappo", k_target=None,
+                    ppo=dataclasses.replace(sel, select_min_speed=20.5)),
+                str(tmp_path / "floor"), progress=False)
+    stand_in = iter([{"success": [0.5, 0.75], "avg_speed": [21.0, 19.0]},
+                     {"success": [0.25, 0.5], "avg_speed": [22.0, 19.0]}])
+    floor._validate = lambda params, k: next(stand_in)
+    floor.train()
+    chosen = json.load(open(tmp_path / "floor" / "selection.json"))
+    assert (chosen["update"], chosen["reaches_min_speed"]) == (6, True)
+    assert chosen["score"] == pytest.approx(0.375)
     # validations every 4 updates of 6: at update 4, and after the last (it always competes)
     spaced = Run(cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(sel, select_every=4)),
                  str(tmp_path / "spaced"), progress=False)
@@ -513,6 +530,18 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     shutil.copytree(out, tmp_path / "grid" / "trials" / "run")
     [trial] = load_trials(str(tmp_path / "grid"))
     assert [e.get("weights") for e in trial["evals"]] == [None]
+
+
+def test_selection_ranks_by_the_speed_floor_first_then_by_the_mean_success():
+    from camappo.experiments.train import selection_rank
+
+    slow = {"success": [1.0, 0.9], "avg_speed": [22.5, 21.4]}  # mean 21.95 m/s
+    fast = {"success": [0.8, 0.7], "avg_speed": [22.0, 22.0]}
+    assert selection_rank(slow, 22.0) == (False, pytest.approx(0.95))
+    assert selection_rank(fast, 22.0) == (True, pytest.approx(0.75))
+    assert selection_rank(fast, 22.0) > selection_rank(slow, 22.0)
+    # no floor: success alone decides
+    assert selection_rank(slow, 0.0) > selection_rank(fast, 0.0)
 
 
 def test_weight_averaging_keeps_the_mean_of_the_late_parameters_across_a_resume(tmp_path):

@@ -150,6 +150,12 @@ class PPOConfig(RolloutConfig):
     """Share of the updates after which ``select_every``'s validations start (0 <= . < 1)."""
     select_episodes: int = _SELECT_EPISODES
     """Episodes per action choice of each validation of ``select_every``."""
+    select_min_speed: float = 0.0
+    """Speed floor of checkpoint selection, m/s (0 = none): a validation whose mean speed (of
+    its sampled and greedy episodes) is below it ranks after every one that reaches it, so the
+    run keeps the most successful of the checkpoints that drive at least this fast, and the
+    most successful of all only when none does. Success and speed trade against each other
+    late in training (docs/experiments.md); the floor says which speed a user asks for."""
     average_from: float | None = None
     """Weight averaging (an option, None = off, as in the paper): from this share of the updates
     on, the run keeps the mean of the parameters after each update (every update's weight
@@ -180,11 +186,17 @@ class PPOConfig(RolloutConfig):
                                     and 0.0 <= avg < 1.0):
             raise ScenarioError(f"average_from={avg!r} is invalid: allowed 0 <= average_from "
                                 "< 1 (a share of training) or None (off)")
+        floor = self.select_min_speed
+        if not (isinstance(floor, (int, float)) and not isinstance(floor, bool)
+                and math.isfinite(floor) and floor >= 0.0):
+            raise ScenarioError(f"select_min_speed={floor!r} is invalid: allowed a speed in m/s "
+                                ">= 0 (0: no floor)")
         if not self.select_every and (self.select_from != _SELECT_FROM
-                                      or self.select_episodes != _SELECT_EPISODES):
-            raise ScenarioError("select_from and select_episodes are invalid without "
-                                "select_every: they set checkpoint selection; allowed their "
-                                f"defaults ({_SELECT_FROM}, {_SELECT_EPISODES}) or a "
+                                      or self.select_episodes != _SELECT_EPISODES
+                                      or self.select_min_speed):
+            raise ScenarioError("select_from, select_episodes and select_min_speed are invalid "
+                                "without select_every: they set checkpoint selection; allowed "
+                                f"their defaults ({_SELECT_FROM}, {_SELECT_EPISODES}, 0) or a "
                                 "select_every > 0")
         if self.num_envs % self.num_minibatches:
             raise ScenarioError(

@@ -40,7 +40,8 @@ METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "o
                   "speed_weight": None, "speed_weight_late": None, "late_frac": 0.6,
                   "lane_features": False, "critic_lane_features": False,
                   "lane_by_road": False, "lane_frames": None, "select_every": 0,
-                  "select_from": 0.5, "select_episodes": 256, "average_from": None}
+                  "select_from": 0.5, "select_episodes": 256, "select_min_speed": 0.0,
+                  "average_from": None}
 
 
 # The scenario fields that change what the policy observes (options of the project, off as in

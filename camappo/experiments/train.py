@@ -417,7 +417,8 @@ class Run:
         self.curriculum = Curriculum(cfg.curriculum_config()) if cfg.algo == "ca-mappo" else None
         # checkpoint selection (PPOConfig.select_every): the best validation so far
         self.selecting = cfg.algo != "maacktr" and bool(cfg.ppo.select_every)
-        self.best: dict[str, Any] = {"update": None, "score": -math.inf, "params": None}
+        self.best: dict[str, Any] = {"update": None, "score": -math.inf, "fast": False,
+                                     "params": None}
         # weight averaging (PPOConfig.average_from): the mean of the parameters and its count
         self.averaging = cfg.algo != "maacktr" and cfg.ppo.average_from is not None
         self.average: dict[str, Any] = {"count": 0, "params": None}
@@ -440,7 +441,7 @@ class Run:
         if self.selecting and self.best["params"] is not None:
             state["selection"] = {
                 "update": self.best["update"], "score": self.best["score"],
-                "leaves": {str(i): np.asarray(leaf) for i, leaf in
+                "fast": self.best["fast"], "leaves": {str(i): np.asarray(leaf) for i, leaf in
                            enumerate(jax.tree_util.tree_leaves(self.best["params"]))}}
         atomic_write_bytes(self.ckpt_path, serialization.msgpack_serialize(state))
 
@@ -481,6 +482,7 @@ class Run:
             best = [np.asarray(sel["leaves"][str(i)], dtype=np.asarray(t).dtype)
                     for i, t in enumerate(p_leaves)]
             self.best = {"update": int(sel["update"]), "score": float(sel["score"]),
+                         "fast": bool(sel.get("fast", True)),  # written before the floor
                          "params": jax.tree_util.tree_unflatten(p_def, best)}
         return runner
 
@@ -594,9 +596,9 @@ class Run:
             validation = None
             if self._selects_at(done):
                 validation = self._validate(runner.params, k)
-                score = float(np.mean(validation["success"]))
-                if score >= self.best["score"]:
-                    self.best = {"update": done, "score": score,
+                fast, score = selection_rank(validation, cfg.ppo.select_min_speed)
+                if (fast, score) >= (self.best["fast"], self.best["score"]):
+                    self.best = {"update": done, "score": score, "fast": fast,
                                  "params": jax.device_get(runner.params)}
                 elapsed = time.perf_counter() - t0
             line = {"update": done, "env_steps": done * steps_per_update, "wall_s": elapsed,
@@ -629,10 +631,20 @@ class Run:
                 final = self.best["params"]
             atomic_write_text(os.path.join(self.out, "selection.json"), json.dumps(
                 {"update": self.best["update"], "score": self.best["score"],
-                 "last_update": total, "episodes": cfg.ppo.select_episodes}, indent=1) + "\n")
+                 "last_update": total, "episodes": cfg.ppo.select_episodes,
+                 "min_speed": cfg.ppo.select_min_speed, "reaches_min_speed": self.best["fast"]},
+                indent=1) + "\n")
         atomic_write_bytes(os.path.join(self.out, "policy.msgpack"),
                            serialization.to_bytes(final))
         return last
+
+
+def selection_rank(validation: dict[str, list[float]], min_speed: float) -> tuple[bool, float]:
+    """How checkpoint selection ranks a validation (``Run._validate``'s rates and speeds,
+    [sampled, greedy]): first whether its mean speed reaches ``min_speed`` (m/s,
+    PPOConfig.select_min_speed), then its mean success rate; the larger pair wins."""
+    return (float(np.mean(validation["avg_speed"])) >= min_speed,
+            float(np.mean(validation["success"])))
 
 
 @jax.jit
