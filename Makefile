@@ -48,7 +48,7 @@ bench: $(VENV)/.installed
 
 # What results/ holds: MAPPO, MAACKTR, Ad-MAPPO and CA-MAPPO (K_target 5, trained against either
 # straight), CA-MAPPO trained against the paper's first straight, 3 seeds, evaluated at K = 5;
-# the PPO family on the road-lanes-select recipe. One trial at a time on both cores, so that each
+# the PPO family on the road-lanes-narrow recipe. One trial at a time on both cores, so that each
 # run's training time is the learner's alone (about 2 hours; rerun to resume). Trials already in
 # runs/results/trials (e.g. the paper grid's MAACKTR, copied there) are only evaluated. The run
 # directories stay in runs/results.

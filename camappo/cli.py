@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
                        default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
                             "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5, "
-                            "the PPO family on the road-lanes-select recipe), "
+                            "the PPO family on the road-lanes-narrow recipe), "
                             "curriculum (Ad-/CA-MAPPO at K_target 3, tested at K = 3), "
                             "robustness (the four learners at K_target 5 under every attack "
                             "and target, K = 1, 3, 5)")

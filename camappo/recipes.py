@@ -26,4 +26,10 @@ RECIPES: dict[str, tuple[str, ...]] = {
     # cores, 2026-12-23): MAPPO 0.951 / 0.959 at 19.2 m/s, CA-MAPPO (K_target 5, either
     # straight) 0.973 / 0.967 / 0.931 sampled; its runs took 535-632 s.
     "road-lanes-select": _ROAD_LANES + ("update_epochs=2", "select_every=20"),
+    # The same on 64 x 64 units (an update ~0.58x the time of 128 x 128: 4M env steps in about
+    # the 3.2M's time), twice the step size, and a speed floor of 22 m/s on the selection.
+    # MAPPO, 3 seeds, 4M env steps, one core each (results/probes/narrow_fast): 0.951 / 0.944
+    # sampled / greedy at 22.6 m/s.
+    "road-lanes-narrow": _ROAD_LANES + ("update_epochs=2", "select_every=20", "hidden=(64,64)",
+                                        "learning_rate=0.001", "select_min_speed=22"),
 }

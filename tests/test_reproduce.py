@@ -215,7 +215,7 @@ def test_paper_grid_runs_the_hardest_level_first():
     assert {t.name for t in results if t.seed == 0} == {
         "mappo_s0", "maacktr_s0", "ad-mappo_k5_vs-either-straight_s0",
         "ca-mappo_k5_vs-either-straight_s0", "ca-mappo_k5_s0"}
-    recipe = dict(o.split("=") for o in ppo.RECIPES["road-lanes-select"])
+    recipe = dict(o.split("=", 1) for o in ppo.RECIPES["road-lanes-narrow"])
     for t in results:
         config = rp.train_config(t, rp.PRESETS["results"])
         if t.algo == "maacktr":  # the paper grid's run, reusable there and here
@@ -224,6 +224,8 @@ def test_paper_grid_runs_the_hardest_level_first():
             assert config.ppo.update_epochs == int(recipe["update_epochs"]) == 2
             assert config.ppo.lane_features and config.ppo.obs_stack == 4
             assert config.ppo.select_every == int(recipe["select_every"]) == 20
+            assert config.ppo.hidden == (64, 64) and config.ppo.select_min_speed == 22
+            assert config.ppo.total_env_steps == 3_800_000
 
 
 @TRIAL_GROUP

@@ -104,15 +104,17 @@ class Preset:
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
-    # What results/ holds: the hardest level only, the PPO family on the road-lane recipe with
-    # checkpoint selection (the best drivers measured at about 10 minutes a run). Ad- and
+    # What results/ holds: the hardest level only, the PPO family on the narrow road-lane recipe
+    # (checkpoint selection with a speed floor; 3.8M env steps, about 9-10 minutes a run on 2
+    # cores for CA-MAPPO, the dearest). Ad- and
     # CA-MAPPO train against either straight (does the curriculum help?), CA-MAPPO also against
     # the paper's first straight alone.
     "results": Preset("results", seeds=(0, 1, 2),
                       algos=("mappo", "maacktr", "ad-mappo", "ca-mappo"),
                       train_attacks=("either-straight", PAPER_TRAIN_ATTACK),
                       variant_algos=("ca-mappo",),
-                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), recipe="road-lanes-select"),
+                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), ppo_steps=3_800_000,
+                      recipe="road-lanes-narrow"),
     # Does the curriculum help at K_target 3? Ad- and CA-MAPPO tested at K = 3 (Table 4's
     # setting); K_target 5 is the results preset's.
     "curriculum": Preset("curriculum", seeds=(0, 1, 2), algos=("ad-mappo", "ca-mappo"),
