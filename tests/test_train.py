@@ -60,9 +60,13 @@ def test_interrupted_run_resumes_without_losing_or_repeating_work(tmp_path):
     with pytest.raises(ScenarioError, match=r"ppo\.smooth_coef: 0\.0 in the run, 0\.5 now"):
         Run(cfg(ppo=dataclasses.replace(TINY, smooth_coef=0.5)), out, resume=True,
             progress=False)
+    before = lines(f"{out}/metrics.jsonl")[1]["wall_s"]  # update 2, the checkpoint's
     last = Run(cfg(), out, resume=True, progress=False).train()
     updates = [l["update"] for l in lines(f"{out}/metrics.jsonl")]
     assert updates == [1, 2, 3, 4, 5] and last["update"] == 5
+    # the resumed updates' wall_s goes on from the checkpoint's (the run's training time)
+    walls = [l["wall_s"] for l in lines(f"{out}/metrics.jsonl")]
+    assert walls[1] == before and all(w > before for w in walls[2:]) and walls == sorted(walls)
     # the curriculum tested at updates 2 and 4 and K never left [K0, K_target]
     ks = [l["k"] for l in lines(f"{out}/metrics.jsonl")]
     assert all(0.0 <= k <= 3.0 for k in ks)

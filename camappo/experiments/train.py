@@ -486,6 +486,14 @@ class Run:
                          "params": jax.tree_util.tree_unflatten(p_def, best)}
         return runner
 
+    def _logged_wall(self) -> float:
+        """The wall_s of the last line of metrics.jsonl (0 without one)."""
+        if not os.path.exists(self.metrics_path):
+            return 0.0
+        with open(self.metrics_path) as f:
+            rows = [json.loads(l) for l in f if l.strip()]
+        return float(rows[-1]["wall_s"]) if rows else 0.0
+
     def _trim_metrics(self, upto: int) -> None:
         if not os.path.exists(self.metrics_path):
             return
@@ -576,7 +584,10 @@ class Run:
 
             bar = tqdm(total=total * steps_per_update, initial=start * steps_per_update,
                        unit="step", unit_scale=True, desc=f"{cfg.algo} seed {cfg.seed}")
-        t0 = time.perf_counter()
+        # a resumed run's wall_s goes on from its last logged line, so that it is the training
+        # time of the whole run (the time lost between the checkpoint and the kill excepted)
+        t0 = time.perf_counter() - (self._logged_wall() if self.resume else 0.0)
+        t_start = time.perf_counter()
         last: dict[str, Any] = {}
         for u in range(start, total):
             update = self._late[1] if self._late and u >= self._late[0] else self._update
@@ -602,7 +613,8 @@ class Run:
                                  "params": jax.device_get(runner.params)}
                 elapsed = time.perf_counter() - t0
             line = {"update": done, "env_steps": done * steps_per_update, "wall_s": elapsed,
-                    "steps_per_s": (done - start) * steps_per_update / max(elapsed, 1e-9),
+                    "steps_per_s": (done - start) * steps_per_update
+                    / max(time.perf_counter() - t_start, 1e-9),
                     "k": metrics.pop("k"), "test_reward": test_reward, **metrics}
             if self.selecting:
                 line["validation_success"] = None if validation is None else validation["success"]
