@@ -29,7 +29,8 @@ RECIPES: dict[str, tuple[str, ...]] = {
     # The same on 64 x 64 units (an update ~0.58x the time of 128 x 128: 4M env steps in about
     # the 3.2M's time), twice the step size, and a speed floor of 22 m/s on the selection.
     # MAPPO, 3 seeds, 4M env steps, one core each (results/probes/narrow_fast): 0.951 / 0.944
-    # sampled / greedy at 22.6 m/s.
+    # sampled / greedy at 22.6 m/s; the results preset's 3.8M, alone on both cores
+    # (results/probes/narrow_grid): 0.953 / 0.947 at 22.4 m/s, runs of 406-578 s.
     "road-lanes-narrow": _ROAD_LANES + ("update_epochs=2", "select_every=20", "hidden=(64,64)",
                                         "learning_rate=0.001", "select_min_speed=22"),
 }

@@ -486,20 +486,16 @@ class Run:
                          "params": jax.tree_util.tree_unflatten(p_def, best)}
         return runner
 
-    def _logged_wall(self) -> float:
-        """The wall_s of the last line of metrics.jsonl (0 without one)."""
+    def _trim_metrics(self, upto: int) -> float:
+        """Drop the metrics lines after update ``upto`` (written after the last checkpoint);
+        returns the wall_s of the last line kept (0 without one)."""
         if not os.path.exists(self.metrics_path):
             return 0.0
         with open(self.metrics_path) as f:
             rows = [json.loads(l) for l in f if l.strip()]
-        return float(rows[-1]["wall_s"]) if rows else 0.0
-
-    def _trim_metrics(self, upto: int) -> None:
-        if not os.path.exists(self.metrics_path):
-            return
-        with open(self.metrics_path) as f:
-            lines = [l for l in f if l.strip() and json.loads(l)["update"] <= upto]
-        atomic_write_text(self.metrics_path, "".join(lines))
+        kept = [r for r in rows if r["update"] <= upto]
+        atomic_write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in kept))
+        return float(kept[-1]["wall_s"]) if kept else 0.0
 
     def _distilled(self, params):
         """The network after planner distillation (``distill.pretrain``), kept in
@@ -567,9 +563,10 @@ class Run:
                           json.dumps(config_record(cfg, self.scenario, self.out), indent=2,
                                      default=str) + "\n")
         runner = self._init(ev.train_key(cfg.seed))
+        logged_wall = 0.0
         if self.resume:
             runner = self._load(runner)
-            self._trim_metrics(int(runner.update))
+            logged_wall = self._trim_metrics(int(runner.update))
         else:
             if os.path.exists(self.metrics_path):  # lines of a run killed before its checkpoint
                 os.remove(self.metrics_path)
@@ -586,7 +583,7 @@ class Run:
                        unit="step", unit_scale=True, desc=f"{cfg.algo} seed {cfg.seed}")
         # a resumed run's wall_s goes on from its last logged line, so that it is the training
         # time of the whole run (the time lost between the checkpoint and the kill excepted)
-        t0 = time.perf_counter() - (self._logged_wall() if self.resume else 0.0)
+        t0 = time.perf_counter() - logged_wall
         t_start = time.perf_counter()
         last: dict[str, Any] = {}
         for u in range(start, total):
