@@ -22,15 +22,15 @@ RECIPES: dict[str, tuple[str, ...]] = {
     # 0.93-0.97 sampled and greedy in all three test scenarios at 17.9 m/s (2026-12-21).
     "road-lanes-fast": _ROAD_LANES + ("update_epochs=2",),
     # The same keeping the best of its late checkpoints (11 validations of 256 + 256 episodes,
-    # ~30 s of a run on 2 cores; every 10 would cost twice that). results/ (3 seeds, both
-    # cores, 2026-12-23): MAPPO 0.951 / 0.959 at 19.2 m/s, CA-MAPPO (K_target 5, either
+    # ~30 s of a run on 2 cores; every 10 would cost twice that). The former results/ (3 seeds,
+    # both cores, 2026-12-23): MAPPO 0.951 / 0.959 at 19.2 m/s, CA-MAPPO (K_target 5, either
     # straight) 0.973 / 0.967 / 0.931 sampled; its runs took 535-632 s.
     "road-lanes-select": _ROAD_LANES + ("update_epochs=2", "select_every=20"),
     # The same on 64 x 64 units (an update ~0.58x the time of 128 x 128: 4M env steps in about
     # the 3.2M's time), twice the step size, and a speed floor of 22 m/s on the selection.
     # MAPPO, 3 seeds, 4M env steps, one core each (results/probes/narrow_fast): 0.951 / 0.944
     # sampled / greedy at 22.6 m/s; the results preset's 3.8M, alone on both cores
-    # (results/probes/narrow_grid): 0.953 / 0.947 at 22.4 m/s, runs of 406-578 s.
+    # (results/): 0.953 / 0.947 at 22.4 m/s, runs of 406-592 s.
     "road-lanes-narrow": _ROAD_LANES + ("update_epochs=2", "select_every=20", "hidden=(64,64)",
                                         "learning_rate=0.001", "select_min_speed=22"),
 }
