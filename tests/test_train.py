@@ -416,9 +416,12 @@ def test_the_late_speed_phase_trains_with_its_weight_from_its_first_update_on(tm
     (dict(late_frac=0.5), "mappo", "late_frac=0.5 is invalid without speed_weight_late"),
     (dict(speed_weight_late=-1.0), "mappo", "speed_weight_late=-1.0 is invalid"),
     (dict(speed_weight_late=2.0), "atla", "speed_weight_late=2.0 is invalid for algo='atla'"),
-    (dict(select_from=0.7), "mappo", "select_from, select_episodes and select_min_speed are "
-     "invalid without"),
-    (dict(select_min_speed=22.0), "mappo", "select_min_speed are invalid without select_every"),
+    (dict(select_from=0.7), "mappo", "select_from, select_episodes, select_min_speed and "
+     "select_score are invalid without"),
+    (dict(select_min_speed=22.0), "mappo", "select_score are invalid without select_every"),
+    (dict(select_score="worst"), "mappo", "select_score are invalid without select_every"),
+    (dict(select_every=2, select_score="min"), "mappo",
+     "select_score='min' is invalid: allowed mean, worst"),
     (dict(select_every=2, select_min_speed=-1.0), "mappo", "select_min_speed=-1.0 is invalid"),
     (dict(select_every=2, select_min_speed=True), "mappo", "select_min_speed=True is invalid"),
     (dict(select_every=2, select_from=1.0), "mappo", "select_from=1.0 is invalid"),
@@ -546,6 +549,12 @@ def test_selection_ranks_by_the_speed_floor_first_then_by_the_mean_success():
     assert selection_rank(fast, 22.0) > selection_rank(slow, 22.0)
     # no floor: success alone decides
     assert selection_rank(slow, 0.0) > selection_rank(fast, 0.0)
+    # the worst rate: 0.9 for slow, 0.7 for fast; a checkpoint safe only when sampled ranks low
+    assert selection_rank(slow, 22.0, "worst") == (False, pytest.approx(0.9))
+    lopsided = {"success": [0.99, 0.85], "avg_speed": [22.0, 22.0]}  # mean 0.92
+    even = {"success": [0.91, 0.90], "avg_speed": [22.0, 22.0]}  # mean 0.905
+    assert selection_rank(lopsided, 22.0) > selection_rank(even, 22.0)
+    assert selection_rank(even, 22.0, "worst") > selection_rank(lopsided, 22.0, "worst")
 
 
 def test_weight_averaging_keeps_the_mean_of_the_late_parameters_across_a_resume(tmp_path):

@@ -43,6 +43,7 @@ from camappo.sim.observation import feature_scale, normalise
 # ---------------------------------------------------------------------------------------------
 _LATE_FRAC = 0.6  # the default share of training before the late speed phase
 _SELECT_FROM, _SELECT_EPISODES = 0.5, 256  # checkpoint selection's defaults (select_every)
+SELECT_SCORES = ("mean", "worst")  # PPOConfig.select_score: how two success rates make a score
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,8 +141,8 @@ class PPOConfig(RolloutConfig):
     paper): from ``select_from`` of the updates on, every ``select_every`` updates and after
     the last one the policy plays ``select_episodes`` validation episodes with sampled and
     again with greedy actions in the scenario it trains in at that moment, and
-    ``policy.msgpack`` is the policy of the best validation (score: the mean of the two
-    success rates; a tie keeps the later). The
+    ``policy.msgpack`` is the policy of the best validation (score: ``select_score`` of the
+    two success rates; a tie keeps the later). The
     validation episodes are the same at every validation, so that policies are compared on
     the same traffic, and their keys come from the training stream, never the evaluation's.
     The last policy is kept beside it (``policy_last.msgpack``); the validations run inside
@@ -156,6 +157,10 @@ class PPOConfig(RolloutConfig):
     run keeps the most successful of the checkpoints that drive at least this fast, and the
     most successful of all only when none does. Success and speed trade against each other
     late in training (docs/experiments.md); the floor says which speed a user asks for."""
+    select_score: str = "mean"
+    """How a validation's two success rates (sampled, greedy) make its score: ``mean`` (their
+    mean) or ``worst`` (the lower of the two: the kept policy must be safe whichever way its
+    actions are chosen; a checkpoint that is safe only when sampled ranks low)."""
     average_from: float | None = None
     """Weight averaging (an option, None = off, as in the paper): from this share of the updates
     on, the run keeps the mean of the parameters after each update (every update's weight
@@ -191,13 +196,16 @@ class PPOConfig(RolloutConfig):
                 and math.isfinite(floor) and floor >= 0.0):
             raise ScenarioError(f"select_min_speed={floor!r} is invalid: allowed a speed in m/s "
                                 ">= 0 (0: no floor)")
+        if self.select_score not in SELECT_SCORES:
+            raise ScenarioError(f"select_score={self.select_score!r} is invalid: allowed "
+                                f"{', '.join(SELECT_SCORES)}")
         if not self.select_every and (self.select_from != _SELECT_FROM
                                       or self.select_episodes != _SELECT_EPISODES
-                                      or self.select_min_speed):
-            raise ScenarioError("select_from, select_episodes and select_min_speed are invalid "
-                                "without select_every: they set checkpoint selection; allowed "
-                                f"their defaults ({_SELECT_FROM}, {_SELECT_EPISODES}, 0) or a "
-                                "select_every > 0")
+                                      or self.select_min_speed or self.select_score != "mean"):
+            raise ScenarioError("select_from, select_episodes, select_min_speed and select_score "
+                                "are invalid without select_every: they set checkpoint "
+                                f"selection; allowed their defaults ({_SELECT_FROM}, "
+                                f"{_SELECT_EPISODES}, 0, mean) or a select_every > 0")
         if self.num_envs % self.num_minibatches:
             raise ScenarioError(
                 f"num_minibatches={self.num_minibatches} is invalid: must divide "

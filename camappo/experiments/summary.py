@@ -41,7 +41,7 @@ METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "o
                   "lane_features": False, "critic_lane_features": False,
                   "lane_by_road": False, "lane_frames": None, "select_every": 0,
                   "select_from": 0.5, "select_episodes": 256, "select_min_speed": 0.0,
-                  "average_from": None}
+                  "select_score": "mean", "average_from": None}
 
 
 # The scenario fields that change what the policy observes (options of the project, off as in

@@ -604,7 +604,8 @@ class Run:
             validation = None
             if self._selects_at(done):
                 validation = self._validate(runner.params, k)
-                fast, score = selection_rank(validation, cfg.ppo.select_min_speed)
+                fast, score = selection_rank(validation, cfg.ppo.select_min_speed,
+                                             cfg.ppo.select_score)
                 if (fast, score) >= (self.best["fast"], self.best["score"]):
                     self.best = {"update": done, "score": score, "fast": fast,
                                  "params": jax.device_get(runner.params)}
@@ -641,19 +642,23 @@ class Run:
             atomic_write_text(os.path.join(self.out, "selection.json"), json.dumps(
                 {"update": self.best["update"], "score": self.best["score"],
                  "last_update": total, "episodes": cfg.ppo.select_episodes,
-                 "min_speed": cfg.ppo.select_min_speed, "reaches_min_speed": self.best["fast"]},
+                 "min_speed": cfg.ppo.select_min_speed, "reaches_min_speed": self.best["fast"],
+                 "score_of": cfg.ppo.select_score},
                 indent=1) + "\n")
         atomic_write_bytes(os.path.join(self.out, "policy.msgpack"),
                            serialization.to_bytes(final))
         return last
 
 
-def selection_rank(validation: dict[str, list[float]], min_speed: float) -> tuple[bool, float]:
+def selection_rank(validation: dict[str, list[float]], min_speed: float,
+                   score: str = "mean") -> tuple[bool, float]:
     """How checkpoint selection ranks a validation (``Run._validate``'s rates and speeds,
     [sampled, greedy]): first whether its mean speed reaches ``min_speed`` (m/s,
-    PPOConfig.select_min_speed), then its mean success rate; the larger pair wins."""
+    PPOConfig.select_min_speed), then its success score (PPOConfig.select_score: the mean of
+    the two rates, or the worst); the larger pair wins."""
+    rates = validation["success"]
     return (float(np.mean(validation["avg_speed"])) >= min_speed,
-            float(np.mean(validation["success"])))
+            float(np.mean(rates) if score == "mean" else np.min(rates)))
 
 
 @jax.jit
