@@ -30,9 +30,9 @@ RECIPES: dict[str, tuple[str, ...]] = {
     # the 3.2M's time), twice the step size, and a speed floor of 22 m/s on the selection.
     # MAPPO, 3 seeds, 4M env steps, one core each (results/probes/narrow_fast): 0.951 / 0.944
     # sampled / greedy at 22.6 m/s; the results preset's 3.8M, alone on both cores
-    # (results/): 0.953 / 0.947 at 22.4 m/s, runs of 406-592 s.
-    # The selection scores a validation by the worse of its sampled and greedy success rates,
-    # since both are reported and both must hold.
+    # (results/, scoring the mean): 0.953 / 0.947 at 22.4 m/s. The selection scores a
+    # validation by the worse of its sampled and greedy success rates, since both are reported
+    # and both must hold: 0.951 / 0.956 at 22.3 m/s (results/), runs of 476-620 s.
     "road-lanes-narrow": _ROAD_LANES + ("update_epochs=2", "select_every=20", "hidden=(64,64)",
                                         "learning_rate=0.001", "select_min_speed=22",
                                         "select_score=worst"),

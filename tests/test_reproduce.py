@@ -638,3 +638,28 @@ def test_summarize_takes_the_other_attack_kinds_kept_in_the_run(tmp_path):
     assert "## Robustness: success rate under each attack" in text
     assert "| ca-mappo (K_target 5) | attack-second | 0.90 (—) | 0.70 (—) | 0.30 (—) | mad " \
         "0.30 (—) |" in text
+
+
+@pytest.mark.slow
+def test_the_paper_grid_is_what_the_default_method_trains_now(tmp_path):
+    # results/paper was trained by an earlier commit; the options added since are off by
+    # default, so the paper's MAPPO (seed 0) must still make the grid's first update bit for
+    # bit (the learning-rate schedule's first step does not depend on the run's length).
+    import dataclasses
+
+    from camappo.experiments.train import Run
+
+    preset = rp.PRESETS["paper"]
+    trial = next(t for t in rp.grid(preset) if t.name == "mappo_s0")
+    cfg = rp.train_config(trial, preset)
+    steps = cfg.ppo.num_envs * cfg.ppo.num_steps
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_env_steps=steps))
+    Run(cfg, str(tmp_path), rp.trial_scenario(trial), progress=False).train()
+    with open(tmp_path / "metrics.jsonl") as f:
+        now = json.loads(f.readline())
+    root = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "trials")
+    with open(os.path.join(root, "mappo_s0", "metrics.jsonl")) as f:
+        then = json.loads(f.readline())
+    timing = ("wall_s", "steps_per_s")
+    assert {k: v for k, v in now.items() if k not in timing} == \
+        {k: v for k, v in then.items() if k not in timing}
