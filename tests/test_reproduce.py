@@ -644,17 +644,21 @@ def test_summarize_takes_the_other_attack_kinds_kept_in_the_run(tmp_path):
 def test_the_paper_grid_is_what_the_default_method_trains_now(tmp_path):
     # results/paper was trained by an earlier commit; the options added since are off by
     # default, so the paper's MAPPO (seed 0) must still make the grid's first update bit for
-    # bit (the learning-rate schedule's first step does not depend on the run's length).
-    import dataclasses
-
-    from camappo.experiments.train import Run
-
-    preset = rp.PRESETS["paper"]
-    trial = next(t for t in rp.grid(preset) if t.name == "mappo_s0")
-    cfg = rp.train_config(trial, preset)
-    steps = cfg.ppo.num_envs * cfg.ppo.num_steps
-    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_env_steps=steps))
-    Run(cfg, str(tmp_path), rp.trial_scenario(trial), progress=False).train()
+    # bit (the learning-rate schedule's first step does not depend on the run's length). In a
+    # child process without conftest's XLA flags: other optimisation levels round otherwise.
+    code = (
+        "import dataclasses, sys\n"
+        "from camappo.experiments import reproduce as rp\n"
+        "from camappo.experiments.train import Run\n"
+        "preset = rp.PRESETS['paper']\n"
+        "trial = next(t for t in rp.grid(preset) if t.name == 'mappo_s0')\n"
+        "cfg = rp.train_config(trial, preset)\n"
+        "steps = 2 * cfg.ppo.num_envs * cfg.ppo.num_steps\n"
+        "cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_env_steps=steps))\n"
+        "Run(cfg, sys.argv[1], rp.trial_scenario(trial), progress=False).train()\n")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, check=True,
+                   timeout=600)
     with open(tmp_path / "metrics.jsonl") as f:
         now = json.loads(f.readline())
     root = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "trials")
