@@ -653,7 +653,7 @@ def test_the_paper_grid_is_what_the_default_method_trains_now(tmp_path):
         "preset = rp.PRESETS['paper']\n"
         "trial = next(t for t in rp.grid(preset) if t.name == 'mappo_s0')\n"
         "cfg = rp.train_config(trial, preset)\n"
-        "steps = 2 * cfg.ppo.num_envs * cfg.ppo.num_steps\n"
+        "steps = cfg.ppo.num_envs * cfg.ppo.num_steps\n"
         "cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_env_steps=steps))\n"
         "Run(cfg, sys.argv[1], rp.trial_scenario(trial), progress=False).train()\n")
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}

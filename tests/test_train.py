@@ -539,7 +539,7 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert [e.get("weights") for e in trial["evals"]] == [None]
 
 
-def test_selection_ranks_by_the_speed_floor_first_then_by_the_mean_success():
+def test_selection_ranks_by_the_speed_floor_first_then_by_the_success_score():
     from camappo.experiments.train import selection_rank
 
     slow = {"success": [1.0, 0.9], "avg_speed": [22.5, 21.4]}  # mean 21.95 m/s

@@ -43,7 +43,8 @@ from camappo.sim.observation import feature_scale, normalise
 # ---------------------------------------------------------------------------------------------
 _LATE_FRAC = 0.6  # the default share of training before the late speed phase
 _SELECT_FROM, _SELECT_EPISODES = 0.5, 256  # checkpoint selection's defaults (select_every)
-SELECT_SCORES = ("mean", "worst")  # PPOConfig.select_score: how two success rates make a score
+# PPOConfig.select_score: how a validation's two success rates (sampled, greedy) make its score
+SELECT_SCORES = {"mean": np.mean, "worst": np.min}
 
 
 @dataclasses.dataclass(frozen=True)

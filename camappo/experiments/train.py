@@ -656,9 +656,8 @@ def selection_rank(validation: dict[str, list[float]], min_speed: float,
     [sampled, greedy]): first whether its mean speed reaches ``min_speed`` (m/s,
     PPOConfig.select_min_speed), then its success score (PPOConfig.select_score: the mean of
     the two rates, or the worst); the larger pair wins."""
-    rates = validation["success"]
     return (float(np.mean(validation["avg_speed"])) >= min_speed,
-            float(np.mean(rates) if score == "mean" else np.min(rates)))
+            float(ppo.SELECT_SCORES[score](validation["success"])))
 
 
 @jax.jit
