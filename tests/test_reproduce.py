@@ -226,7 +226,7 @@ def test_paper_grid_runs_the_hardest_level_first():
             assert config.ppo.select_every == int(recipe["select_every"]) == 20
             assert config.ppo.hidden == (64, 64) and config.ppo.select_min_speed == 22
             assert config.ppo.select_score == "worst"
-            assert config.ppo.total_env_steps == 3_500_000
+            assert config.ppo.total_env_steps == 3_800_000
 
 
 @TRIAL_GROUP

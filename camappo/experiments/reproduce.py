@@ -105,16 +105,15 @@ class Preset:
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
     # What results/ holds: the hardest level only, the PPO family on the narrow road-lane recipe
-    # (checkpoint selection with a speed floor). 3.5M env steps: on 3.8M the same runs took
-    # 406-630 s on 2 cores depending on the hour (BENCHMARKS.md), so the budget leaves room for
-    # the slowest hour measured (1.24 s an update). Ad- and
+    # (checkpoint selection with a speed floor; 3.8M env steps: 406-620 s a run on 2 cores
+    # depending on the hour, BENCHMARKS.md). Ad- and
     # CA-MAPPO train against either straight (does the curriculum help?), CA-MAPPO also against
     # the paper's first straight alone.
     "results": Preset("results", seeds=(0, 1, 2),
                       algos=("mappo", "maacktr", "ad-mappo", "ca-mappo"),
                       train_attacks=("either-straight", PAPER_TRAIN_ATTACK),
                       variant_algos=("ca-mappo",),
-                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), ppo_steps=3_500_000,
+                      k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), ppo_steps=3_800_000,
                       recipe="road-lanes-narrow"),
     # Does the curriculum help at K_target 3? Ad- and CA-MAPPO tested at K = 3 (Table 4's
     # setting); K_target 5 is the results preset's.
