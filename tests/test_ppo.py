@@ -250,6 +250,36 @@ def test_a_network_policy_runs_on_either_backend():
     assert seen and all(seen)  # every chosen action was available
 
 
+@pytest.mark.slow  # two rollout programs to compile (~8-15 s)
+def test_rollout_values_each_truncation_once_as_at_every_decision():
+    # With num_steps <= horizon the rollout keeps each environment's final input and values it
+    # after the loop; with one decision more it runs the critic at every decision. From the
+    # same runner the first `horizon` decisions of both are the same episodes (same keys), so
+    # the bootstrap values must agree: the critic's where the time limit was reached, else 0.
+    from camappo.algos.actor_critic import make_network, make_rollout
+
+    sc = Scenario().with_overrides(horizon=6)
+    rollouts = {}
+    for steps in (6, 7):
+        cfg = ppo.PPOConfig(num_envs=4, num_steps=steps, hidden=(8,))
+        net = make_network(cfg)
+        reset, rollout = make_rollout(cfg, net, sc)
+        rollouts[steps] = jax.jit(rollout)
+    runner = reset(jax.random.key(1), net.init(jax.random.key(0), ppo.init_obs(sc)), None)
+    # 14 decisions in, crashes and resets have spread the episodes' starts: the limit falls
+    # mid-rollout
+    for _ in range(2):
+        runner, _ = rollouts[7](runner, sc)
+    (_, once), (_, every) = rollouts[6](runner, sc), rollouts[7](runner, sc)
+    trunc = np.asarray(once.traj.trunc)
+    np.testing.assert_array_equal(trunc, np.asarray(every.traj.trunc)[:6])
+    assert trunc[:-1].any()  # some episode reached the limit before the last decision
+    got, want = np.asarray(once.traj.final_value), np.asarray(every.traj.final_value)[:6]
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    # (an absent AV slot's zero input may value exactly 0, so some, not all, are nonzero)
+    assert np.all(got[trunc == 0] == 0.0) and np.any(got[trunc > 0] != 0.0)
+
+
 def test_collision_weight_changes_only_the_training_reward_of_collisions():
     from camappo.algos.actor_critic import make_network, make_rollout
 

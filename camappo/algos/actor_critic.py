@@ -573,10 +573,16 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         return RunnerState(params, opt_state, env_state, stacked(obs, cfg.window),
                            v_mask(env_state, env_params), agent, k_run, jnp.zeros((), jnp.int32))
 
+    # With no more decisions per rollout than per episode, an environment reaches the time
+    # limit at most once in a rollout: its final input is kept and valued once, after the
+    # loop, instead of a critic pass over the whole batch at every decision.
+    once = cfg.num_steps <= env_params.horizon
+
     def rollout(runner: RunnerState, scenario: Scenario):
         scenario = training_scenario(cfg, scenario)
 
-        def env_step(r: RunnerState, _):
+        def env_step(carry, _):
+            r, final_in = carry
             key, k_act, k_env = jax.random.split(r.key, 3)
             logits, value = net.apply(r.params, r.obs)
             logits = masked_logits(logits, r.mask)
@@ -586,20 +592,31 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
             )
             # r.obs is the policy input (the stacked frames); the final observation extends the
             # finished episode's stack, a fresh episode starts its own
-            final_value = truncation_bootstrap(
-                net, r.params, advance_stack(r.obs, info["final_obs"], False), info["truncated"])
+            final = advance_stack(r.obs, info["final_obs"], False)
+            trunc = info["truncated"]
+            if once:
+                final_in = jnp.where(trunc[:, None, None, None], final, final_in)
+                final_value = jnp.zeros(value.shape, value.dtype)  # filled in after the loop
+            else:
+                final_value = truncation_bootstrap(net, r.params, final, trunc)
             t = Transition(
                 obs=r.obs, mask=r.mask, agent=r.agent, action=action,
                 logp=log_prob(logits, action), value=value, reward=reward / cfg.reward_scale,
-                done=done.astype(jnp.float32), trunc=info["truncated"].astype(jnp.float32),
+                done=done.astype(jnp.float32), trunc=trunc.astype(jnp.float32),
                 final_value=final_value, episode=info["episode"],
             )
             agent = env_state.env.traffic.present[:, :n_av]
             r = r._replace(env_state=env_state, obs=advance_stack(r.obs, obs, done),
                            mask=info["action_mask"], agent=agent, key=key)
-            return r, t
+            return (r, final_in), t
 
-        runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
+        (runner, final_in), traj = jax.lax.scan(env_step, (runner, runner.obs), None,
+                                                length=cfg.num_steps)
+        if once:
+            per_env = truncation_bootstrap(net, runner.params, final_in,
+                                           jnp.ones((cfg.num_envs,), bool))
+            traj = traj._replace(final_value=jnp.where(traj.trunc[..., None] > 0,
+                                                       per_env[None], 0.0))
         return runner, with_advantages(cfg, net, runner.params, traj, runner.obs)
 
     return reset, rollout
@@ -607,9 +624,9 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
 
 def truncation_bootstrap(net: ActorCritic, params, final_input, trunc):
     """[E, A] the value of each environment's final policy input where it reached the time limit
-    (``trunc`` [E]), 0 elsewhere: GAE bootstraps through those only. One pass over the batch:
-    gathering the few truncated environments saved 0-15 % of a rollout, as large as the
-    machine's noise (benchmarks/rollout_parts.py, BENCHMARKS.md)."""
+    (``trunc`` [E]), 0 elsewhere: GAE bootstraps through those only. ``make_rollout`` calls it
+    once per rollout where an environment can reach the limit at most once in it (no more
+    decisions than the horizon), else at every decision."""
     return jnp.where(trunc[:, None], net.apply(params, final_input)[1], 0.0)
 
 
