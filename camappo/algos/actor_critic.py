@@ -573,13 +573,12 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         return RunnerState(params, opt_state, env_state, stacked(obs, cfg.window),
                            v_mask(env_state, env_params), agent, k_run, jnp.zeros((), jnp.int32))
 
-    # With no more decisions per rollout than per episode, an environment reaches the time
-    # limit at most once in a rollout: its final input is kept and valued once, after the
-    # loop, instead of a critic pass over the whole batch at every decision.
-    once = cfg.num_steps <= env_params.horizon
-
     def rollout(runner: RunnerState, scenario: Scenario):
         scenario = training_scenario(cfg, scenario)
+        # With no more decisions per rollout than per episode, an environment reaches the time
+        # limit at most once in a rollout: its final input is kept and valued once, after the
+        # loop, instead of a critic pass over the whole batch at every decision.
+        once = cfg.num_steps <= scenario.horizon
 
         def env_step(carry, _):
             r, final_in = carry
