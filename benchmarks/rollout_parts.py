@@ -8,10 +8,10 @@ episodes no longer end together. Times (seconds per 64 decisions, mean of 5 call
 alternations, default 3):
 - `sim`: the vmapped auto-resetting step and the stack update alone (fixed actions);
 - `forward`: one pass of the actor-critic over the batch, per decision;
-- `rollout`: the rollout as training runs it (since commit 8ab9bd4's measurements it values
-  the truncated environments once per rollout, after the loop, where no more decisions than
-  the horizon make each reach the limit at most once; before, a second pass at every
-  decision, which `gathered` was the candidate against);
+- `rollout`: the rollout as training runs it. When these timings were taken (8ab9bd4) it ran
+  a second critic pass at every decision for the truncation bootstrap; it now values the
+  truncated environments once, after the loop (64 decisions <= the 100-decision horizon), so
+  `gathered` below no longer differs from it and the script only documents that candidate;
 - `gathered`: the same with the bootstrap computed only for the environments that reached the
   time limit (at most 16 gathered, the whole batch otherwise, under `lax.cond`), defined here:
   on 2 CPU cores its gain was as large as the machine's noise (BENCHMARKS.md), so
