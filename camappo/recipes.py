@@ -32,7 +32,7 @@ RECIPES: dict[str, tuple[str, ...]] = {
     # sampled / greedy at 22.6 m/s; the results preset's 3.8M, alone on both cores
     # (results/, scoring the mean): 0.953 / 0.947 at 22.4 m/s. The selection scores a
     # validation by the worse of its sampled and greedy success rates, since both are reported
-    # and both must hold: 0.951 / 0.956 at 22.3 m/s (results/), runs of 476-620 s.
+    # and both must hold: 0.951 / 0.956 at 22.3 m/s (results/), runs of 453-518 s.
     "road-lanes-narrow": _ROAD_LANES + ("update_epochs=2", "select_every=20", "hidden=(64,64)",
                                         "learning_rate=0.001", "select_min_speed=22",
                                         "select_score=worst"),

@@ -105,8 +105,8 @@ class Preset:
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
     # What results/ holds: the hardest level only, the PPO family on the narrow road-lane recipe
-    # (checkpoint selection with a speed floor; 3.8M env steps: 406-620 s a run on 2 cores
-    # depending on the hour, BENCHMARKS.md). Ad- and
+    # (checkpoint selection with a speed floor; 3.8M env steps: 453-518 s a run on 2 cores,
+    # up to 1.2x that on a slow hour, BENCHMARKS.md). Ad- and
     # CA-MAPPO train against either straight (does the curriculum help?), CA-MAPPO also against
     # the paper's first straight alone.
     "results": Preset("results", seeds=(0, 1, 2),
