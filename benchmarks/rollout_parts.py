@@ -1,4 +1,4 @@
-"""Where a rollout of the road-lane recipe spends its time, and a candidate that was dropped.
+"""Where a rollout of the road-lane recipe spends its time.
 
     python benchmarks/rollout_parts.py [REPEATS]
 
@@ -8,14 +8,13 @@ episodes no longer end together. Times (seconds per 64 decisions, mean of 5 call
 alternations, default 3):
 - `sim`: the vmapped auto-resetting step and the stack update alone (fixed actions);
 - `forward`: one pass of the actor-critic over the batch, per decision;
-- `rollout`: the rollout as training runs it. When these timings were taken (8ab9bd4) it ran
-  a second critic pass at every decision for the truncation bootstrap; it now values the
-  truncated environments once, after the loop (64 decisions <= the 100-decision horizon), so
-  `gathered` below no longer differs from it and the script only documents that candidate;
-- `gathered`: the same with the bootstrap computed only for the environments that reached the
-  time limit (at most 16 gathered, the whole batch otherwise, under `lax.cond`), defined here:
-  on 2 CPU cores its gain was as large as the machine's noise (BENCHMARKS.md), so
-  `actor_critic.truncation_bootstrap` keeps the plain pass.
+- `rollout`: the rollout as training runs it (with 64 decisions <= the 100-decision horizon it
+  values the truncated environments once, after the loop).
+
+A dropped candidate, the bootstrap computed only for the environments that reached the time
+limit, is in this script's history (`git show 8ab9bd4:benchmarks/rollout_parts.py`): its
+gain was as large as the machine's noise (BENCHMARKS.md), and the rollout no longer runs a
+bootstrap pass per decision for it to save.
 """
 
 from __future__ import annotations
@@ -32,24 +31,6 @@ from camappo.algos import ppo
 from camappo.envs import wrappers
 from camappo.scenario import ATTACK_FIRST, Scenario
 from camappo.util import parse_overrides
-
-GATHERED = 16
-
-
-def gathered_values(net, params, final_input, trunc):
-    """[E, A] V(final input) where truncated, 0 elsewhere, from at most GATHERED envs."""
-    num_envs = final_input.shape[0]
-
-    def everyone():
-        return jnp.where(trunc[:, None], net.apply(params, final_input)[1], 0.0)
-
-    def few():
-        idx = jnp.nonzero(trunc, size=GATHERED, fill_value=num_envs)[0]
-        value = net.apply(params, final_input[jnp.minimum(idx, num_envs - 1)])[1]
-        return jnp.zeros((num_envs,) + value.shape[1:], value.dtype).at[idx].set(
-            value, mode="drop")
-
-    return jax.lax.cond(jnp.sum(trunc) <= GATHERED, few, everyone)
 
 
 def _time(fn, *args, calls=5):
@@ -92,19 +73,10 @@ def main() -> None:
 
     sim = jax.jit(lambda r: jax.lax.scan(sim_body, r, None, length=cfg.num_steps)[0])
     fwd = jax.jit(lambda r: jax.lax.scan(fwd_body, r, None, length=cfg.num_steps)[0])
-    original = ac.truncation_bootstrap  # make_rollout's traced call reads the module's name
-    ac.truncation_bootstrap = gathered_values
-    try:
-        _, rollout_g = ac.make_rollout(cfg, net, sc)
-        gathered = jax.jit(lambda r, s: rollout_g(r, s))
-        jax.block_until_ready(gathered(runner, sc))  # traced with the candidate
-    finally:
-        ac.truncation_bootstrap = original
     print(f"road-lanes-fast: {num_envs} envs x {cfg.num_steps} decisions; seconds per rollout")
     for i in range(repeats):
         print(f"[{i + 1}] sim {_time(sim, runner):.3f}  forward {_time(fwd, runner):.3f}  "
-              f"rollout {_time(plain, runner, sc):.3f}  gathered {_time(gathered, runner, sc):.3f}",
-              flush=True)
+              f"rollout {_time(plain, runner, sc):.3f}", flush=True)
 
 
 if __name__ == "__main__":
