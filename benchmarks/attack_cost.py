@@ -16,8 +16,8 @@ import time
 import jax
 
 from camappo.experiments import evaluate as ev
-from camappo.experiments.summary import evaluator_input, run_evaluator
-from camappo.experiments.train import load_policy
+from camappo.experiments.evaluate import evaluator_input, run_evaluator
+from camappo.experiments.rundir import load_policy
 from camappo.scenario import ATTACK_KINDS
 
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from camappo.algos import ppo
 from camappo.experiments import evaluate as ev
-from camappo.experiments.train import load_policy
+from camappo.experiments.rundir import load_policy
 from camappo.scenario import ATTACK_TARGETS, Scenario
 
 sc = Scenario()

@@ -23,7 +23,8 @@ import os
 import sys
 
 from camappo import stats
-from camappo.experiments.summary import ADVERSARY_STEPS, WEIGHT_FILES
+from camappo.experiments.rundir import WEIGHT_FILES
+from camappo.experiments.train import ADVERSARY_STEPS
 from camappo.recipes import RECIPES
 from camappo.scenario import (
     ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
@@ -275,7 +276,8 @@ def _train(args) -> int:
 
 
 def _attack(args) -> int:
-    from camappo.experiments.summary import adversary_dir, train_adversary
+    from camappo.experiments.rundir import adversary_dir
+    from camappo.experiments.train import train_adversary
 
     # train_adversary names a bad target or victim run directory
     last = train_adversary(args.run_dir, args.target, args.k, args.total_env_steps, args.seed,
@@ -314,8 +316,8 @@ def rate(r: dict, name: str) -> str:
 
 
 def _evaluate(args) -> int:
-    from camappo.experiments.summary import eval_path, evaluate_run
-    from camappo.experiments.train import load_policy
+    from camappo.experiments.evaluate import evaluate_run
+    from camappo.experiments.rundir import eval_path, load_policy
     from camappo.util import atomic_write_text, parse_overrides
 
     for t in args.target or ():
@@ -362,7 +364,7 @@ def _evaluate(args) -> int:
 def _evaluate_backends(args, scenarios, overrides, head) -> int:
     from tqdm import tqdm
 
-    from camappo.experiments.summary import evaluate_backends
+    from camappo.experiments.fidelity import evaluate_backends
 
     episodes = args.episodes or 200
     lines = [head + f"{episodes} episodes per scenario and backend, the same initial states on "

@@ -52,6 +52,17 @@ def test_bad_input_fails_fast_with_the_field(args, message, capsys):
     assert message in capsys.readouterr().err
 
 
+def test_render_into_a_file_fails_naming_it(tmp_path, capsys):
+    blocker = tmp_path / "taken"
+    blocker.write_text("a file, not a folder")
+    assert cli.main(["render", "nowhere", "--out", f"{blocker}/ep.gif"]) == 2
+    err = capsys.readouterr().err
+    assert f"{blocker}/ep.gif" in err and "is a file, not a folder" in err
+    (tmp_path / "dir.gif").mkdir()
+    assert cli.main(["render", "nowhere", "--out", str(tmp_path / "dir.gif")]) == 2
+    assert "it is a folder" in capsys.readouterr().err
+
+
 def test_bad_batch_is_rejected_by_argparse(capsys):
     with pytest.raises(SystemExit):
         cli.main(["bench", "--batch", "0"])

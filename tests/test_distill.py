@@ -107,7 +107,7 @@ def test_distillation_is_refused_where_it_has_no_policy_to_pretrain():
 
 
 def test_training_time_includes_the_distillation(tmp_path):
-    from camappo.experiments.summary import training_time
+    from camappo.experiments.rundir import training_time
 
     (tmp_path / "metrics.jsonl").write_text(
         json.dumps({"update": 1, "env_steps": 8192, "wall_s": 100.0, "steps_per_s": 81.92}) + "\n")

@@ -201,7 +201,7 @@ def test_a_strided_network_reads_every_strideth_frame_of_its_window():
 
 
 def test_network_settings_come_back_from_a_stored_config():
-    from camappo.experiments.train import network_fields
+    from camappo.experiments.rundir import network_fields
 
     stored = {"hidden": [8, 8], "central_critic": False, "obs_norm": True, "value_norm": True,
               "obs_stack": 2, "obs_stride": 3, "learning_rate": 1.0}

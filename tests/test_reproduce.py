@@ -492,7 +492,8 @@ def test_robustness_preset_trains_a_learned_adversary_per_target_and_resumes_it(
     run_dir = tmp_path / "trials" / trial.name
     rp.run_trial(trial, str(tmp_path), rp.dataclasses.replace(few, attacks=()), progress=False)
     # an adversary interrupted after its last checkpoint is resumed from it, not trained again
-    from camappo.experiments.summary import adversary_dir, train_adversary
+    from camappo.experiments.rundir import adversary_dir
+    from camappo.experiments.train import train_adversary
 
     first = adversary_dir(str(run_dir), "first-straight", 2.0)
     train_adversary(str(run_dir), "first-straight", 2.0, few.adversary_steps,

@@ -138,7 +138,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     assert len(gauss) == 3 and {r["scenario"] for r in gauss} == {"ideal", "attack-first",
                                                                   "attack-second"}
     # greedy (above) and sampled actions were one compiled program (per attack kind)
-    from camappo.experiments.summary import run_evaluator
+    from camappo.experiments.evaluate import run_evaluator
 
     assert run_evaluator(net, 3, 100)._cache_size() == (2 if obs_norm else 1)  # gaussian, mad
     # the MAD evaluation kept in the run above (the same K and episodes) joins them
@@ -180,7 +180,8 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
 
 
 def test_a_run_that_observes_which_vehicles_are_avs_loads_evaluates_and_is_named(tmp_path):
-    from camappo.experiments.summary import evaluate_run, rows_of
+    from camappo.experiments.evaluate import evaluate_run
+    from camappo.experiments.summary import rows_of
     from camappo.scenario import Scenario
 
     out = str(tmp_path / "av")
@@ -304,7 +305,7 @@ def test_training_attack_targets_the_chosen_av():
 def test_curriculum_tests_use_the_configured_action_choice(tmp_path):
     """Same parameters, same test keys: greedy and sampled test episodes give different rewards,
     and each choice is reproducible."""
-    from camappo.experiments.summary import run_evaluator
+    from camappo.experiments.evaluate import run_evaluator
 
     rewards, runs, programs = {}, {}, []
     for policy in ("greedy", "sample"):
@@ -506,7 +507,7 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     # Two updates apart, this tiny run's policies drive alike: the last is made a sharp one
     import shutil
 
-    from camappo.experiments.summary import evaluate_run
+    from camappo.experiments.evaluate import evaluate_run
 
     sharp = jax.tree_util.tree_map(lambda x: 50.0 * x, load_policy(out)[1])
     open(f"{out}/policy_last.msgpack", "wb").write(as_bytes(sharp))
@@ -525,7 +526,7 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     with pytest.raises(ScenarioError, match="weights='last' is invalid with attack='learned'"):
         evaluate_run(out, 1.0, 2, weights="last", attack="learned", scenarios=("attack-first",))
     # the highway-env backend plays the same weights
-    from camappo.experiments.summary import evaluate_backends
+    from camappo.experiments.fidelity import evaluate_backends
 
     on_both = evaluate_backends(out, "ideal", 1.0, 1, weights="last")["metrics"]
     assert on_both == evaluate_backends(str(twin), "ideal", 1.0, 1)["metrics"]

@@ -4,13 +4,19 @@ A policy is run for whole episodes (no auto-reset) in a test scenario: ideal (no
 the AV of the first straight, attack on the AV of the second straight, at a given K. Metrics per
 episode: success (100 decisions without an AV collision), collision, avg. speed (mean AV speed over
 the episode's decisions), avg. reward (episode sum of the mean AV reward, unscaled) and length;
-summarised with 95% intervals (``camappo.stats``: Wilson for rates, t for means). Evaluation keys come from their own stream
-(``EVAL_STREAM``), separate from the training stream.
+summarised with 95% intervals (``camappo.stats``: Wilson for rates, t for means). Evaluation keys
+come from their own stream (``EVAL_STREAM``), separate from the training stream.
+
+``evaluate_run`` evaluates a trained run directory (``camappo evaluate``) and caches the result
+beside it; ``run_evaluator`` is the compiled evaluator of a network, shared by every run of its
+shape.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import time
 from typing import Any, Callable
 
@@ -19,12 +25,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from camappo import stats
-from camappo.algos.actor_critic import advance_stack, masked_logits, stacked
+from camappo.algos.actor_critic import advance_stack, masked_logits, policy_fn, stacked
 from camappo.envs import merge
+from camappo.experiments.rundir import eval_path, load_adversary, load_policy
 from camappo.scenario import (
-    ADAPTIVE_ATTACKS, ATTACK_KINDS, TEST_SCENARIOS, Scenario, ScenarioError,
+    ADAPTIVE_ATTACKS, ATTACK_KINDS, ATTACK_TARGETS, TEST_SCENARIOS, Scenario, ScenarioError,
 )
 from camappo.sim import attack, observation
+from camappo.util import atomic_write_text
 
 # A scenario's index seeds its episodes: every attack kind and K of one scenario starts from the
 # same initial states (paired comparisons).
@@ -249,3 +257,115 @@ def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: in
         key = jax.random.fold_in(eval_key(seed), list(SCENARIOS).index(name))
         results[name] = summarize(jax.device_get(run(key, net_params, sc)))
     return results
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluations of trained runs (cached in their run directories)
+# ---------------------------------------------------------------------------------------------
+
+
+TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()}  # ideal: none
+
+
+_EVALUATORS: dict[tuple, Any] = {}
+
+
+def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
+                 seed: int = 0, cache: bool = True, attack: str = "gaussian",
+                 scenarios: tuple[str, ...] | None = None,
+                 overrides: dict[str, Any] | None = None,
+                 weights: str = "kept") -> dict[str, Any]:
+    """The evaluation of one run at K under ``attack`` in ``scenarios`` (default: the paper's
+    three) on the fast backend, kept in ``eval_path`` in the run directory together with the
+    other scenarios evaluated there. With ``cache``, scenarios already there with the same
+    episodes and seed are reused and only the missing ones run; without, the requested ones are
+    evaluated again. ``overrides`` (Scenario fields) evaluate in a changed scenario: nothing is
+    read from or written to the run directory then. ``weights``: which of the run's weights
+    (``WEIGHT_FILES``; the kept policy by default)."""
+
+    scenarios = tuple(scenarios or PAPER_SCENARIOS)
+    check_attack(attack, k, scenarios)
+    if policy not in ("sample", "greedy"):
+        raise ScenarioError(f"policy={policy!r} is invalid: allowed sample, greedy")
+    if attack == "learned" and weights != "kept":
+        raise ScenarioError(f"weights={weights!r} is invalid with attack='learned': the "
+                            "adversaries were trained against the kept policy; allowed: kept")
+    path = eval_path(run_dir, k, policy, attack, weights)
+    out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "attack": attack,
+           "results": {}}
+    if weights != "kept":
+        out["weights"] = weights
+    kept = None if overrides else kept_evaluation(path, episodes, seed)
+    if kept:
+        out["results"] = kept["results"]
+    todo = tuple(s for s in scenarios if not cache or s not in out["results"])
+    if not todo:
+        return out
+    net, params, conf = load_policy(run_dir, weights)
+    base = scenario_of(conf)
+    if overrides:
+        base = base.with_overrides(**overrides)
+    evaluator = run_evaluator(net, episodes, base.horizon)
+    single = None if net.central_critic else run_evaluator(net, episodes, base.horizon,
+                                                           single_target=True)
+    inputs = evaluator_input(params, policy)
+    if attack == "learned":  # each target has its own adversary; nobody attacks "ideal"
+        for name in todo:
+            target = TARGET_OF[name]
+            if target == "none":
+                out["results"].update(evaluate_scenarios(evaluator, inputs, base, k, seed,
+                                                            (name,), "gaussian"))
+                continue
+            director, d_params, _ = load_adversary(run_dir, target, k, policy)
+            run = run_evaluator(net, episodes, base.horizon, director=director)
+            one = None if net.central_critic else run_evaluator(
+                net, episodes, base.horizon, single_target=True, director=director)
+            out["results"].update(evaluate_scenarios(
+                run, evaluator_input(params, policy, d_params), base, k, seed, (name,), attack,
+                one))
+    else:
+        out["results"].update(evaluate_scenarios(evaluator, inputs, base, k, seed, todo,
+                                                    attack, single))
+    if not overrides:
+        atomic_write_text(path, json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def kept_evaluation(path: str, episodes: int, seed: int = 0) -> dict[str, Any] | None:
+    """The evaluation stored at ``path`` if it was made with these episodes and evaluation
+    seed (the same initial states), else None."""
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        kept = json.load(f)
+    return kept if kept.get("episodes") == episodes and kept.get("seed", 0) == seed else None
+
+
+def run_evaluator(net, episodes: int, horizon: int, single_target: bool = False,
+                  director=None):
+    """The compiled evaluator of a trained network: one per network shape and episode count
+    (not per run, action choice, K or attack); it takes ``evaluator_input(params, policy)``.
+    ``single_target``: the cheaper one for the adaptive attacks on one AV (a network whose
+    outputs per AV read that AV's rows only). With a learned adversary's network ``director``
+    the input also holds the adversary's parameters."""
+
+    key = (net, episodes, horizon, single_target, director)
+    if key not in _EVALUATORS:
+        def act(p, k, obs, mask):  # the action choice is an input: one program serves both
+            return policy_fn(net, p["greedy"])(p["policy"], k, obs, mask)
+
+        _EVALUATORS[key] = make_evaluator(
+            act, episodes, horizon, victim=lambda p, o: net.apply(p["policy"], o),
+            single_target=single_target, window=net.window,
+            director=None if director is None else (
+                lambda p, o: director.apply(p["director"], o)[0]))
+    return _EVALUATORS[key]
+
+
+def evaluator_input(params, policy: str, director_params=None) -> dict[str, Any]:
+    """What ``run_evaluator``'s evaluators take: the policy's parameters, the action choice
+    (sample | greedy) and a learned adversary's parameters, if any."""
+    out = {"policy": params, "greedy": np.asarray(policy == "greedy")}
+    if director_params is not None:
+        out["director"] = director_params
+    return out

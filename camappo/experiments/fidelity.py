@@ -227,3 +227,37 @@ def format_statistical(rows) -> str:
             f"{r['difference']:+.3f} ± {r['difference_ci95']:.3f} | {'yes' if r['agree'] else 'NO'} |"
         )
     return "\n".join(lines)
+
+
+def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
+                      policy: str = "sample", seed: int = 0, attack: str = "gaussian",
+                      overrides: dict[str, Any] | None = None, progress=None,
+                      weights: str = "kept") -> dict[str, Any]:
+    """A trained policy on both backends from the same initial states (episode i of either
+    starts from the same spawn; ``envs.single.run_episodes``), in one scenario: per metric the
+    two means with their intervals (``fidelity.agreement``: Wilson for the rates, t for the
+    others) and Welch's interval of their difference (policy transfer from the fast backend,
+    where it was trained, to highway-env). Drawn attacks only: the adaptive ones need the
+    jitted evaluation."""
+    from camappo.algos.ppo import numpy_policy
+    from camappo.experiments import evaluate as ev
+    from camappo.experiments.rundir import load_policy
+    from camappo.scenario import ADAPTIVE_ATTACKS, ScenarioError
+
+    ev.check_attack(attack, k, (scenario,))
+    if attack in ADAPTIVE_ATTACKS:
+        raise ScenarioError(f"attack={attack!r} is invalid with the highway-env backend: the "
+                            "adaptive attacks run in the fast backend's jitted evaluation; "
+                            "allowed: gaussian, uniform")
+    net, params, conf = load_policy(run_dir, weights)
+    sc = ev.eval_scenario(ev.scenario_of(conf).with_overrides(**(overrides or {})), scenario, k,
+                          attack)
+    play = numpy_policy(net, params, policy == "greedy")
+    # evaluation seeds: the stream's seed shifted past anything training draws from
+    per = {b: single.run_episodes(b, sc, play, episodes, ev.EVAL_STREAM + seed, progress)
+           for b in ("jax", "highway-env")}
+    return {"scenario": scenario, "k": k, "attack": attack, "policy": policy,
+            "episodes": episodes, "seed": seed,
+            "metrics": {m: agreement(per["jax"][m], per["highway-env"][m],
+                                     rate=m in ev.RATES)
+                        for m in single.METRICS}}

@@ -76,17 +76,27 @@ def render_run(run_dir: str, out: str, scenario: str = "ideal", k: float = 1.0, 
     """Write the GIF (or MP4, with imageio-ffmpeg installed) of one evaluation episode."""
     import imageio.v2 as imageio
 
-    from camappo.experiments.train import load_policy
+    from camappo.experiments.rundir import load_policy
 
     ext = os.path.splitext(out)[1].lower()
     if ext not in FORMATS:
         raise ScenarioError(f"out={out!r} is invalid: the file must end in {' or '.join(FORMATS)}")
+    parent = os.path.dirname(os.path.abspath(out))
+    above = parent
+    while not os.path.exists(above):  # the nearest existing folder on the way to ``out``
+        above = os.path.dirname(above)
+    if not os.path.isdir(above):
+        raise ScenarioError(f"out={out!r} is invalid: {above!r} is a file, not a folder; allowed "
+                            "a path whose folders are folders (or do not exist yet)")
+    if os.path.isdir(out):
+        raise ScenarioError(f"out={out!r} is invalid: it is a folder; allowed a file path "
+                            f"ending in {' or '.join(FORMATS)}")
     ev.eval_scenario(Scenario(), scenario, k)  # bad input fails before the run is loaded
     net, params, conf = load_policy(run_dir)
     sc = ev.eval_scenario(ev.scenario_of(conf), scenario, k)
     frames, outcome = record_episode(net, params, sc, jax.random.fold_in(ev.eval_key(seed), 99),
                                      greedy)
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    os.makedirs(parent, exist_ok=True)
     tmp = out + ".tmp" + ext
     if ext == ".gif":
         imageio.mimsave(tmp, list(frames), duration=1000 / fps, loop=0)

@@ -28,10 +28,12 @@ from typing import Any
 import numpy as np
 
 from camappo import stats
+from camappo.experiments.evaluate import evaluate_run, kept_evaluation
+from camappo.experiments.rundir import eval_path
 from camappo.experiments.summary import (
-    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, eval_path, group,
-    kept_evaluation, learner_label, learner_suffix, load_paper, evaluate_run, rows_of,
-    shared_settings, tell_apart, timing_table, trained_against, variant_of,
+    ALGO_ORDER, FIELDS, PAPER_TRAIN_ATTACK, SCENARIO_ORDER, cell, cells, group, learner_label,
+    learner_suffix, load_paper, rows_of, shared_settings, tell_apart, timing_table,
+    trained_against, variant_of,
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
@@ -284,7 +286,7 @@ def plot_speed_trajectories(trials, path: str, k: float) -> bool:
     from camappo.experiments import evaluate as ev
     from camappo.experiments.evaluate import eval_scenario
     from camappo.experiments.render import episode_trace
-    from camappo.experiments.train import load_policy
+    from camappo.experiments.rundir import load_policy
 
     runs = [t for t in trials if t["conf"]["train"]["algo"] in ("mappo", "ca-mappo")
             and not t["sweep"]

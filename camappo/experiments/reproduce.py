@@ -197,7 +197,7 @@ def trial_scenario(trial: Trial):
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and evaluate one trial; returns its done.json record."""
     from camappo.experiments.evaluate import PAPER_SCENARIOS
-    from camappo.experiments.summary import evaluate_run
+    from camappo.experiments.evaluate import evaluate_run
     from camappo.experiments.train import Run
 
     run_dir = os.path.join(root, "trials", trial.name)
@@ -232,7 +232,9 @@ def _train_adversaries(run_dir: str, k: float, preset: Preset, progress: bool,
     """The learned adversaries of one run at K the preset's targets lack, against the victim
     acting by ``policy`` (resuming any that an interruption left unfinished); the victims are
     frozen, so MAACKTR gets one too."""
-    from camappo.experiments.summary import TARGET_OF, adversary_dir, train_adversary
+    from camappo.experiments.evaluate import TARGET_OF
+    from camappo.experiments.rundir import adversary_dir
+    from camappo.experiments.train import train_adversary
 
     for name in preset.attack_targets:
         if TARGET_OF[name] == "none":  # nobody is attacked in "ideal"

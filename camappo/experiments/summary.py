@@ -1,7 +1,6 @@
-"""Results from run directories: evaluations cached per run, per-seed rows, cells over seeds.
+"""Results from run directories: per-seed rows, cells over seeds (the evaluations themselves:
+``camappo.experiments.evaluate.evaluate_run``, cached in each run directory).
 
-- ``evaluate_run``: one run's evaluation at K (``camappo evaluate``'s protocol), written into the
-  run directory and reused;
 - ``rows_of``: one row per run and scenario (algo, k_target, train_attack, variant, seed,
   scenario, k,
   episodes, policy, success_rate, avg_speed, avg_reward, collision_rate, episode_length, each
@@ -23,14 +22,14 @@ from collections import defaultdict
 from typing import Any
 
 from camappo import stats
-from camappo.scenario import ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, ScenarioError
-from camappo.util import atomic_write_text
+from camappo.experiments.evaluate import TARGET_OF
+from camappo.experiments.rundir import training_time
+from camappo.experiments.train import TrainConfig
+from camappo.scenario import PAPER_TRAIN_ATTACK, TEST_SCENARIOS
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
 ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo", "atla")
 SCENARIO_ORDER = tuple(TEST_SCENARIOS)
-TARGET_OF = {name: ATTACK_TARGETS[code] for name, code in TEST_SCENARIOS.items()}  # ideal: none
-ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (env decisions)
 # The learner options that add to the paper's method (a training stage or a loss term), with
 # their "off" value: a run with one of them on is another learner (``variant``), never averaged
 # with, or compared to the paper beside, the runs without. obs_stack and obs_stride change the
@@ -47,230 +46,6 @@ METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "o
 # The scenario fields that change what the policy observes (options of the project, off as in
 # the paper): like METHOD_OPTIONS, a run with one on is another learner.
 OBSERVATION_OPTIONS = {"obs_is_av": False}
-
-_EVALUATORS: dict[tuple, Any] = {}
-
-
-# The weights a finished run keeps, by name: the policy it stands for (its last, or what
-# checkpoint selection or weight averaging chose) and, beside it, what those options set aside.
-WEIGHT_FILES = {"kept": "policy.msgpack", "last": "policy_last.msgpack",
-                "average": "policy_average.msgpack"}
-
-
-def eval_path(run_dir: str, k: float, policy: str, attack: str = "gaussian",
-              weights: str = "kept") -> str:
-    """Where a run's evaluation at K is cached (the paper's Gaussian attack: eval_k5_sample.json;
-    another attack kind: eval_mad_k5_sample.json; weights other than the kept policy's:
-    eval_k5_sample_last.json)."""
-    kind = "" if attack == "gaussian" else f"{attack}_"
-    which = "" if weights == "kept" else f"_{weights}"
-    return os.path.join(run_dir, f"eval_{kind}k{k:g}_{policy}{which}.json")
-
-
-def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
-                 seed: int = 0, cache: bool = True, attack: str = "gaussian",
-                 scenarios: tuple[str, ...] | None = None,
-                 overrides: dict[str, Any] | None = None,
-                 weights: str = "kept") -> dict[str, Any]:
-    """The evaluation of one run at K under ``attack`` in ``scenarios`` (default: the paper's
-    three) on the fast backend, kept in ``eval_path`` in the run directory together with the
-    other scenarios evaluated there. With ``cache``, scenarios already there with the same
-    episodes and seed are reused and only the missing ones run; without, the requested ones are
-    evaluated again. ``overrides`` (Scenario fields) evaluate in a changed scenario: nothing is
-    read from or written to the run directory then. ``weights``: which of the run's weights
-    (``WEIGHT_FILES``; the kept policy by default)."""
-    from camappo.experiments import evaluate as ev
-    from camappo.experiments.train import load_policy
-
-    scenarios = tuple(scenarios or ev.PAPER_SCENARIOS)
-    ev.check_attack(attack, k, scenarios)
-    if policy not in ("sample", "greedy"):
-        raise ScenarioError(f"policy={policy!r} is invalid: allowed sample, greedy")
-    if attack == "learned" and weights != "kept":
-        raise ScenarioError(f"weights={weights!r} is invalid with attack='learned': the "
-                            "adversaries were trained against the kept policy; allowed: kept")
-    path = eval_path(run_dir, k, policy, attack, weights)
-    out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "attack": attack,
-           "results": {}}
-    if weights != "kept":
-        out["weights"] = weights
-    kept = None if overrides else kept_evaluation(path, episodes, seed)
-    if kept:
-        out["results"] = kept["results"]
-    todo = tuple(s for s in scenarios if not cache or s not in out["results"])
-    if not todo:
-        return out
-    net, params, conf = load_policy(run_dir, weights)
-    base = ev.scenario_of(conf)
-    if overrides:
-        base = base.with_overrides(**overrides)
-    evaluator = run_evaluator(net, episodes, base.horizon)
-    single = None if net.central_critic else run_evaluator(net, episodes, base.horizon,
-                                                           single_target=True)
-    inputs = evaluator_input(params, policy)
-    if attack == "learned":  # each target has its own adversary; nobody attacks "ideal"
-        for name in todo:
-            target = TARGET_OF[name]
-            if target == "none":
-                out["results"].update(ev.evaluate_scenarios(evaluator, inputs, base, k, seed,
-                                                            (name,), "gaussian"))
-                continue
-            director, d_params, _ = load_adversary(run_dir, target, k, policy)
-            run = run_evaluator(net, episodes, base.horizon, director=director)
-            one = None if net.central_critic else run_evaluator(
-                net, episodes, base.horizon, single_target=True, director=director)
-            out["results"].update(ev.evaluate_scenarios(
-                run, evaluator_input(params, policy, d_params), base, k, seed, (name,), attack,
-                one))
-    else:
-        out["results"].update(ev.evaluate_scenarios(evaluator, inputs, base, k, seed, todo,
-                                                    attack, single))
-    if not overrides:
-        atomic_write_text(path, json.dumps(out, indent=2) + "\n")
-    return out
-
-
-def kept_evaluation(path: str, episodes: int, seed: int = 0) -> dict[str, Any] | None:
-    """The evaluation stored at ``path`` if it was made with these episodes and evaluation
-    seed (the same initial states), else None."""
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        kept = json.load(f)
-    return kept if kept.get("episodes") == episodes and kept.get("seed", 0) == seed else None
-
-
-def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
-                      policy: str = "sample", seed: int = 0, attack: str = "gaussian",
-                      overrides: dict[str, Any] | None = None, progress=None,
-                      weights: str = "kept") -> dict[str, Any]:
-    """A trained policy on both backends from the same initial states (episode i of either
-    starts from the same spawn; ``envs.single.run_episodes``), in one scenario: per metric the
-    two means with their intervals (``fidelity.agreement``: Wilson for the rates, t for the
-    others) and Welch's interval of their difference (policy transfer from the fast backend,
-    where it was trained, to highway-env). Drawn attacks only: the adaptive ones need the
-    jitted evaluation."""
-    from camappo.algos.ppo import numpy_policy
-    from camappo.envs import single
-    from camappo.experiments import evaluate as ev
-    from camappo.experiments.fidelity import agreement
-    from camappo.experiments.train import load_policy
-    from camappo.scenario import ADAPTIVE_ATTACKS
-
-    ev.check_attack(attack, k, (scenario,))
-    if attack in ADAPTIVE_ATTACKS:
-        raise ScenarioError(f"attack={attack!r} is invalid with the highway-env backend: the "
-                            "adaptive attacks run in the fast backend's jitted evaluation; "
-                            "allowed: gaussian, uniform")
-    net, params, conf = load_policy(run_dir, weights)
-    sc = ev.eval_scenario(ev.scenario_of(conf).with_overrides(**(overrides or {})), scenario, k,
-                          attack)
-    play = numpy_policy(net, params, policy == "greedy")
-    # evaluation seeds: the stream's seed shifted past anything training draws from
-    per = {b: single.run_episodes(b, sc, play, episodes, ev.EVAL_STREAM + seed, progress)
-           for b in ("jax", "highway-env")}
-    return {"scenario": scenario, "k": k, "attack": attack, "policy": policy,
-            "episodes": episodes, "seed": seed,
-            "metrics": {m: agreement(per["jax"][m], per["highway-env"][m],
-                                     rate=m in ev.RATES)
-                        for m in single.METRICS}}
-
-
-def run_evaluator(net, episodes: int, horizon: int, single_target: bool = False,
-                  director=None):
-    """The compiled evaluator of a trained network: one per network shape and episode count
-    (not per run, action choice, K or attack); it takes ``evaluator_input(params, policy)``.
-    ``single_target``: the cheaper one for the adaptive attacks on one AV (a network whose
-    outputs per AV read that AV's rows only). With a learned adversary's network ``director``
-    the input also holds the adversary's parameters."""
-    from camappo.algos.actor_critic import policy_fn
-    from camappo.experiments import evaluate as ev
-
-    key = (net, episodes, horizon, single_target, director)
-    if key not in _EVALUATORS:
-        def act(p, k, obs, mask):  # the action choice is an input: one program serves both
-            return policy_fn(net, p["greedy"])(p["policy"], k, obs, mask)
-
-        _EVALUATORS[key] = ev.make_evaluator(
-            act, episodes, horizon, victim=lambda p, o: net.apply(p["policy"], o),
-            single_target=single_target, window=net.window,
-            director=None if director is None else (
-                lambda p, o: director.apply(p["director"], o)[0]))
-    return _EVALUATORS[key]
-
-
-def evaluator_input(params, policy: str, director_params=None) -> dict[str, Any]:
-    """What ``run_evaluator``'s evaluators take: the policy's parameters, the action choice
-    (sample | greedy) and a learned adversary's parameters, if any."""
-    import numpy as np
-
-    out = {"policy": params, "greedy": np.asarray(policy == "greedy")}
-    if director_params is not None:
-        out["director"] = director_params
-    return out
-
-
-def adversary_dir(run_dir: str, target: str, k: float, policy: str = "sample") -> str:
-    """Where ``camappo attack`` keeps the learned adversary of a run for a target and K,
-    trained against the victim's ``policy`` (sample | greedy: ``..._greedy``)."""
-    return os.path.join(run_dir, "adversary",
-                        f"{target}_k{k:g}" + ("_greedy" if policy == "greedy" else ""))
-
-
-def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_STEPS,
-                    seed: int = 0, overrides=(), resume: bool = False,
-                    progress: bool = True, policy: str = "sample") -> dict[str, Any]:
-    """Train the learned adversary of ``run_dir`` (the frozen victim, acting by ``policy``) for
-    ``target`` at K into ``adversary_dir``; returns its last metrics line."""
-    from camappo.experiments import evaluate as ev
-    from camappo.experiments.train import Run, config_from_args, load_policy
-
-    allowed = [t for t in TARGET_OF.values() if t != "none"]
-    if target not in allowed:
-        raise ScenarioError(f"target={target!r} is invalid: allowed {', '.join(allowed)}")
-    conf = load_policy(run_dir)[2]  # a clear error for a missing or unfinished victim
-    if conf["train"]["algo"] == "adversary":
-        raise ScenarioError(f"run_dir={run_dir!r} is invalid: it is an adversary; name the "
-                            "victim's run directory")
-    cfg = config_from_args("adversary", k, seed, steps, list(overrides), target,
-                           victim=os.path.abspath(run_dir), victim_policy=policy)
-    return Run(cfg, adversary_dir(run_dir, target, k, policy), ev.scenario_of(conf),
-               resume=resume,
-               progress=progress).train()
-
-
-def load_adversary(run_dir: str, target: str, k: float, policy: str = "sample"):
-    """(net, params, config) of the learned adversary of ``run_dir`` for ``target`` at K,
-    trained against the victim acting by ``policy``."""
-    from camappo.experiments.train import CheckpointError, load_policy
-
-    path = adversary_dir(run_dir, target, k, policy)
-    if not os.path.exists(os.path.join(path, "policy.msgpack")):
-        how = " --policy greedy" if policy == "greedy" else ""
-        raise CheckpointError(f"{run_dir!r} has no learned adversary for target={target!r} at "
-                              f"K = {k:g} against the {policy} policy ({path}): train it with "
-                              f"camappo attack {run_dir} --target {target} --k {k:g}{how}")
-    return load_policy(path)
-
-
-def training_time(run_dir: str) -> dict[str, float]:
-    """Wall time, env steps and env steps/s of a run (its last metrics line; a resumed run's
-    wall time counts its last invocation only); the wall time includes the planner
-    distillation before PPO, if the run had one (``distill.json``)."""
-    last: dict[str, Any] = {}
-    path = os.path.join(run_dir, "metrics.jsonl")
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                if line.strip():
-                    last = json.loads(line)
-    wall = last.get("wall_s")
-    distilled = os.path.join(run_dir, "distill.json")
-    if wall is not None and os.path.exists(distilled):
-        with open(distilled) as f:
-            wall += json.load(f)["wall_s"]
-    return {"train_env_steps": last.get("env_steps"), "train_wall_s": wall,
-            "train_steps_per_s": last.get("steps_per_s")}
 
 
 def variant_of(train: dict[str, Any], scenario: dict[str, Any] | None = None) -> str:
@@ -340,7 +115,6 @@ def shared_settings(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> 
     tables, since ``tell_apart`` names only what differs among runs under one label): stored in
     each row's ``settings`` ({field: value}, those the label does not name) and returned as
     markdown lines "- label: field=value, ..."; ``runs`` as for ``tell_apart``, after it."""
-    from camappo.experiments.train import TrainConfig
 
     by_label: dict[tuple, list[int]] = defaultdict(list)
     for i, (_, rows) in enumerate(runs):
@@ -379,7 +153,6 @@ def _settings(train: dict[str, Any]) -> dict[str, Any]:
 
     from camappo.algos.acktr import ACKTRConfig
     from camappo.algos.ppo import PPOConfig
-    from camappo.experiments.train import TrainConfig
     from camappo.scenario import Scenario
 
     acktr = train.get("algo") == "maacktr"

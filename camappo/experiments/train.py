@@ -32,10 +32,14 @@ import numpy as np
 from flax import serialization
 
 from camappo.algos import acktr, distill, ppo
-from camappo.algos.actor_critic import RolloutConfig, RunnerState, make_network
+from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig, default_curriculum
 from camappo.experiments import evaluate as ev
-from camappo.experiments.summary import WEIGHT_FILES, evaluator_input, run_evaluator
+from camappo.experiments.evaluate import TARGET_OF, evaluator_input, run_evaluator
+from camappo.experiments.rundir import (
+    NETWORK_FIELDS, RUN_PATHS, WEIGHT_FILES, CheckpointError, adversary_dir, each_path,
+    load_policy, network_fields, recorded_path, round_of,
+)
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS,
     ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
@@ -45,16 +49,8 @@ from camappo.util import atomic_write_bytes, atomic_write_text
 
 ALGOS = ("mappo", "ad-mappo", "ca-mappo", "maacktr", "adversary", "atla")
 PPO_FAMILY = ("mappo", "ad-mappo", "ca-mappo", "atla")  # policies atla can harden
-# the PPOConfig fields that shape the network: a hardened policy keeps its victim's
-NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
-                  "obs_stride", "lane_features", "critic_lane_features", "lane_by_road",
-                  "lane_frames")
 NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, unreadable or does not match the run."""
 
 
 # PPOConfig options that only the AVs' own learners have: (field, its "off" value, what it does)
@@ -206,7 +202,7 @@ class TrainConfig:
             raise ScenarioError(f"hardening_round={self.hardening_round!r} is invalid for "
                                 f"algo={self.algo!r}: only atla hardens; allowed 0")
         if self.algo == "atla" and not self.hardening_round:
-            object.__setattr__(self, "hardening_round", _round_of(self.victim) + 1)
+            object.__setattr__(self, "hardening_round", round_of(self.victim) + 1)
         require_ints(self, ("test_every", "test_episodes", "checkpoint_every"))
 
     def curriculum_config(self) -> CurriculumConfig:
@@ -346,18 +342,6 @@ def load_director(cfg: TrainConfig, path: str | None = None, field: str = "direc
     if differ:
         raise ScenarioError(f"{field}={path!r} is invalid: {', '.join(differ)}")
     return params
-
-
-def _round_of(run_dir: str) -> int:
-    """How many ATLA rounds made the policy of ``run_dir`` (0 for a plain run; a run trained
-    before rounds were recorded counts as one round; an unreadable run as 0: loading its policy
-    names the problem)."""
-    try:
-        with open(os.path.join(run_dir, "config.json")) as f:
-            train = json.load(f)["train"]
-        return int(train.get("hardening_round", train["algo"] == "atla"))
-    except (OSError, ValueError, KeyError, TypeError):
-        return 0
 
 
 def require_ppo_victim(run_dir: str, conf: dict[str, Any]) -> None:
@@ -683,28 +667,10 @@ def config_record(cfg: TrainConfig, scenario: Scenario, run_dir: str | None = No
     train = cfg.to_dict()
     if run_dir is not None:
         for name in RUN_PATHS:
-            train[name] = _each_path(
+            train[name] = each_path(
                 train[name],
                 lambda p: os.path.relpath(os.path.abspath(p), os.path.abspath(run_dir)))
     return {"train": train, "scenario": dataclasses.asdict(scenario)}
-
-
-RUN_PATHS = ("victim", "director", "population")  # fields naming other run directories
-
-
-def _each_path(value, fn):
-    """``fn`` applied to a RUN_PATHS value: a path, a list of paths, or None."""
-    if value is None:
-        return None
-    if isinstance(value, (list, tuple)):
-        return [fn(p) for p in value]
-    return fn(value)
-
-
-def recorded_path(run_dir: str, path: str) -> str:
-    """The absolute path of a run directory (``RUN_PATHS``) as ``run_dir/config.json`` records
-    it (relative to the run directory; runs trained before that recorded an absolute path)."""
-    return os.path.normpath(os.path.join(os.path.abspath(run_dir), path))
 
 
 def _differences(stored, wanted, path: str = "") -> list[str]:
@@ -739,12 +705,12 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
             train[learner] = {**defaults["train"][learner], **stored["train"][learner]}
         stored = {"train": train, "scenario": {**defaults["scenario"], **stored["scenario"]}}
         for name in RUN_PATHS:  # the same run directory, however the path was written
-            train[name] = _each_path(train.get(name), lambda p: recorded_path(run_dir, p))
+            train[name] = each_path(train.get(name), lambda p: recorded_path(run_dir, p))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is corrupt: {err!r}") from None
     wanted = _as_json(config_record(cfg, scenario))
     for name in RUN_PATHS:
-        wanted["train"][name] = _each_path(getattr(cfg, name),
+        wanted["train"][name] = each_path(getattr(cfg, name),
                                            lambda p: os.path.normpath(os.path.abspath(p)))
     diff = _differences(stored, wanted)
     if diff:
@@ -753,55 +719,25 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
                             "same settings, or a new folder for the new ones")
 
 
-def network_fields(learner: dict[str, Any]) -> dict[str, Any]:
-    """The network's settings in a learner's stored config. A field that an older run's
-    config.json lacks was not there when it trained: it takes RolloutConfig's value (the
-    option off), the network such runs had."""
-    off = RolloutConfig()
-    fields = {n: learner.get(n, getattr(off, n)) for n in NETWORK_FIELDS}
-    return {**fields, "hidden": tuple(fields["hidden"])}
 
 
-def load_policy(run_dir: str, weights: str = "kept"):
-    """(net, params, config dict) of a finished run's ``policy.msgpack``, or of the weights
-    ``WEIGHT_FILES`` names (``last``: written with ``select_every`` or ``average_from``;
-    ``average``: with ``average_from``)."""
-    if weights not in WEIGHT_FILES:
-        raise ScenarioError(f"weights={weights!r} is invalid: allowed "
-                            f"{', '.join(WEIGHT_FILES)}")
-    cfg_path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(cfg_path):
-        raise CheckpointError(f"{run_dir!r} is not a run directory: no config.json")
-    try:
-        with open(cfg_path) as f:
-            conf = json.load(f)
-        train = conf["train"]
-        learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
-        sc = conf["scenario"]
-        # the fields the network and its input shape depend on (a run's other fields may
-        # predate the current Scenario)
-        shape = Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
-                         lane_width=sc.get("lane_width", Scenario.lane_width),
-                         obs_is_av=sc.get("obs_is_av", False))
-        net = make_network(ppo.PPOConfig(**network_fields(learner)), shape)
-        obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"],
-                         shape.obs_shape[1]))
-    except (ValueError, KeyError, TypeError) as err:
-        raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
-    template = net.init(jax.random.key(0), obs)
-    path = os.path.join(run_dir, WEIGHT_FILES[weights])
-    if not os.path.exists(path):
-        if weights != "kept" and os.path.exists(os.path.join(run_dir, WEIGHT_FILES["kept"])):
-            options = "select_every or average_from" if weights == "last" else "average_from"
-            allowed = [w for w, f in WEIGHT_FILES.items()
-                       if os.path.exists(os.path.join(run_dir, f))]
-            raise ScenarioError(f"weights={weights!r} is invalid for {run_dir!r}: it has no "
-                                f"{WEIGHT_FILES[weights]} (only runs with {options} write it); "
-                                f"allowed: {', '.join(allowed)}")
-        raise CheckpointError(f"{path} is missing: the run has not finished (resume it first)")
-    try:
-        with open(path, "rb") as f:
-            params = serialization.from_bytes(template, f.read())
-    except Exception as err:
-        raise CheckpointError(f"{path} is corrupt: {err}") from None
-    return net, params, conf
+ADVERSARY_STEPS = 1_000_000  # default training budget of a learned adversary (env decisions)
+
+
+def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_STEPS,
+                    seed: int = 0, overrides=(), resume: bool = False,
+                    progress: bool = True, policy: str = "sample") -> dict[str, Any]:
+    """Train the learned adversary of ``run_dir`` (the frozen victim, acting by ``policy``) for
+    ``target`` at K into ``adversary_dir``; returns its last metrics line."""
+    allowed = [t for t in TARGET_OF.values() if t != "none"]
+    if target not in allowed:
+        raise ScenarioError(f"target={target!r} is invalid: allowed {', '.join(allowed)}")
+    conf = load_policy(run_dir)[2]  # a clear error for a missing or unfinished victim
+    if conf["train"]["algo"] == "adversary":
+        raise ScenarioError(f"run_dir={run_dir!r} is invalid: it is an adversary; name the "
+                            "victim's run directory")
+    cfg = config_from_args("adversary", k, seed, steps, list(overrides), target,
+                           victim=os.path.abspath(run_dir), victim_policy=policy)
+    return Run(cfg, adversary_dir(run_dir, target, k, policy), ev.scenario_of(conf),
+               resume=resume,
+               progress=progress).train()

@@ -17,7 +17,7 @@ import numpy as np
 
 from camappo.algos import ppo
 from camappo.experiments import evaluate as ev
-from camappo.experiments.train import load_policy
+from camappo.experiments.rundir import load_policy
 from camappo.scenario import IDLE, SLOWER
 
 run, episodes = sys.argv[1], int(sys.argv[2])

@@ -1,0 +1,172 @@
+"""Run directories: what a finished run holds and how it is read back.
+
+A run directory holds ``config.json`` (everything resolved: ``{"train": ..., "scenario":
+...}``), ``metrics.jsonl`` (one line per update), ``checkpoints/latest.msgpack`` and, at the
+end, ``policy.msgpack`` (network parameters; flax's msgpack, which executes no code when
+loaded). Evaluations are cached beside them (``eval_path``), learned adversaries below them
+(``adversary_dir``). Below training, evaluation and summaries: every module that reads runs
+reads them here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import serialization
+
+from camappo.algos import ppo
+from camappo.algos.actor_critic import RolloutConfig, make_network
+from camappo.scenario import Scenario, ScenarioError
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, unreadable or does not match the run."""
+
+
+# the PPOConfig fields that shape the network: a hardened policy keeps its victim's
+NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
+                  "obs_stride", "lane_features", "critic_lane_features", "lane_by_road",
+                  "lane_frames")
+
+
+RUN_PATHS = ("victim", "director", "population")  # fields naming other run directories
+
+
+def each_path(value, fn):
+    """``fn`` applied to a RUN_PATHS value: a path, a list of paths, or None."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)):
+        return [fn(p) for p in value]
+    return fn(value)
+
+
+def recorded_path(run_dir: str, path: str) -> str:
+    """The absolute path of a run directory (``RUN_PATHS``) as ``run_dir/config.json`` records
+    it (relative to the run directory; runs trained before that recorded an absolute path)."""
+    return os.path.normpath(os.path.join(os.path.abspath(run_dir), path))
+
+
+def round_of(run_dir: str) -> int:
+    """How many ATLA rounds made the policy of ``run_dir`` (0 for a plain run; a run trained
+    before rounds were recorded counts as one round; an unreadable run as 0: loading its policy
+    names the problem)."""
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            train = json.load(f)["train"]
+        return int(train.get("hardening_round", train["algo"] == "atla"))
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+def network_fields(learner: dict[str, Any]) -> dict[str, Any]:
+    """The network's settings in a learner's stored config. A field that an older run's
+    config.json lacks was not there when it trained: it takes RolloutConfig's value (the
+    option off), the network such runs had."""
+    off = RolloutConfig()
+    fields = {n: learner.get(n, getattr(off, n)) for n in NETWORK_FIELDS}
+    return {**fields, "hidden": tuple(fields["hidden"])}
+
+
+def load_policy(run_dir: str, weights: str = "kept"):
+    """(net, params, config dict) of a finished run's ``policy.msgpack``, or of the weights
+    ``WEIGHT_FILES`` names (``last``: written with ``select_every`` or ``average_from``;
+    ``average``: with ``average_from``)."""
+    if weights not in WEIGHT_FILES:
+        raise ScenarioError(f"weights={weights!r} is invalid: allowed "
+                            f"{', '.join(WEIGHT_FILES)}")
+    cfg_path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(cfg_path):
+        raise CheckpointError(f"{run_dir!r} is not a run directory: no config.json")
+    try:
+        with open(cfg_path) as f:
+            conf = json.load(f)
+        train = conf["train"]
+        learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
+        sc = conf["scenario"]
+        # the fields the network and its input shape depend on (a run's other fields may
+        # predate the current Scenario)
+        shape = Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
+                         lane_width=sc.get("lane_width", Scenario.lane_width),
+                         obs_is_av=sc.get("obs_is_av", False))
+        net = make_network(ppo.PPOConfig(**network_fields(learner)), shape)
+        obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"],
+                         shape.obs_shape[1]))
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
+    template = net.init(jax.random.key(0), obs)
+    path = os.path.join(run_dir, WEIGHT_FILES[weights])
+    if not os.path.exists(path):
+        if weights != "kept" and os.path.exists(os.path.join(run_dir, WEIGHT_FILES["kept"])):
+            options = "select_every or average_from" if weights == "last" else "average_from"
+            allowed = [w for w, f in WEIGHT_FILES.items()
+                       if os.path.exists(os.path.join(run_dir, f))]
+            raise ScenarioError(f"weights={weights!r} is invalid for {run_dir!r}: it has no "
+                                f"{WEIGHT_FILES[weights]} (only runs with {options} write it); "
+                                f"allowed: {', '.join(allowed)}")
+        raise CheckpointError(f"{path} is missing: the run has not finished (resume it first)")
+    try:
+        with open(path, "rb") as f:
+            params = serialization.from_bytes(template, f.read())
+    except Exception as err:
+        raise CheckpointError(f"{path} is corrupt: {err}") from None
+    return net, params, conf
+
+
+# The weights a finished run keeps, by name: the policy it stands for (its last, or what
+# checkpoint selection or weight averaging chose) and, beside it, what those options set aside.
+WEIGHT_FILES = {"kept": "policy.msgpack", "last": "policy_last.msgpack",
+                "average": "policy_average.msgpack"}
+
+
+def eval_path(run_dir: str, k: float, policy: str, attack: str = "gaussian",
+              weights: str = "kept") -> str:
+    """Where a run's evaluation at K is cached (the paper's Gaussian attack: eval_k5_sample.json;
+    another attack kind: eval_mad_k5_sample.json; weights other than the kept policy's:
+    eval_k5_sample_last.json)."""
+    kind = "" if attack == "gaussian" else f"{attack}_"
+    which = "" if weights == "kept" else f"_{weights}"
+    return os.path.join(run_dir, f"eval_{kind}k{k:g}_{policy}{which}.json")
+
+
+def adversary_dir(run_dir: str, target: str, k: float, policy: str = "sample") -> str:
+    """Where ``camappo attack`` keeps the learned adversary of a run for a target and K,
+    trained against the victim's ``policy`` (sample | greedy: ``..._greedy``)."""
+    return os.path.join(run_dir, "adversary",
+                        f"{target}_k{k:g}" + ("_greedy" if policy == "greedy" else ""))
+
+
+def load_adversary(run_dir: str, target: str, k: float, policy: str = "sample"):
+    """(net, params, config) of the learned adversary of ``run_dir`` for ``target`` at K,
+    trained against the victim acting by ``policy``."""
+    path = adversary_dir(run_dir, target, k, policy)
+    if not os.path.exists(os.path.join(path, "policy.msgpack")):
+        how = " --policy greedy" if policy == "greedy" else ""
+        raise CheckpointError(f"{run_dir!r} has no learned adversary for target={target!r} at "
+                              f"K = {k:g} against the {policy} policy ({path}): train it with "
+                              f"camappo attack {run_dir} --target {target} --k {k:g}{how}")
+    return load_policy(path)
+
+
+def training_time(run_dir: str) -> dict[str, float]:
+    """Wall time, env steps and env steps/s of a run (its last metrics line; a resumed run's
+    wall time counts its last invocation only); the wall time includes the planner
+    distillation before PPO, if the run had one (``distill.json``)."""
+    last: dict[str, Any] = {}
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                if line.strip():
+                    last = json.loads(line)
+    wall = last.get("wall_s")
+    distilled = os.path.join(run_dir, "distill.json")
+    if wall is not None and os.path.exists(distilled):
+        with open(distilled) as f:
+            wall += json.load(f)["wall_s"]
+    return {"train_env_steps": last.get("env_steps"), "train_wall_s": wall,
+            "train_steps_per_s": last.get("steps_per_s")}
