@@ -32,7 +32,7 @@ def main() -> None:
     print(f"| attack | scenario | seconds per {args.episodes} episodes | success |")
     print("|---|---|---|---|")
     for name in ("attack-first", "attack-all"):
-        single = name in ev.SINGLE_TARGET and not net.central_critic
+        single = name in ev.SINGLE_TARGET
         evaluator = run_evaluator(net, args.episodes, base.horizon, single)
         inputs = evaluator_input(params, "sample")
         for kind in ATTACK_KINDS:

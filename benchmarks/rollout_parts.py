@@ -1,8 +1,8 @@
-"""Where a rollout of the road-lane recipe spends its time.
+"""Where a rollout of the recommended configuration spends its time.
 
     python benchmarks/rollout_parts.py [REPEATS]
 
-One process, the `road-lanes-fast` recipe's MAPPO (128 environments x 64 decisions), the
+One process, the `recommended` configuration's MAPPO (128 environments x 64 decisions), the
 CA-MAPPO training scenario (attack on the first straight at K = 5), after 6 rollouts so that the
 episodes no longer end together. Times (seconds per 64 decisions, mean of 5 calls, REPEATS
 alternations, default 3):
@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from camappo.algos import actor_critic as ac
 from camappo.algos import ppo
+from camappo.configs import CONFIGS
 from camappo.envs import wrappers
 from camappo.scenario import ATTACK_FIRST, Scenario
 from camappo.util import parse_overrides
@@ -45,7 +46,7 @@ def _time(fn, *args, calls=5):
 def main() -> None:
     repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 3
     cfg = dataclasses.replace(ppo.PPOConfig(),
-                              **parse_overrides(list(ppo.RECIPES["road-lanes-fast"])))
+                              **parse_overrides(list(CONFIGS["recommended"].options)))
     sc = Scenario().replace(attack_k=5.0, attack_target=ATTACK_FIRST)
     train_sc = ac.training_scenario(cfg, sc)
     net, _, init, _ = ppo.make_update(cfg, sc)

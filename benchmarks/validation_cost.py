@@ -1,9 +1,10 @@
-"""Cost of one checkpoint-selection validation (``--hp select_every``) of a results/ run, and
+"""Cost of one checkpoint-selection validation (``select_every``) of a results/ run, and
 of one curriculum test of CA-MAPPO's.
 
-    python benchmarks/validation_cost.py [--algo mappo] [--recipe NAME] [--repeats 3]
+    python benchmarks/validation_cost.py [--algo mappo] [--config NAME] [--repeats 3]
 
-Builds the run of ``results/``'s recipe (default ``road-lanes-narrow``) in a temporary folder,
+Builds the run of a named configuration (default ``recommended``, results/') in a temporary
+folder,
 without training, and times ``Run._validate`` on its initial network: the first call compiles,
 the later ones are what each of a run's validations costs (256 sampled + 256 greedy episodes
 of fixed length, so the network's quality does not change the time). With ``--algo ca-mappo``
@@ -27,12 +28,12 @@ from camappo.experiments.train import Run, _training_scenario, config_from_args
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--algo", choices=["mappo", "ad-mappo", "ca-mappo"], default="mappo")
-    p.add_argument("--recipe", default="road-lanes-narrow")
+    p.add_argument("--config", default="recommended")
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     k_target = None if args.algo == "mappo" else 5.0
     extra = {} if args.algo == "mappo" else {"train_attack": "either-straight"}
-    cfg = config_from_args(args.algo, k_target, 0, recipe=args.recipe, **extra)
+    cfg = config_from_args(args.algo, k_target, 0, config=args.config, **extra)
     with tempfile.TemporaryDirectory() as out:
         run = Run(cfg, out, progress=False)
         runner = run._init(ev.train_key(0))

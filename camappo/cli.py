@@ -23,9 +23,9 @@ import os
 import sys
 
 from camappo import stats
+from camappo.configs import CONFIGS
 from camappo.experiments.rundir import WEIGHT_FILES
 from camappo.experiments.train import ADVERSARY_STEPS
-from camappo.recipes import RECIPES
 from camappo.scenario import (
     ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
     ScenarioError,
@@ -82,19 +82,24 @@ def build_parser() -> argparse.ArgumentParser:
     p_bench.add_argument("--json", metavar="PATH", help="write the results as JSON")
     _add_scenario(p_bench)
 
-    p_train = sub.add_parser("train", help="train MAPPO / Ad-MAPPO / CA-MAPPO / MAACKTR into a run "
-                             "dir, or harden a trained policy (atla)")
-    p_train.add_argument("--algo", required=True,
-                         choices=["mappo", "ad-mappo", "ca-mappo", "maacktr", "atla"])
+    p_train = sub.add_parser("train", help="train a named configuration, or MAPPO / Ad-MAPPO / "
+                             "CA-MAPPO / MAACKTR, into a run dir, or harden a trained policy "
+                             "(atla)")
+    p_train.add_argument("--config", choices=list(CONFIGS), default=None,
+                         help="a named configuration: " + "; ".join(
+                             f"{name}: {c.about}" for name, c in CONFIGS.items())
+                         + ". Sets the algorithm, K_target, training attack, budget and options "
+                           "(the flags given beside it override them; defence trains all its "
+                           "rounds and takes only --seed, --out, --set)")
+    p_train.add_argument("--algo", default=None,
+                         choices=["mappo", "ad-mappo", "ca-mappo", "maacktr", "atla"],
+                         help="the learner (required without --config)")
     p_train.add_argument("--k-target", type=float, default=None,
                          help="target noise intensity (ad-mappo, ca-mappo); atla: K of the "
                               "learned adversary's box")
     p_train.add_argument("--victim", default=None, metavar="RUN_DIR",
                          help="atla: the trained run whose policy is hardened against a learned "
                               "adversary that trains beside it (its network is kept)")
-    p_train.add_argument("--director", default=None, metavar="ADVERSARY_DIR",
-                         help="atla: start the adversary from this learned adversary (camappo "
-                              "attack's RUN_DIR/adversary/<target>_k<K>) instead of a fresh one")
     p_train.add_argument("--population", action="append", default=[], metavar="ADVERSARY_DIR",
                          help="atla, mixed hardening: a learned adversary kept frozen, one of "
                               "those that attack a share of the episodes (repeatable)")
@@ -104,15 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_train.add_argument("--gaussian-share", type=float, default=0.0, metavar="P",
                          help="atla: probability that an episode is attacked by the paper's "
                               "Gaussian noise at --k-target instead of a director (default 0)")
-    p_train.add_argument("--gaussian-every-av", action="store_true",
-                         help="atla: the --gaussian-share episodes perturb every AV's "
-                              "observation, not only the --train-attack target's")
     p_train.add_argument("--seed", type=int, default=0)
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--total-env-steps", type=_positive_int, default=None,
                          help="training budget in environment decisions")
     p_train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    p_train.add_argument("--train-attack", default=PAPER_TRAIN_ATTACK,
+    p_train.add_argument("--train-attack", default=None,
                          choices=list(TRAIN_ATTACK_TARGETS),
                          help="whose observation the training attack of ad-mappo / ca-mappo "
                               "(or atla's adversary) perturbs (the paper: first-straight)")
@@ -123,12 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
                               "(repeatable)")
     p_train.add_argument("--hp", "--ppo", dest="hp_overrides", action="append", default=[],
                          metavar="FIELD=VALUE",
-                         help="override a field of the learner's config: PPOConfig, or "
-                              "ACKTRConfig for maacktr (repeatable)")
-    p_train.add_argument("--recipe", default=None, metavar="NAME",
-                         help="a named bundle of --hp options, applied before the --hp given "
-                              f"(mappo, ad-mappo, ca-mappo): {', '.join(RECIPES)} "
-                              "(docs/usage.md)")
+                         help="override a field of the learner's config (PPOConfig, or "
+                              "ACKTRConfig for maacktr) or a run option (select_every, "
+                              "select_min_speed, select_score: checkpoint selection); repeatable")
     _add_scenario(p_train)
 
     p_att = sub.add_parser("attack", help="train a learned adversary against a trained run")
@@ -158,14 +157,16 @@ def build_parser() -> argparse.ArgumentParser:
     p_render.add_argument("--out", default="episode.gif", help="output file (.gif or .mp4)")
 
     p_rep = sub.add_parser("reproduce", help="the paper's grid: train, evaluate, report")
-    p_rep.add_argument("--preset", choices=["quick", "paper", "results", "curriculum", "robustness"],
+    p_rep.add_argument("--preset", choices=["quick", "paper", "results", "curriculum",
+                                            "robustness", "defence"],
                        default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
                             "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5, "
-                            "the PPO family on the road-lanes-narrow recipe), "
+                            "the PPO family on the recommended configuration's options), "
                             "curriculum (Ad-/CA-MAPPO at K_target 3, tested at K = 3), "
                             "robustness (the four learners at K_target 5 under every attack "
-                            "and target, K = 1, 3, 5)")
+                            "and target, K = 1, 3, 5), defence (the defence, all its rounds, "
+                            "3 seeds, under every attack at K = 5)")
     p_rep.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
     p_rep.add_argument("--executor", choices=["local", "ray"], default="local",
                        help="local (default, no server) or ray (Ray Tune; RAY_ADDRESS for a "
@@ -175,9 +176,6 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep.add_argument("--eval-k", type=float, nargs="+", default=None, metavar="K",
                        help="evaluate at these K only (default: the preset's); rerunning with "
                             "more K adds their evaluations to the finished trials")
-    p_rep.add_argument("--recipe", default=None, metavar="NAME",
-                       help=f"train the PPO family with this recipe ({', '.join(RECIPES)}) or "
-                            "none (the paper's method) instead of the preset's")
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
                             "cores (2 finishes a grid ~1.3x sooner on 2 cores; default 1)")
@@ -212,10 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--policy", choices=["sample", "greedy"], default="sample",
                         help="sample actions from the policy (default) or take the most likely")
     p_eval.add_argument("--weights", choices=list(WEIGHT_FILES), default="kept",
-                        help="which of the run's weights: kept (policy.msgpack, default), last "
-                             "(policy_last.msgpack: the last update's, beside a selected or "
-                             "averaged policy) or average (policy_average.msgpack); results go "
-                             "to eval_k<K>_<policy>_<weights>.json")
+                        help="which of the run's weights: kept (policy.msgpack, default) or last "
+                             "(policy_last.msgpack: the last update's, beside a policy that "
+                             "checkpoint selection chose); results go to "
+                             "eval_k<K>_<policy>_<weights>.json")
     _add_scenario(p_eval)
 
     p_plan = sub.add_parser("plan", help="the model-predictive planner baseline (true state)")
@@ -257,18 +255,42 @@ def _simulate(args, episodes: int, seed: int, json_path: str | None) -> int:
 
 
 def _train(args) -> int:
-    from camappo.experiments.train import Run, config_from_args
+    from camappo.experiments.train import NOISELESS, Run, config_from_args, train_defence
     from camappo.util import scenario_from_overrides
 
-    cfg = config_from_args(args.algo, args.k_target, args.seed, args.total_env_steps,
-                           args.hp_overrides, args.train_attack, args.curriculum,
+    scenario = scenario_from_overrides(args.overrides)
+    if args.config == "defence":
+        given = [flag for flag, value in (
+            ("--algo", args.algo), ("--k-target", args.k_target), ("--victim", args.victim),
+            ("--population", args.population), ("--population-share", args.population_share),
+            ("--gaussian-share", args.gaussian_share), ("--train-attack", args.train_attack),
+            ("--total-env-steps", args.total_env_steps), ("--hp", args.hp_overrides),
+            ("--curriculum", args.curriculum)) if value]
+        if given:
+            raise ScenarioError(f"{', '.join(given)} is invalid with --config defence: the "
+                                "defence's rounds are defined in camappo/configs.py; allowed "
+                                "--seed, --out, --set, --resume")
+        train_defence(args.seed, args.out, scenario)
+        print(f"done: the defence of seed {args.seed}; its policy in {args.out}/policy.msgpack, "
+              f"its earlier rounds in {args.out}/stages/")
+        return 0
+    named = CONFIGS[args.config] if args.config else None
+    if named is None and args.algo is None:
+        raise ScenarioError("algo=None is invalid: pass --config NAME "
+                            f"({', '.join(CONFIGS)}) or --algo")
+    algo = args.algo or named.algo
+    k_target = args.k_target
+    if k_target is None and named is not None and algo not in NOISELESS:
+        k_target = named.k_target
+    train_attack = args.train_attack or (named.train_attack if named else PAPER_TRAIN_ATTACK)
+    steps = args.total_env_steps or (named.total_env_steps if named else None)
+    cfg = config_from_args(algo, k_target, args.seed, steps,
+                           args.hp_overrides, train_attack, args.curriculum,
                            victim=os.path.abspath(args.victim) if args.victim else None,
-                           director=os.path.abspath(args.director) if args.director else None,
                            population=[os.path.abspath(p) for p in args.population],
                            population_share=args.population_share,
-                           gaussian_share=args.gaussian_share,
-                           gaussian_every_av=args.gaussian_every_av, recipe=args.recipe)
-    last = Run(cfg, args.out, scenario_from_overrides(args.overrides), resume=args.resume).train()
+                           gaussian_share=args.gaussian_share, config=args.config)
+    last = Run(cfg, args.out, scenario, resume=args.resume).train()
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "
           f"K {last.get('k', 0.0):.2f}; policy in {args.out}/policy.msgpack")
@@ -403,8 +425,7 @@ def _reproduce(args) -> int:
     out = args.out or f"runs/{args.preset}"
     result = reproduce(args.preset, out, args.executor,
                        cpus_per_trial=getattr(args, "cpus_per_trial", None),
-                       jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None),
-                       recipe=getattr(args, "recipe", None))
+                       jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None))
     print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/REPORT.md")
     return 1 if result["failures"] else 0
 

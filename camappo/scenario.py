@@ -53,9 +53,8 @@ LANE_MAIN_0, LANE_MAIN_1, LANE_RAMP = 0, 1, 2
 N_LANES = 3
 LANE_NAMES: tuple[str, ...] = ("first-straight", "second-straight", "ramp")
 
-# Observation features (Section 3.2); AV_FEATURE is appended with Scenario.obs_is_av (an option).
+# Observation features (Section 3.2).
 FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy")
-AV_FEATURE = "is_av"
 
 
 class ScenarioError(ValueError):
@@ -139,10 +138,6 @@ class Scenario:
     obs_range: tuple[float, float, float, float] = static((200.0, 12.0, 80.0, 80.0))
     # ^ x m, y m, vx m/s, vy m/s: feature / range maps highway-env's ranges onto [-1, 1]
     obs_clip: float = static(5.0)  # clip of normalised features (the ego's absolute x reaches ~4)
-    obs_is_av: bool = static(False)
-    # ^ an option (False: the paper's 5 features): a 6th feature, 1 where the row's vehicle is an
-    #   AV (the ego's row always), so that AVs can tell each other from the HDVs; no attack
-    #   perturbs it
 
     # --- Reward (Eqs. 1-6, MARL_CAVs weights) ---------------------------------------------
     w_collision: float = static(200.0)
@@ -218,8 +213,8 @@ class Scenario:
 
     @property
     def features(self) -> tuple[str, ...]:
-        """The observation's columns: the paper's five, and ``is_av`` with ``obs_is_av``."""
-        return FEATURES + ((AV_FEATURE,) if self.obs_is_av else ())
+        """The observation's columns: the paper's five."""
+        return FEATURES
 
     @property
     def obs_shape(self) -> tuple[int, int]:
@@ -340,7 +335,7 @@ def _validate(sc: Scenario) -> None:
         _fail("initial_target_speed_index", sc.initial_target_speed_index,
               f"must be an integer in [0, {len(speeds) - 1}]")
 
-    for name in ("obs_is_av", "attack_absent_rows"):
+    for name in ("attack_absent_rows",):
         if not isinstance(getattr(sc, name), bool):
             _fail(name, getattr(sc, name), "must be True or False")
     for name in ("obs_range", "attack_sigma"):

@@ -103,5 +103,3 @@ def test_config_is_validated():
         acktr.ACKTRConfig(kl_clip=0.0)
     with pytest.raises(ScenarioError, match="momentum"):
         acktr.ACKTRConfig(momentum=1.0)
-    with pytest.raises(ScenarioError, match="central_critic"):
-        acktr.ACKTRConfig(central_critic=True)

@@ -241,40 +241,6 @@ def test_atla_hardens_a_policy_keeps_its_network_and_resumes(victim, tmp_path, c
         require_same_config(moved, dataclasses.replace(cfg, victim=victim), Scenario())
 
 
-def test_atla_director_starts_from_a_trained_adversary_when_named(victim, tmp_path):
-    from camappo.experiments.train import config_record
-
-    _, params_v, _ = load_policy(victim)
-    sc = Scenario().replace(attack_k=5.0, attack_target="second-straight")
-    cfg = dataclasses.replace(TINY, total_env_steps=4 * 16 * 3)
-    d_net = ppo.make_network(adversary.director_config(cfg))
-    trained = d_net.init(jax.random.key(5), ppo.init_obs(sc))
-    same = lambda a, b: jax.tree_util.tree_all(jax.tree_util.tree_map(  # noqa: E731
-        lambda x, y: bool(jnp.all(x == y)), a, b))
-    seeded = adversary.make_atla_update(cfg, sc, params_v, trained)[2](jax.random.key(0))
-    assert same(seeded.memory[0].params, trained) and int(seeded.memory[0].update) == 0
-    # the option is atla's, recorded relative to the run, and names its own variant
-    with pytest.raises(ScenarioError, match="director='d' is invalid for algo='mappo'"):
-        TrainConfig(algo="mappo", director="d")
-    adv_dir = str(tmp_path / "adversary")  # a stand-in: the tiny victim's files as an adversary
-    shutil.copytree(victim, adv_dir, ignore=shutil.ignore_patterns("adversary"))
-    conf = json.load(open(os.path.join(adv_dir, "config.json")))
-    conf["train"]["algo"] = "adversary"
-    json.dump(conf, open(os.path.join(adv_dir, "config.json"), "w"))
-    atla = TrainConfig(algo="atla", k_target=5.0, victim=victim, director=adv_dir)
-    out = str(tmp_path / "hardened")
-    assert config_record(atla, sc, out)["train"]["director"] == os.path.relpath(adv_dir, out)
-    assert variant_of(atla.to_dict()) == "hardening_round=1, director=trained"
-    # a director of another network than atla's (the tiny one), or no adversary: named
-    with pytest.raises(ScenarioError, match=r"hidden=\(16, 16\) \(atla's director: "
-                                            r"\(128, 128\)\)"):
-        config_from_args("atla", 5.0, victim=victim, director=adv_dir)
-    with pytest.raises(ScenarioError, match="its algo is 'mappo'"):
-        config_from_args("atla", 5.0, victim=victim, director=victim)
-    with pytest.raises(ScenarioError, match="director='/nowhere' is invalid: .*no config.json"):
-        config_from_args("atla", 5.0, victim=victim, director="/nowhere")
-
-
 def _peaked(net, params, action):
     """``params`` with the actor's last layer replaced so that it always wants ``action``."""
     actor = dict(params["params"]["actor"])
@@ -320,19 +286,6 @@ def test_mixed_hardening_draws_each_episodes_attacker_and_applies_it():
     present = clean[:, 1, :, 0] > 0
     z = diff[:, 1, :, 1:][present] / (np.asarray(sc.attack_sigma) * 2.0)  # N(0, 1) if Eq. 13
     assert np.mean(np.abs(z) > 1.0) > 0.15 and 0.6 < np.std(z) < 1.5
-    # gaussian_every_av: the same episodes, and every present AV's rows carry Eq. 13's noise
-    reset, rollout = adversary.rollout_under(d_net, runner_of, gaussian_share=1.0,
-                                             gaussian_every_av=True)(cfg, net, sc)
-    runner = reset(jax.random.key(1), net.init(jax.random.key(2), ppo.init_obs(sc)), None)
-    _, ro = jax.jit(rollout)(runner, sc)
-    diff = (np.asarray(ro.traj.obs[0]) - clean) * scale
-    avs = np.asarray(runner.agent)  # [E, A] present AVs
-    assert avs.sum() > 3  # more AVs than the one the training target names
-    present = (clean[..., 0] > 0) & avs[..., None]
-    z = diff[..., 1:][present] / (np.asarray(sc.attack_sigma) * 2.0)
-    assert np.mean(np.abs(z) > 1.0) > 0.15 and 0.6 < np.std(z) < 1.5
-    assert np.all(np.any(np.abs(diff[..., 1:][present]) > 1e-6, axis=-1))  # each AV's each row
-    assert np.allclose(diff[..., 0], 0.0) and np.allclose(diff[~avs], 0.0, atol=1e-4)
     with pytest.raises(ValueError, match="needs a population"):
         adversary.rollout_under(d_net, runner_of, population_share=0.5)
 
@@ -340,7 +293,7 @@ def test_mixed_hardening_draws_each_episodes_attacker_and_applies_it():
 def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_path):
     from camappo.experiments.train import config_record
 
-    adv_dir = str(tmp_path / "adversary")  # a stand-in, as in the director test
+    adv_dir = str(tmp_path / "adversary")  # a stand-in: the tiny victim's files as an adversary
     shutil.copytree(victim, adv_dir, ignore=shutil.ignore_patterns("adversary"))
     conf = json.load(open(os.path.join(adv_dir, "config.json")))
     conf["train"]["algo"] = "adversary"
@@ -351,8 +304,6 @@ def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_pa
     rec = config_record(mixed, Scenario(), out)["train"]
     assert rec["population"] == [os.path.relpath(adv_dir, out)] * 2
     assert variant_of(mixed.to_dict()) == "hardening_round=1, population=2@0.25, gaussian_share=0.5"
-    assert variant_of(dataclasses.replace(mixed, gaussian_every_av=True).to_dict()) == (
-        "hardening_round=1, population=2@0.25, gaussian_share=0.5 on every AV")
     os.makedirs(out)
     json.dump(_as_json_record(mixed, out), open(os.path.join(out, "config.json"), "w"))
     require_same_config(out, mixed, Scenario())  # the relative paths read back as the same
@@ -363,11 +314,7 @@ def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_pa
                     ({"population_share": 0.3}, "population_share=0.3 is invalid with 0 frozen"),
                     ({"population": [adv_dir]}, "population_share=0.0 is invalid with 1 frozen"),
                     ({"population": [adv_dir], "population_share": 0.7, "gaussian_share": 0.5},
-                     "allowed a sum <= 1"),
-                    ({"gaussian_every_av": True}, "gaussian_every_av=True is invalid with "
-                                                  "gaussian_share=0"),
-                    ({"gaussian_every_av": "yes", "gaussian_share": 0.5},
-                     "gaussian_every_av='yes' is invalid: allowed true or false")]:
+                     "allowed a sum <= 1")]:
         with pytest.raises(ScenarioError, match=msg):
             TrainConfig(algo="atla", k_target=5.0, victim=victim, **kw)
     with pytest.raises(ScenarioError, match="population='d' is invalid: allowed a list"):
@@ -375,9 +322,16 @@ def test_mixed_hardening_options_are_atlas_recorded_and_validated(victim, tmp_pa
                     population_share=0.5)
     with pytest.raises(ScenarioError, match="gaussian_share=0.5 is invalid for algo='mappo'"):
         TrainConfig(algo="mappo", gaussian_share=0.5)
-    # a population member that is no adversary is named by the field
+    # a population member that is no adversary, of another network than atla's director's (the
+    # tiny one), or missing, is named by the field
     with pytest.raises(ScenarioError, match="population='.*' is invalid: its algo is 'mappo'"):
         config_from_args("atla", 5.0, victim=victim, population=[victim], population_share=0.5)
+    with pytest.raises(ScenarioError, match=r"hidden=\(16, 16\) \(atla's director: "
+                                            r"\(128, 128\)\)"):
+        config_from_args("atla", 5.0, victim=victim, population=[adv_dir], population_share=0.5)
+    with pytest.raises(ScenarioError, match="population='/nowhere' is invalid: .*no config.json"):
+        config_from_args("atla", 5.0, victim=victim, population=["/nowhere"],
+                         population_share=0.5)
 
 
 def _as_json_record(cfg, run_dir):

@@ -136,21 +136,6 @@ def test_bounded_attacks_stay_in_their_box(sc, kind):
             assert np.abs(d).max() > 0
 
 
-@pytest.mark.parametrize("kind", ["gaussian", "uniform", "mad"])
-def test_attacks_leave_the_av_flag_alone(sc, kind):
-    """With obs_is_av the attacks perturb x, y, vx, vy as before and never the 6th column."""
-    av = sc.replace(obs_is_av=True)
-    obs, mask = _physical_obs(av, 3)
-    assert obs.shape[-1] == 6 and float(obs[..., 5].sum()) > 1  # the ego and another AV
-    attacked = obs[:, 0, 0] > 0
-    d = np.asarray(_delta(av, kind, jax.random.key(0), obs, attacked, 3.0, mask))
-    assert (d[..., 5] == 0).all() and (d[..., 0] == 0).all()
-    assert np.abs(d[..., 1:5]).max() > 0
-    if kind != "mad":  # the drawn attacks: the same draw as without the flag
-        plain = np.asarray(_delta(sc, kind, jax.random.key(0), obs[..., :5], attacked, 3.0, mask))
-        assert np.array_equal(d[..., :5], plain)
-
-
 def test_mad_raises_the_kl_it_maximises_over_uniform(sc):
     victim = _victim(sc)
     kls = {"uniform": [], "mad": []}

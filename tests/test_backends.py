@@ -70,22 +70,6 @@ def test_same_start_same_episode_on_both_backends(sc):
         assert 415.0 < core.arrays()["x"][0] < 420.0, backend
 
 
-def test_both_backends_observe_which_vehicles_are_avs(sc):
-    av = sc.with_overrides(av_count=(2, 2), hdv_count=(1, 1), obs_is_av=True)
-    state = merge.state_from_vehicles(av, avs=[(100.0, 0, 25.0), (110.0, 1, 20.0)],
-                                      hdvs=[(130.0, 0, 22.0)])
-    tr = state.traffic
-    initial = {k: np.asarray(getattr(tr, k)) for k in ("x", "y", "heading", "speed", "lane", "present")}
-    seen = {}
-    for backend in BACKENDS:
-        obs, _ = make_core(backend, av).reset(seed=0, initial=initial)
-        seen[backend] = np.asarray(obs)
-        assert seen[backend].shape == (2, 8, 6), backend
-        # each AV: itself, the other AV (nearer), then the HDV
-        assert seen[backend][:, :3, 5].tolist() == [[1, 1, 0], [1, 1, 0]], backend
-    assert np.allclose(seen["jax"], seen["highway-env"], atol=1e-5)
-
-
 def test_initial_state_is_validated(sc):
     core = make_core("jax", sc)
     with pytest.raises(ScenarioError, match="one per vehicle slot"):

@@ -139,23 +139,6 @@ def test_observation_rows(sc):
     assert (obs[0, 3:] == 0).all() and (obs[2:] == 0).all()
 
 
-def test_observation_says_which_rows_are_avs(sc):
-    # obs_is_av: the same rows and a 6th column, 1 for the ego and for observed AVs only
-    av = sc.with_overrides(obs_is_av=True)
-    avs = [(100.0, 0, 25.0), (110.0, 1, 20.0)]
-    hdvs = [(130.0, 0, 22.0), (400.0, 0, 20.0)]
-    obs = np.asarray(merge.observe(jax.random.key(0), merge.state_from_vehicles(av, avs, hdvs), av))
-    plain = np.asarray(merge.observe(jax.random.key(0), merge.state_from_vehicles(sc, avs, hdvs), sc))
-    assert obs.shape == plain.shape[:-1] + (6,) == (sc.max_avs,) + av.obs_shape
-    assert (obs[..., :5] == plain).all()
-    # AV 0 sees itself, AV 1, the HDV at 130; AV 1 sees itself, AV 0, the HDV
-    assert obs[0, :, 5].tolist() == [1, 1, 0, 0, 0, 0, 0, 0]
-    assert obs[1, :3, 5].tolist() == [1, 1, 0] and obs[1, 1, 1] == pytest.approx(-10 / 200)
-    assert (obs[2:, :, 5] == 0).all()  # absent AV slots
-    with pytest.raises(ScenarioError, match="obs_is_av='yes' is invalid"):
-        sc.with_overrides(obs_is_av="yes")
-
-
 def test_merge_env_validates_actions(sc):
     env = MergeEnv()
     _, state = env.reset(jax.random.key(0))

@@ -1,5 +1,4 @@
-"""The obs_stack and obs_stride options: policies that read their last S observations, or S
-observations D decisions apart."""
+"""The obs_stack option: policies that read their last S observations."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +7,6 @@ import pytest
 
 from camappo.algos import ppo
 from camappo.algos.actor_critic import advance_stack, make_network, make_rollout, stacked
-from camappo.envs import wrappers
 from camappo.scenario import IDLE, SLOWER, Scenario, ScenarioError
 
 
@@ -108,7 +106,6 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
 
     with pytest.raises(ScenarioError, match="obs_stack=0"):
         ppo.PPOConfig(obs_stack=0)
-    assert ppo.PPOConfig(obs_stack=2, distill_decisions=10).distill_decisions == 10
     with pytest.raises(ScenarioError, match="obs_stack=2 is invalid for algo='adversary'"):
         config_from_args("adversary", 5.0, overrides=["obs_stack=2"], victim="somewhere")
     assert variant_of({"algo": "ca-mappo", "ppo": {"obs_stack": 4}}) == "obs_stack=4"
@@ -117,21 +114,11 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     # a weight typed as 16 or as 16.0 is one setting, one label
     assert variant_of({"algo": "mappo", "ppo": {"merge_weight": 16.0}}) == \
         variant_of({"algo": "mappo", "ppo": {"merge_weight": 16}}) == "merge_weight=16"
-    assert variant_of({"algo": "mappo", "ppo": {"lane_change_weight": 4.0}}) == \
-        "lane_change_weight=4"
     assert variant_of({"algo": "mappo", "ppo": {"headway_weight": 12.0}}) == "headway_weight=12"
-    assert variant_of({"algo": "mappo", "ppo": {"speed_weight": 4.0}}) == "speed_weight=4"
-    # the observation option is a scenario field: named from the run's scenario
-    assert variant_of({"algo": "mappo", "ppo": {"speed_weight": 2}}, {"obs_is_av": True}) == \
-        "speed_weight=2, obs_is_av=True"
-    assert variant_of({"algo": "mappo", "ppo": {}}, {"obs_is_av": False}) == ""
-    with pytest.raises(ScenarioError, match="obs_stride=2 is invalid with obs_stack=1"):
-        ppo.PPOConfig(obs_stride=2)
-    with pytest.raises(ScenarioError, match="obs_stride=0"):
-        ppo.PPOConfig(obs_stack=2, obs_stride=0)
-    assert ppo.PPOConfig(obs_stack=4, obs_stride=2).window == 7
-    assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 4, "obs_stride": 2}}) == \
-        "obs_stack=4, obs_stride=2"
+    # the run's options are named from the run's record, after the learner's
+    assert variant_of({"algo": "mappo", "ppo": {"obs_stack": 4}, "select_every": 20,
+                       "select_score": "worst"}) == "obs_stack=4, select_every=20, select_score=worst"
+    assert ppo.PPOConfig(obs_stack=4).window == 4
 
 
 def test_smoothness_regulariser_perturbs_the_newest_frame_of_a_stack():
@@ -171,79 +158,20 @@ def test_smoothness_regulariser_perturbs_the_newest_frame_of_a_stack():
     assert np.isfinite(float(m["smoothness"])) and float(m["smoothness"]) > 0
 
 
-def test_a_strided_network_reads_every_strideth_frame_of_its_window():
-    sc = Scenario(av_count=(3, 3))
-    n = sc.obs_vehicles
-    strided = ppo.ActorCritic((8,), obs_norm=True, obs_stack=3, obs_stride=2)
-    plain = ppo.ActorCritic((8,), obs_norm=True, obs_stack=3)
-    assert strided.window == 5 and plain.window == 3
-    params = strided.init(jax.random.key(0), ppo.init_obs(sc, 5))
-    # the parameters are those of a 3-frame network: the stride costs no weights
-    assert jax.tree.map(jnp.shape, params) == jax.tree.map(
-        jnp.shape, plain.init(jax.random.key(0), ppo.init_obs(sc, 3)))
-    frames = [jax.random.normal(jax.random.key(i), (3, n, 5)) for i in range(5)]  # oldest first
-    window = jnp.concatenate(frames, axis=-2)
-    read = jnp.concatenate([frames[0], frames[2], frames[4]], axis=-2)
-    for a, b in zip(strided.apply(params, window), plain.apply(params, read)):
-        np.testing.assert_array_equal(a, b)
-    # the frames in between are never read; a read one is
-    other = jnp.concatenate([frames[0], frames[0], frames[2], frames[2], frames[4]], axis=-2)
-    np.testing.assert_array_equal(strided.apply(params, other)[0], strided.apply(params, window)[0])
-    reversed_ = jnp.concatenate(frames[::-1], axis=-2)  # reads frames 4, 2, 0
-    assert not np.allclose(strided.apply(params, reversed_)[0], strided.apply(params, window)[0])
-    with pytest.raises(ValueError, match="not a memory of 5 observations"):
-        strided.apply(params, jnp.concatenate(frames[:4], axis=-2))  # a window too short
-    # the input statistics are those of the frames read
-    from camappo.algos.actor_critic import update_obs_stats
-    stats = update_obs_stats(params, window[None], jnp.ones((1, 3)), strided)["params"]
-    np.testing.assert_allclose(stats["obs_mean"], np.asarray(read).reshape(3, -1).mean(0) * 3
-                               / (3 + 1e-4), rtol=1e-5)
-
-
 def test_network_settings_come_back_from_a_stored_config():
     from camappo.experiments.rundir import network_fields
 
-    stored = {"hidden": [8, 8], "central_critic": False, "obs_norm": True, "value_norm": True,
-              "obs_stack": 2, "obs_stride": 3, "learning_rate": 1.0}
-    assert network_fields(stored) == {"hidden": (8, 8), "central_critic": False,
-                                      "obs_norm": True, "value_norm": True, "obs_stack": 2,
-                                      "obs_stride": 3, "lane_features": False,
-                                      "critic_lane_features": False, "lane_by_road": False,
-                                      "lane_frames": None}
+    stored = {"hidden": [8, 8], "obs_norm": True, "value_norm": True, "obs_stack": 3,
+              "learning_rate": 1.0}
+    assert network_fields(stored) == {"hidden": (8, 8), "obs_norm": True, "value_norm": True,
+                                      "obs_stack": 3, "lane_features": False,
+                                      "lane_by_road": False}
     net = make_network(ppo.PPOConfig(**network_fields(stored)))
-    assert (net.hidden, net.obs_norm, net.obs_stack, net.window) == ((8, 8), True, 2, 4)
+    assert (net.hidden, net.obs_norm, net.obs_stack, net.window) == ((8, 8), True, 3, 3)
     # a run stored before a field existed had that option off, whatever today's default is
     old = network_fields({"hidden": [8]})
     assert ppo.PPOConfig().value_norm and ppo.PPOConfig().obs_norm
-    assert (old["value_norm"], old["obs_norm"], old["obs_stack"], old["obs_stride"]) == \
-        (False, False, 1, 1)
-
-
-def test_distillation_labels_the_students_stack():
-    from camappo.algos import distill
-
-    sc = Scenario()
-    n = sc.obs_vehicles
-    net = ppo.ActorCritic((8,), obs_stack=3)
-    params = net.init(jax.random.key(0), ppo.init_obs(sc, 3))
-    cfg = distill.DistillConfig(num_envs=6, num_steps=40, n_plans=4, horizon=2)
-    obs0, env_state = jax.vmap(wrappers.reset, in_axes=(0, None))(
-        jax.random.split(jax.random.key(1), cfg.num_envs), sc)
-    collect = distill.make_collect(cfg, net, sc)
-    _, last, (obs, _, present, labels, done, _) = collect(params, env_state, stacked(obs0, 3),
-                                                            jax.random.key(2), False)
-    obs, done = np.asarray(obs), np.asarray(done)  # [T, E, A, 3N, 5], [T, E]
-    assert obs.shape[-2] == 3 * n and last.shape[-2] == 3 * n and done.any() and (~done).any()
-    frames = obs.reshape(obs.shape[:3] + (3, n, 5))
-    np.testing.assert_array_equal(frames[0], np.repeat(np.asarray(obs0)[:, :, None], 3, 2))
-    later, earlier, cont = frames[1:], frames[:-1], ~done[:-1]
-    np.testing.assert_array_equal(later[cont][:, :, :2], earlier[cont][:, :, 1:])  # one back
-    restarted = later[done[:-1]]  # a new episode repeats its first observation
-    np.testing.assert_array_equal(restarted[:, :, 0], restarted[:, :, 2])
-    assert not np.array_equal(restarted[:, :, 0], earlier[done[:-1]][:, :, 2])
-    # one label per present AV and decision, whatever the input
-    lab, pres = np.asarray(labels), np.asarray(present)
-    np.testing.assert_allclose(lab[pres].sum(-1), 1.0, rtol=1e-5)
+    assert (old["value_norm"], old["obs_norm"], old["obs_stack"]) == (False, False, 1)
 
 
 def test_learned_adversary_trains_against_the_victims_stack():
@@ -342,9 +270,9 @@ def test_summaries_name_the_settings_every_run_of_a_row_shares():
                       "variant": label}])]
     assert shared_settings(runs) == [
         f"- atla (K_target 5), trained vs all-or-none, {label}: learning_rate=0.0002"]
-    # nor does "gaussian_share=G on every AV" repeat its option
-    mixed = {**mixed, "gaussian_share": 0.3, "gaussian_every_av": True}
-    label += ", gaussian_share=0.3 on every AV"
+    # nor does "gaussian_share=G" repeat its option
+    mixed = {**mixed, "gaussian_share": 0.3}
+    label += ", gaussian_share=0.3"
     runs = [(mixed, [{"algo": "atla", "k_target": 5.0, "train_attack": "all-or-none",
                       "variant": label}])]
     assert shared_settings(runs) == [

@@ -323,40 +323,6 @@ def test_merge_weight_sets_only_the_training_scenarios_merging_cost():
         ppo.PPOConfig(merge_weight=-1.0)
 
 
-def test_lane_change_weight_sets_only_the_training_scenarios_lane_change_cost():
-    from camappo.algos.actor_critic import training_scenario
-    from camappo.sim import reward
-
-    sc = Scenario()
-    dear = training_scenario(ppo.PPOConfig(lane_change_weight=5.0), sc)
-    assert (dear.w_lane_change, dear.w_collision, dear.w_merge, sc.w_lane_change) == \
-        (5.0, 1000.0, sc.w_merge, 1.0)
-    # Eq. 6: a lane change started this decision, r_l = -1, weighted by w_lane_change
-    terms = jnp.array([[0.0, 0.0, 0.0, 0.0, -1.0]])
-    assert float(reward.local_reward(dear, terms)[0]) == -5.0
-    assert float(reward.local_reward(sc, terms)[0]) == -1.0
-    with pytest.raises(ScenarioError, match="lane_change_weight=-2.0 is invalid"):
-        ppo.PPOConfig(lane_change_weight=-2.0)
-
-
-def test_speed_weight_sets_only_the_training_scenarios_speed_reward():
-    from camappo.algos.actor_critic import training_scenario
-    from camappo.sim import reward
-
-    sc = Scenario()
-    keen = training_scenario(ppo.PPOConfig(speed_weight=4.0), sc)
-    assert (keen.w_speed, keen.w_headway, keen.w_collision, sc.w_speed) == (4.0, 4.0, 1000.0, 1.0)
-    # Eq. 3 at 20 m/s on the range [10, 30] m/s: r_s = (20 - 10) / (30 - 10) = 0.5; no leader
-    # within the headway (60 m at 20 m/s > 1.2 s * 20 m/s), so r_h = 0
-    r = reward.reward_terms(sc, jnp.array([20.0]), jnp.array([False]), jnp.array([60.0]),
-                            jnp.array([False]), jnp.array([100.0]), jnp.array([False]))
-    assert float(r[0, 1]) == pytest.approx(0.5)
-    assert float(reward.local_reward(keen, r)[0]) == pytest.approx(4.0 * 0.5)
-    assert float(reward.local_reward(sc, r)[0]) == pytest.approx(0.5)
-    with pytest.raises(ScenarioError, match="speed_weight=-1.0 is invalid"):
-        ppo.PPOConfig(speed_weight=-1.0)
-
-
 def test_headway_weight_sets_only_the_training_scenarios_headway_cost():
     from camappo.algos.actor_critic import training_scenario
     from camappo.sim import reward
@@ -520,34 +486,6 @@ def test_lane_features_join_the_standardised_rows_unstandardised():
     assert (float(narrow.lanes(side)[0, 8]), float(narrow.lanes(side)[0, 16])) == (0.0, 1.0)
 
 
-def test_critic_lane_features_reach_the_critic_and_leave_the_actor_as_the_papers():
-    from camappo.algos.actor_critic import MLP, lane_neighbours, make_network
-
-    sc = Scenario()
-    obs = _rows(sc, (100.0, 4.0, 25.0), (20.0, 0.0, -5.0), (-10.0, 4.3, 3.0))[None]  # one AV
-    critic_only = make_network(ppo.PPOConfig(hidden=(8,), critic_lane_features=True), sc)
-    params = critic_only.init(jax.random.key(0), obs)["params"]
-    n = sc.obs_vehicles * 5
-    # the actor's first layer reads the rows alone, the critic's the rows and 24 lane inputs
-    assert params["actor"]["Dense_0"]["kernel"].shape == (n, 8)
-    assert params["critic"]["Dense_0"]["kernel"].shape == (n + 24, 8)
-    logits, value = critic_only.apply({"params": params}, obs)
-    plain = make_network(ppo.PPOConfig(hidden=(8,)), sc)
-    want_logits = MLP((8,), 5, 0.01).apply({"params": params["actor"]}, obs.reshape(1, -1))
-    np.testing.assert_allclose(logits, want_logits, rtol=1e-6)
-    np.testing.assert_allclose(plain.apply({"params": {**params, "critic": plain.init(
-        jax.random.key(0), obs)["params"]["critic"]}}, obs)[0], want_logits, rtol=1e-6)
-    z = jnp.concatenate([obs.reshape(1, -1), lane_neighbours(obs, sc.obs_range,
-                                                             sc.lane_width)], axis=-1)
-    want_value = MLP((8,), 1, 1.0).apply({"params": params["critic"]}, z)[..., 0]
-    np.testing.assert_allclose(value, want_value, rtol=1e-5, atol=1e-6)
-    with pytest.raises(ScenarioError, match="critic_lane_features=True is invalid with"):
-        ppo.PPOConfig(lane_features=True, critic_lane_features=True)
-    with pytest.raises(ScenarioError, match="critic_lane_features=True is invalid for maacktr"):
-        from camappo.algos import acktr
-        acktr.ACKTRConfig(critic_lane_features=True)
-
-
 def test_a_stored_policy_with_lane_features_reads_its_scenarios_lanes(tmp_path):
     import json
 
@@ -589,27 +527,3 @@ def test_lane_features_computed_once_per_rollout_give_the_same_update(monkeypatc
                                rtol=1e-5, atol=1e-7)
 
 
-def test_lane_frames_keeps_the_newest_frames_lane_features_only():
-    from camappo.algos.actor_critic import lane_neighbours, make_network
-
-    sc = Scenario()
-    frame = _rows(sc, (100.0, 4.0, 25.0), (20.0, 0.0, -5.0))
-    older = _rows(sc, (90.0, 4.0, 25.0), (30.0, 4.0, -5.0))
-    stack = jnp.concatenate([older, frame])[None]  # one AV, two frames, oldest first
-    newest = make_network(ppo.PPOConfig(hidden=(8,), lane_features=True, obs_stack=2,
-                                        lane_frames=1), sc)
-    lanes = newest.lanes(stack)
-    assert lanes.shape == (1, 24)
-    np.testing.assert_allclose(lanes[0], lane_neighbours(frame, sc.obs_range, sc.lane_width))
-    # the actor's first layer reads the 2 frames' rows and one frame's lane features
-    params = newest.init(jax.random.key(0), stack)["params"]
-    assert params["actor"]["Dense_0"]["kernel"].shape[0] == 2 * sc.obs_vehicles * 5 + 24
-    both = make_network(ppo.PPOConfig(lane_features=True, obs_stack=2, lane_frames=2), sc)
-    assert both.lanes(stack).shape == (1, 48)
-    for bad, match in [(dict(lane_frames=1), "lane_frames=1 is invalid without"),
-                       (dict(lane_features=True, obs_stack=2, lane_frames=3),
-                        "lane_frames=3 is invalid: allowed an integer from 1 to obs_stack=2"),
-                       (dict(lane_features=True, obs_stack=2, lane_frames=0),
-                        "lane_frames=0 is invalid")]:
-        with pytest.raises(ScenarioError, match=match):
-            ppo.PPOConfig(**bad)

@@ -10,7 +10,6 @@ import time
 import pytest
 
 from camappo import cli
-from camappo.algos import ppo
 from camappo.experiments import reproduce as rp
 
 # Sampled and greedy evaluations, and a planner row of 4 plans x 2 decisions
@@ -188,10 +187,10 @@ def test_cpu_groups_split_the_cores_evenly(monkeypatch):
 def test_a_maacktr_trial_trains_with_its_own_budget_and_the_presets_rollout():
     # the killed reproduction above runs three learners; MAACKTR's trial differs only here
     preset = rp.dataclasses.replace(TINY, acktr_steps=4 * 16 * 7)
-    acktr = rp.train_config(rp.Trial("maacktr", None, 0), preset)
+    acktr = rp.train_config(rp.Trial("maacktr", None, 0), preset, "x")
     assert acktr.algo == "maacktr" and acktr.acktr.total_env_steps == 4 * 16 * 7
     assert (acktr.acktr.num_envs, acktr.acktr.num_steps) == (4, 16)
-    assert rp.train_config(rp.Trial("mappo", None, 0), preset).ppo.total_env_steps == STEPS
+    assert rp.train_config(rp.Trial("mappo", None, 0), preset, "x").ppo.total_env_steps == STEPS
 
 
 def test_paper_grid_runs_the_hardest_level_first():
@@ -208,25 +207,29 @@ def test_paper_grid_runs_the_hardest_level_first():
     assert [t.obs_vehicles for t in trials[24:]] == list(range(4, 11))
     same = rp.dataclasses.replace(rp.PRESETS["paper"], sweep_steps=rp.PRESETS["paper"].ppo_steps)
     assert [t.obs_vehicles for t in rp.grid(same) if t.sweep] == [4, 5, 6, 7, 9, 10]
-    # the results preset: the PPO family on a recipe, Ad-/CA-MAPPO against either straight,
-    # CA-MAPPO also against the paper's first straight; MAACKTR (no recipe) is the paper's
+    # the results preset: the PPO family on the recommended configuration's options, Ad-/CA-MAPPO
+    # against either straight, CA-MAPPO also against the paper's first straight; MAACKTR (no
+    # options) is the paper's
     results = rp.grid(rp.PRESETS["results"])
     assert len(results) == 3 * 5
     assert {t.name for t in results if t.seed == 0} == {
         "mappo_s0", "maacktr_s0", "ad-mappo_k5_vs-either-straight_s0",
         "ca-mappo_k5_vs-either-straight_s0", "ca-mappo_k5_s0"}
-    recipe = dict(o.split("=", 1) for o in ppo.RECIPES["road-lanes-narrow"])
+    from camappo.configs import CONFIGS
+
+    options = dict(o.split("=", 1) for o in CONFIGS["recommended"].options
+                   + CONFIGS["recommended"].run)
     for t in results:
-        config = rp.train_config(t, rp.PRESETS["results"])
+        config = rp.train_config(t, rp.PRESETS["results"], "somewhere")
         if t.algo == "maacktr":  # the paper grid's run, reusable there and here
-            assert config == rp.train_config(t, rp.PRESETS["paper"])
+            assert config == rp.train_config(t, rp.PRESETS["paper"], "somewhere")
         else:
-            assert config.ppo.update_epochs == int(recipe["update_epochs"]) == 2
+            assert config.ppo.update_epochs == int(options["update_epochs"]) == 2
             assert config.ppo.lane_features and config.ppo.obs_stack == 4
-            assert config.ppo.select_every == int(recipe["select_every"]) == 20
-            assert config.ppo.hidden == (64, 64) and config.ppo.select_min_speed == 22
-            assert config.ppo.select_score == "worst"
-            assert config.ppo.total_env_steps == 3_800_000
+            assert config.select_every == int(options["select_every"]) == 20
+            assert config.ppo.hidden == (64, 64) and config.select_min_speed == 22
+            assert config.select_score == "worst"
+            assert config.ppo.total_env_steps == 3_800_000 == CONFIGS["recommended"].total_env_steps
 
 
 @TRIAL_GROUP
@@ -245,31 +248,34 @@ def test_a_trial_finished_by_another_preset_gets_the_missing_evaluations(tmp_pat
     assert (run_dir / "done.json").stat().st_mtime == stamp  # not retrained
 
 
-def test_a_recipe_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(tmp_path,
-                                                                            monkeypatch):
+def test_a_configuration_trains_the_ppo_family_and_a_run_of_another_refuses_reuse(
+        tmp_path, monkeypatch):
+    from camappo.configs import CONFIGS
     from camappo.experiments.train import config_record
     from camappo.scenario import ScenarioError
 
     plain = rp.PRESETS["quick"]
-    fast = rp.dataclasses.replace(plain, recipe="road-lanes-fast")
+    rec = rp.dataclasses.replace(plain, config="recommended")
     mappo, acktr = rp.Trial("mappo", None, 0), rp.Trial("maacktr", None, 0)
-    with_, without = rp.train_config(mappo, fast).ppo, rp.train_config(mappo, plain).ppo
-    assert (with_.update_epochs, with_.lane_features, with_.collision_weight) == (2, True, 2000)
-    assert (without.update_epochs, without.lane_features) == (4, False)
-    fields = [o.split("=")[0] for o in ppo.RECIPES["road-lanes-fast"]]
-    # nothing but the recipe's fields differs
-    assert rp.dataclasses.replace(with_, **{f: getattr(without, f) for f in fields}) == without
-    assert rp.train_config(acktr, fast) == rp.train_config(acktr, plain)  # no recipe there
-    # a run trained without the recipe is not reused by the preset with it, before any work
+    here = str(tmp_path)
+    with_, without = rp.train_config(mappo, rec, here), rp.train_config(mappo, plain, here)
+    assert (with_.ppo.update_epochs, with_.ppo.lane_features, with_.ppo.collision_weight,
+            with_.select_every) == (2, True, 2000, 20)
+    assert (without.ppo.update_epochs, without.ppo.lane_features, without.select_every) == \
+        (4, False, 0)
+    fields = [o.split("=")[0] for o in CONFIGS["recommended"].options]
+    # nothing but the configuration's fields differs
+    assert rp.dataclasses.replace(with_.ppo, **{f: getattr(without.ppo, f) for f in fields}) \
+        == without.ppo
+    assert rp.train_config(acktr, rec, here) == rp.train_config(acktr, plain, here)  # none there
+    # a run trained without the options is not reused by the preset with them, before any work
     run_dir = tmp_path / "trials" / mappo.name
     run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text(json.dumps(config_record(
-        rp.train_config(mappo, plain), rp.trial_scenario(mappo)), default=str))
-    monkeypatch.setitem(rp.PRESETS, "quick-fast", rp.dataclasses.replace(fast, name="quick-fast"))
+        rp.train_config(mappo, plain, str(run_dir)), rp.trial_scenario(mappo)), default=str))
+    monkeypatch.setitem(rp.PRESETS, "quick-rec", rp.dataclasses.replace(rec, name="quick-rec"))
     with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
-        rp.reproduce("quick-fast", str(tmp_path), progress=False)
-    with pytest.raises(ScenarioError, match="collision_weight: 1000.0 in the run, 2000 now"):
-        rp.reproduce("quick", str(tmp_path), progress=False, recipe="road-lanes-fast")
+        rp.reproduce("quick-rec", str(tmp_path), progress=False)
     assert not (tmp_path / "preset.json").exists()
 
 
@@ -289,9 +295,6 @@ def test_bad_preset_and_executor_are_named(tmp_path):
         with pytest.raises(ScenarioError, match="eval_ks=.* is invalid"):
             rp.reproduce("quick", str(tmp_path / "ks"), eval_ks=ks)
     assert not (tmp_path / "ks").exists()  # refused before any work
-    with pytest.raises(ScenarioError, match="recipe='fast' is invalid: allowed none, road-lanes"):
-        rp.reproduce("quick", str(tmp_path / "r"), recipe="fast")
-    assert not (tmp_path / "r").exists()
     with pytest.raises(SystemExit) as exit_:  # argparse: "argument --jobs: 0 is invalid"
         cli.main(["reproduce", "--jobs", "0", "--out", str(tmp_path / "x")])
     assert exit_.value.code == 2
@@ -327,15 +330,15 @@ def test_ray_executor_gives_the_local_executors_tables(tmp_path, monkeypatch):
             b["avg_reward"], rel=1e-4)
 
 
-def test_report_names_the_recipe_and_each_of_its_options():
-    from camappo.experiments.report import recipe_text
+def test_report_names_the_configuration_and_each_of_its_options():
+    from camappo.configs import CONFIGS
+    from camappo.experiments.report import config_text
 
-    text = recipe_text("road-lanes-fast")
-    assert "`road-lanes-fast`" in text
-    assert all(f"--hp {o}" in text for o in ppo.RECIPES["road-lanes-fast"])
-    assert "--hp update_epochs=2" in text and "--hp update_epochs=2" not in recipe_text(
-        "road-lanes")
-    assert recipe_text(None) == ""  # the paper's method: nothing to say
+    text = config_text("recommended")
+    assert "`recommended`" in text
+    named = CONFIGS["recommended"]
+    assert all(f"--hp {o}" in text for o in named.options + named.run)
+    assert config_text("paper") == config_text(None) == ""  # the paper's method: nothing to say
 
 
 def test_report_lists_the_ca_mappo_cells_below_the_bar():
@@ -532,31 +535,31 @@ def test_an_archived_copy_of_an_identical_run_reports_no_training_time(tmp_path)
 
 
 def test_a_method_option_makes_another_learner_in_summary_and_tables(tmp_path):
-    # a distilled MAPPO run is not averaged with plain MAPPO runs, nor shown beside the paper
+    # a regularised MAPPO run is not averaged with plain MAPPO runs, nor shown beside the paper
     from camappo.experiments.report import table
     from camappo.experiments.summary import cells, rows_of
 
     rows = []
     for name, distill, success in (("plain_s0", 0, 0.8), ("plain_s1", 0, 0.6),
-                                   ("dis_s0", 60000, 0.9)):
+                                   ("dis_s0", 0.1, 0.9)):
         run = tmp_path / name
         run.mkdir()
-        ppo = {"num_envs": 128} if name == "plain_s1" else {"distill_decisions": distill}
+        ppo = {"num_envs": 128} if name == "plain_s1" else {"smooth_coef": distill}
         train = {"algo": "mappo", "k_target": None, "seed": int(name[-1]), "ppo": ppo}
         (run / "config.json").write_text(json.dumps({"train": train}))
         evaluation = {"k": 5.0, "policy": "sample", "results": {"ideal": {
             "episodes": 10, "success_rate": success, "avg_speed": 20.0, "avg_reward": 1.0,
             "collision_rate": 1 - success, "episode_length": 100.0}}}
         rows += rows_of(str(run), evaluation)
-    assert [r["variant"] for r in rows] == ["", "", "distill_decisions=60000"]
+    assert [r["variant"] for r in rows] == ["", "", "smooth_coef=0.1"]
     by_variant = {c["variant"]: c for c in cells(rows)}
-    assert set(by_variant) == {"", "distill_decisions=60000"}
+    assert set(by_variant) == {"", "smooth_coef=0.1"}
     assert by_variant[""]["seeds"] == [0, 1] and by_variant[""]["success_rate"] == 0.7
-    assert by_variant["distill_decisions=60000"]["per_seed"]["success_rate"] == [0.9]
+    assert by_variant["smooth_coef=0.1"]["per_seed"]["success_rate"] == [0.9]
     paper = {"mappo": {"ideal": {"success_rate": 0.72}}}
     lines = table(rows, 5.0, [("mappo", None)], paper).splitlines()[2:]
     assert lines[0].startswith("| mappo | ideal | 2 | 0.70 ± ") and "(paper 0.72)" in lines[0]
-    assert lines[1] == ("| mappo, distill_decisions=60000 | ideal | 1 | 0.90 (—) | 20.00 (—) | "
+    assert lines[1] == ("| mappo, smooth_coef=0.1 | ideal | 1 | 0.90 (—) | 20.00 (—) | "
                         "1.00 (—) | 0.10 (—) |")
 
 
@@ -591,17 +594,17 @@ def test_learning_curves_keep_a_method_option_apart(tmp_path):
     from camappo.experiments.report import curves, plot_curves
 
     def trial(distill, seed, value):
-        ppo = {"distill_decisions": distill}
+        ppo = {"smooth_coef": distill}
         return {"conf": {"train": {"algo": "mappo", "k_target": None, "seed": seed,
                                    "ppo": ppo}},
                 "metrics": [{"env_steps": 8 * i, "episode_return": value} for i in (1, 2, 3)],
                 "sweep": False}
 
-    trials = [trial(0, 0, 1.0), trial(0, 1, 3.0), trial(60000, 0, 10.0)]
+    trials = [trial(0, 0, 1.0), trial(0, 1, 3.0), trial(0.1, 0, 10.0)]
     data = curves(trials, "episode_return")
-    assert set(data) == {("mappo", None), ("mappo, distill_decisions=60000", None)}
+    assert set(data) == {("mappo", None), ("mappo, smooth_coef=0.1", None)}
     assert data[("mappo", None)][1].mean() == 2.0
-    assert data[("mappo, distill_decisions=60000", None)][1].shape == (1, 3)
+    assert data[("mappo, smooth_coef=0.1", None)][1].shape == (1, 3)
     assert plot_curves(trials, "episode_return", "return", str(tmp_path / "c.png"), [None])
 
 

@@ -179,24 +179,6 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     assert cli.main(["render", out, "--out", str(tmp_path / "ep.avi")]) == 2
 
 
-def test_a_run_that_observes_which_vehicles_are_avs_loads_evaluates_and_is_named(tmp_path):
-    from camappo.experiments.evaluate import evaluate_run
-    from camappo.experiments.summary import rows_of
-    from camappo.scenario import Scenario
-
-    out = str(tmp_path / "av")
-    Run(cfg(algo="mappo", k_target=None), out, Scenario(obs_is_av=True), progress=False).train()
-    net, params, conf = load_policy(out)
-    assert conf["scenario"]["obs_is_av"] is True
-    # the standardiser holds 8 rows x 6 features; the is_av column of the ego row is always 1
-    mean = np.asarray(params["params"]["obs_mean"]).reshape(-1, 6)
-    assert mean[0, 5] == pytest.approx(1.0) and 0 <= mean[1:, 5].min() <= mean[1:, 5].max() < 1
-    evaluation = evaluate_run(out, 1.0, 3, scenarios=("ideal", "attack-first"))
-    rows = rows_of(out, evaluation)
-    assert {r["variant"] for r in rows} == {"obs_is_av=True"}
-    assert all(r["episodes"] == 3 for r in rows)
-
-
 def test_maacktr_uses_the_same_run_directory_checkpoints_and_evaluation(tmp_path):
     from camappo.algos.acktr import ACKTRConfig
     from camappo.experiments.train import config_from_args
@@ -345,32 +327,46 @@ def test_curriculum_settings_from_the_command_line():
         config_from_args("ca-mappo", 2.0, curriculum=["k0=3"])  # K0 above K_target
 
 
-def test_a_recipe_is_its_overrides_and_a_given_hp_wins(capsys):
-    from camappo.algos.ppo import RECIPES
+def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
+    from camappo.configs import CONFIGS
     from camappo.experiments.train import config_from_args
 
-    fast = config_from_args("ca-mappo", 5.0, recipe="road-lanes-fast").ppo
-    spelled = config_from_args("ca-mappo", 5.0, overrides=RECIPES["road-lanes-fast"]).ppo
-    assert fast == spelled
-    assert (fast.obs_stack, fast.lane_features, fast.lane_by_road, fast.update_epochs,
-            fast.collision_weight, fast.headway_weight, fast.merge_weight) == \
-        (4, True, True, 2, 2000, 12, 16)
-    assert config_from_args("mappo", None, recipe="road-lanes").ppo.update_epochs == 4
-    mine = config_from_args("mappo", None, overrides=["update_epochs=3", "obs_stack=2"],
-                            recipe="road-lanes-fast").ppo
-    assert (mine.update_epochs, mine.obs_stack, mine.lane_features) == (3, 2, True)
-    with pytest.raises(ScenarioError, match="recipe='fast' is invalid: allowed road-lanes, "
-                                            "road-lanes-fast"):
-        config_from_args("mappo", None, recipe="fast")
+    rec = config_from_args("ca-mappo", 5.0, config="recommended")
+    spelled = config_from_args("ca-mappo", 5.0, overrides=CONFIGS["recommended"].options
+                               + CONFIGS["recommended"].run)
+    assert rec == spelled
+    p = rec.ppo
+    assert (p.obs_stack, p.lane_features, p.lane_by_road, p.update_epochs, p.hidden,
+            p.learning_rate, p.collision_weight, p.headway_weight, p.merge_weight,
+            p.ent_coef_final, p.ent_anneal_frac) == \
+        (4, True, True, 2, (64, 64), 0.001, 2000, 12, 16, -0.01, 0.6)
+    # the run's options land on the run, not on the learner
+    assert (rec.select_every, rec.select_min_speed, rec.select_score) == (20, 22, "worst")
+    assert config_from_args("ca-mappo", 5.0, config="paper") == config_from_args("ca-mappo", 5.0)
+    mine = config_from_args("mappo", None, overrides=["update_epochs=3", "select_every=5"],
+                            config="recommended")
+    assert (mine.ppo.update_epochs, mine.select_every, mine.ppo.lane_features) == (3, 5, True)
+    with pytest.raises(ScenarioError, match="config='fast' is invalid: allowed recommended, "
+                                            "paper, defence"):
+        config_from_args("mappo", None, config="fast")
     with pytest.raises(ScenarioError, match="invalid for algo='maacktr'"):
-        config_from_args("maacktr", None, recipe="road-lanes")
-    # the command line lists every recipe in its help and refuses others by name
+        config_from_args("maacktr", None, config="recommended")
+    with pytest.raises(ScenarioError, match="nonsense=...: unknown PPOConfig field.*select_every"):
+        config_from_args("mappo", None, overrides=["nonsense=1"])
+    # the command line lists every configuration in its help, refuses others by name, and
+    # takes nothing beside the defence's own definition
     with pytest.raises(SystemExit):
         cli.main(["train", "--help"])
     helptext = " ".join(capsys.readouterr().out.split())
-    assert all(name in helptext for name in RECIPES)
-    assert cli.main(["train", "--algo", "mappo", "--recipe", "fast", "--out", "x"]) != 0
-    assert "recipe='fast' is invalid" in capsys.readouterr().err
+    assert all(name in helptext for name in CONFIGS)
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--config", "fast", "--out", "x"])
+    assert "invalid choice: 'fast'" in capsys.readouterr().err
+    assert cli.main(["train", "--config", "defence", "--algo", "mappo", "--out", "x"]) == 2
+    assert "--algo is invalid with --config defence" in capsys.readouterr().err
+    assert cli.main(["train", "--out", "x"]) == 2
+    assert "pass --config NAME (recommended, paper, defence) or --algo" in \
+        capsys.readouterr().err
 
 
 def test_config_json_records_the_curriculum_in_force():
@@ -385,68 +381,33 @@ def test_config_json_records_the_curriculum_in_force():
     assert TrainConfig(algo="ad-mappo", k_target=3.0).to_dict()["curriculum"] is None
 
 
-def test_the_late_speed_phase_trains_with_its_weight_from_its_first_update_on(tmp_path):
-    from camappo.algos.actor_critic import training_scenario
-    from camappo.scenario import Scenario
-
-    # 3 updates; the late phase from round(0.4 * 3) = 1 on, the speed weight 1 -> 3
-    c = cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(
-        TINY, total_env_steps=4 * 16 * 3, speed_weight_late=3.0, late_frac=0.4))
-    first, late_cfg = c.ppo.late_phase()
-    assert first == 1 and late_cfg.speed_weight_late is None
-    assert training_scenario(late_cfg, Scenario()).w_speed == 3.0
-    assert training_scenario(c.ppo, Scenario()).w_speed == 1.0
-    assert late_cfg.learning_rate == c.ppo.learning_rate and late_cfg.num_updates == 3
-    run = Run(c, str(tmp_path / "run"), progress=False)
-    calls = []
-
-    def recorded(name, fn):
-        def call(runner, sc):
-            calls.append((name, int(runner.update)))
-            return fn(runner, sc)
-        return call
-
-    run._update = recorded("early", run._update)
-    run._late = (run._late[0], recorded("late", run._late[1]))
-    run.train()
-    assert calls == [("early", 0), ("late", 1), ("late", 2)]
-
-
 @pytest.mark.parametrize("kw, algo, message", [
-    (dict(late_frac=1.0, speed_weight_late=2.0), "mappo", "late_frac=1.0 is invalid"),
-    (dict(late_frac=0.5), "mappo", "late_frac=0.5 is invalid without speed_weight_late"),
-    (dict(speed_weight_late=-1.0), "mappo", "speed_weight_late=-1.0 is invalid"),
-    (dict(speed_weight_late=2.0), "atla", "speed_weight_late=2.0 is invalid for algo='atla'"),
-    (dict(select_from=0.7), "mappo", "select_from, select_episodes, select_min_speed and "
-     "select_score are invalid without"),
     (dict(select_min_speed=22.0), "mappo", "select_score are invalid without select_every"),
     (dict(select_score="worst"), "mappo", "select_score are invalid without select_every"),
     (dict(select_every=2, select_score="min"), "mappo",
      "select_score='min' is invalid: allowed mean, worst"),
     (dict(select_every=2, select_min_speed=-1.0), "mappo", "select_min_speed=-1.0 is invalid"),
     (dict(select_every=2, select_min_speed=True), "mappo", "select_min_speed=True is invalid"),
-    (dict(select_every=2, select_from=1.0), "mappo", "select_from=1.0 is invalid"),
     (dict(select_every=-1), "mappo", "select_every=-1 is invalid"),
-    (dict(select_every=2, select_episodes=0), "mappo", "select_episodes=0 is invalid"),
     (dict(select_every=2), "atla", "select_every=2 is invalid for algo='atla'"),
-    (dict(average_from=1.0), "mappo", "average_from=1.0 is invalid"),
-    (dict(average_from=True), "mappo", "average_from=True is invalid"),
-    (dict(average_from=0.5), "atla", "average_from=0.5 is invalid for algo='atla'"),
+    (dict(select_every=2), "maacktr", "select_every=2 is invalid for algo='maacktr'"),
 ])
-def test_the_late_speed_phase_selection_and_averaging_refuse_what_they_cannot_do(kw, algo,
-                                                                                 message):
+def test_checkpoint_selection_refuses_what_it_cannot_do(kw, algo, message):
     with pytest.raises(ScenarioError, match=message):
         extra = dict(k_target=5.0, victim="somewhere") if algo == "atla" else dict(k_target=None)
-        cfg(algo=algo, ppo=dataclasses.replace(TINY, **kw), **extra)
+        cfg(algo=algo, ppo=TINY, **extra, **kw)
 
 
-def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_it(tmp_path):
+def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_it(
+        tmp_path, monkeypatch):
     from flax import serialization
 
+    from camappo.experiments import train
+
     # 6 updates, validations at updates 4 and 6 (after 0.5 of training, every 2), 2 episodes
-    sel = dataclasses.replace(TINY, total_env_steps=4 * 16 * 6, select_every=2,
-                              select_from=0.5, select_episodes=2)
-    c = cfg(algo="mappo", k_target=None, ppo=sel)
+    monkeypatch.setattr(train, "SELECT_EPISODES", 2)
+    sel = dataclasses.replace(TINY, total_env_steps=4 * 16 * 6)
+    c = cfg(algo="mappo", k_target=None, ppo=sel, select_every=2)
     out = str(tmp_path / "run")
     run = Run(c, out, progress=False)
     scores = iter([[0.5, 0.75], [0.25, 0.5]])  # update 4 validates best, update 6 worse
@@ -465,9 +426,8 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
                                                                    [22.0, 19.0]]
     from camappo.experiments.summary import variant_of
 
-    # a selected policy is another learner's row in the summaries; the default share is not named
-    assert variant_of(json.load(open(f"{out}/config.json"))["train"]) == \
-        "select_every=2, select_episodes=2"
+    # a selected policy is another learner's row in the summaries
+    assert variant_of(json.load(open(f"{out}/config.json"))["train"]) == "select_every=2"
     chosen = json.load(open(f"{out}/selection.json"))
     assert chosen["update"] == 4 and chosen["score"] == pytest.approx(0.625)
     as_bytes = lambda p: serialization.to_bytes(p)  # noqa: E731
@@ -482,8 +442,8 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert chosen["min_speed"] == 0.0 and chosen["reaches_min_speed"]
     # with a speed floor of 20.5 m/s the slower update 4 (mean 20.0) ranks after update 6
     # (mean 20.5), however much more it succeeds
-    floor = Run(cfg(algo="mappo", k_target=None,
-                    ppo=dataclasses.replace(sel, select_min_speed=20.5)),
+    floor = Run(cfg(algo="mappo", k_target=None, ppo=sel, select_every=2,
+                    select_min_speed=20.5),
                 str(tmp_path / "floor"), progress=False)
     stand_in = iter([{"success": [0.5, 0.75], "avg_speed": [21.0, 19.0]},
                      {"success": [0.25, 0.5], "avg_speed": [22.0, 19.0]}])
@@ -493,7 +453,7 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert (chosen["update"], chosen["reaches_min_speed"]) == (6, True)
     assert chosen["score"] == pytest.approx(0.375)
     # validations every 4 updates of 6: at update 4, and after the last (it always competes)
-    spaced = Run(cfg(algo="mappo", k_target=None, ppo=dataclasses.replace(sel, select_every=4)),
+    spaced = Run(cfg(algo="mappo", k_target=None, ppo=sel, select_every=4),
                  str(tmp_path / "spaced"), progress=False)
     assert [d for d in range(1, 7) if spaced._selects_at(d)] == [4, 6]
     # without the stand-in the validation plays the same episodes each time: the chosen
@@ -503,8 +463,7 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert a == b and all(2 * v == int(2 * v) for v in a["success"])
     assert all(0.0 < v < 40.0 for v in a["avg_speed"])  # m/s, below the kinematic clip
     # the last weights are evaluated beside the kept ones, into their own file: the numbers of
-    # a run whose kept policy they are; a run without averaging has no average to evaluate.
-    # Two updates apart, this tiny run's policies drive alike: the last is made a sharp one
+    # a run whose kept policy they are. Two updates apart, this tiny run's policies drive alike: the last is made a sharp one
     import shutil
 
     from camappo.experiments.evaluate import evaluate_run
@@ -520,9 +479,13 @@ def test_checkpoint_selection_keeps_the_best_validated_policy_and_resumes_with_i
     assert not Path(f"{out}/eval_k1_sample.json").exists()
     assert last == evaluate_run(str(twin), 1.0, 4, scenarios=("ideal",))["results"]
     assert last != evaluate_run(out, 1.0, 4, scenarios=("ideal",))["results"]
-    assert cli.main(["evaluate", out, "--weights", "average", "--episodes", "2"]) == 2
-    with pytest.raises(ScenarioError, match="no policy_average.msgpack .* allowed: kept, last"):
+    with pytest.raises(ScenarioError, match="weights='average' is invalid: allowed kept, last"):
         load_policy(out, "average")
+    plain = Run(cfg(algo="mappo", k_target=None, ppo=TINY), str(tmp_path / "plain"),
+                progress=False)
+    plain.train()
+    with pytest.raises(ScenarioError, match="has no policy_last.msgpack .* allowed: kept"):
+        load_policy(str(tmp_path / "plain"), "last")
     with pytest.raises(ScenarioError, match="weights='last' is invalid with attack='learned'"):
         evaluate_run(out, 1.0, 2, weights="last", attack="learned", scenarios=("attack-first",))
     # the highway-env backend plays the same weights
@@ -558,38 +521,3 @@ def test_selection_ranks_by_the_speed_floor_first_then_by_the_success_score():
     assert selection_rank(even, 22.0, "worst") > selection_rank(lopsided, 22.0, "worst")
 
 
-def test_weight_averaging_keeps_the_mean_of_the_late_parameters_across_a_resume(tmp_path):
-    from flax import serialization
-
-    # 6 updates, the mean over updates 4, 5, 6 (after 0.5 of training); checkpoints every 2
-    avg = dataclasses.replace(TINY, total_env_steps=4 * 16 * 6, average_from=0.5)
-    c = cfg(algo="mappo", k_target=None, ppo=avg)
-    whole = str(tmp_path / "whole")
-    run = Run(c, whole, progress=False)
-    real_update, after = run._update, []
-
-    def recorded(runner, sc):
-        runner, metrics = real_update(runner, sc)
-        after.append(jax.device_get(runner.params))
-        return runner, metrics
-
-    run._update = recorded
-    run.train()
-    read = lambda path: serialization.msgpack_restore(open(path, "rb").read())  # noqa: E731
-    mean = jax.tree_util.tree_map(lambda *p: np.mean(p, axis=0), *after[3:])
-    stored = read(f"{whole}/policy_average.msgpack")
-    for got, want in zip(jax.tree_util.tree_leaves(stored), jax.tree_util.tree_leaves(mean)):
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-    # without selection the average is the run's policy; the last one is kept beside it
-    assert open(f"{whole}/policy.msgpack", "rb").read() == \
-        open(f"{whole}/policy_average.msgpack", "rb").read()
-    assert open(f"{whole}/policy_last.msgpack", "rb").read() == serialization.to_bytes(after[-1])
-    # killed in update 6 (its checkpoint of update 4 holds one averaged update): the resumed
-    # run averages the same three updates
-    cut = str(tmp_path / "cut")
-    run = Run(c, cut, progress=False)
-    train_until_killed(run, 6)
-    Run(c, cut, resume=True, progress=False).train()
-    for got, want in zip(jax.tree_util.tree_leaves(read(f"{cut}/policy_average.msgpack")),
-                         jax.tree_util.tree_leaves(stored)):
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)

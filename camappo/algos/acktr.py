@@ -77,19 +77,15 @@ class ACKTRConfig(RolloutConfig):
         require_ints(self, ("burnin_steps",), minimum=0)
         positive(self, ("learning_rate", "kl_clip", "damping", "vf_fisher_coef"))
         positive(self, ("ent_coef", "vf_coef"), allow_zero=True)
-        if self.central_critic:
-            raise ScenarioError("central_critic=True is invalid for maacktr: its K-FAC batch is "
-                                "one AV decision per row (use the PPO family)")
         if self.obs_norm:
             raise ScenarioError("obs_norm=True is invalid for maacktr: K-FAC registers only the "
                                 "dense layers (use the PPO family)")
         if self.value_norm:
             raise ScenarioError("value_norm=True is invalid for maacktr: K-FAC registers only "
                                 "the dense layers (use the PPO family)")
-        for name in ("lane_features", "critic_lane_features"):
-            if getattr(self, name):
-                raise ScenarioError(f"{name}=True is invalid for maacktr: a method option of "
-                                    "the PPO family")
+        if self.lane_features:
+            raise ScenarioError("lane_features=True is invalid for maacktr: a method option of "
+                                "the PPO family")
         for name in ("momentum", "curvature_ema"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:

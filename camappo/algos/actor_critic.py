@@ -5,8 +5,7 @@ parameter update; the actor-critic they train, the way they collect experience f
 auto-resetting fast environment and the advantages they compute are defined once, here.
 
 - ``ActorCritic``: one actor and one critic shared by all AVs (parameter sharing), each AV acting
-  on its own observation [N, 5] (decentralised execution). With ``central_critic`` the critic sees
-  the observations of every AV slot of the episode (centralised training), the actor never does.
+  on its own observation [N, 5] (decentralised execution; the critic reads the same input).
 - ``make_rollout``: ``num_steps`` decisions of ``num_envs`` environments under ``lax.scan``, with
   action masks on the logits, rewards scaled for learning only, the bootstrap value of the final
   observation at truncations (time limits) but not at collisions, and GAE (Eq. 12).
@@ -37,16 +36,13 @@ class RolloutConfig:
     total_env_steps: int = 2_000_000
     """Training budget in environment decisions (all environments together)."""
     gamma: float = 0.99
-    """Discount factor per decision (5 a second: a horizon of ~20 s). 0.995 on
-    ``road-lanes-fast`` lost 0.01-0.07 success on both seeds tried (results/probes/fast_learner)."""
+    """Discount factor per decision (5 a second: a horizon of ~20 s)."""
     gae_lambda: float = 0.95
     """GAE lambda (Eq. 12); 1 gives Monte-Carlo / n-step returns."""
     reward_scale: float = 20.0
     """Rewards are divided by this for learning only (MARL_CAVs); reports stay unscaled."""
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of the actor and of the critic."""
-    central_critic: bool = False
-    """Critic on the observations of all AVs of the episode (the paper's default is False)."""
     obs_norm: bool = False
     """Standardise the networks' input feature by feature with the running mean and variance of
     the present AVs' observations seen in training (updated after each update from its rollout,
@@ -55,37 +51,17 @@ class RolloutConfig:
     """Weight of the collision term (Eq. 2) in the reward the learner trains on; None keeps the
     scenario's ``w_collision`` (200, MARL_CAVs'). A decision of this project (the paper gives no
     weights): with 200 a collision costs about as much as 30 decisions of tailgating under the
-    headway term, and the learned AVs ran into slower leaders; 1000 lifted MAPPO's noise-free
-    success from 0.84 to 0.93 (docs/experiments.md, 2026-12-16). Evaluations always score with
-    the scenario's weights, so reported rewards stay comparable."""
+    headway term, and the learned AVs ran into slower leaders (docs/experiments.md).
+    Evaluations always score with the scenario's weights, so reported rewards stay comparable."""
     merge_weight: float | None = None
     """Weight of the merging cost (Eq. 5) in the reward the learner trains on; None keeps the
-    scenario's ``w_merge`` (4, MARL_CAVs'). Like ``collision_weight`` a weight the paper does
-    not give; evaluations score with the scenario's weights."""
-    lane_change_weight: float | None = None
-    """Weight of the lane-change cost (Eq. 6) in the reward the learner trains on; None keeps
-    the scenario's ``w_lane_change`` (1). Meant to make needless lane changes (a third of the
-    default's crashes happen during one) too dear to sample; measured, it loses: ramp AVs put
-    their merge off (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a weight the paper
-    does not give; evaluations score with the scenario's."""
+    scenario's ``w_merge`` (4, MARL_CAVs'). A method option: a dearer merge makes ramp AVs merge
+    instead of driving into the end of the merge lane; evaluations score with the scenario's."""
     headway_weight: float | None = None
     """Weight of the headway cost (Eq. 4) in the reward the learner trains on; None keeps the
-    scenario's ``w_headway`` (4, MARL_CAVs'). Meant for the crashes the best policies keep: an
-    AV running into the HDV ahead in its lane (a ramp AV at 27-30 m/s closing on an 18 m/s
-    ramp HDV, an AV 1 m behind a slow HDV). Measured at 12 with the entropy-cost recipe (2
-    seeds): success within a seed's spread, 0.8-1.4 m/s slower; with ``lane_features`` too it
-    spends their extra speed on safety (docs/experiments.md, 2026-12-21). Like
-    ``merge_weight`` a weight the paper does not give; evaluations score with the scenario's."""
-    speed_weight: float | None = None
-    """Weight of the speed reward (Eq. 3) in the reward the learner trains on; None keeps the
-    scenario's ``w_speed`` (1, MARL_CAVs'). Against a collision weight of 1000-2000 the gain of
-    a whole episode at 25 m/s instead of 20 (100 decisions x 0.25) is worth 1.25-2.5 % of a
-    collision, and the learned AVs hover near 21 m/s where a planner on the true state holds
-    25-27. Measured on
-    the road-lane recipe (seed 0): 2 and 4 drove 23.2 and 24.5 m/s at 0.927 and 0.859 sampled
-    success, against 20.9 m/s at 0.966 with 1: speed bought with safety along the same
-    trade-off (docs/experiments.md, 2026-12-21). Like ``merge_weight`` a weight the paper does
-    not give; evaluations score with the scenario's."""
+    scenario's ``w_headway`` (4, MARL_CAVs'). A method option aimed at the crashes the best
+    policies keep (an AV running into the vehicle ahead in its lane); evaluations score with the
+    scenario's."""
     value_norm: bool = False
     """The critic predicts standardised returns: its output is scaled back with the running
     mean and variance of the value targets (updated from each rollout before the epochs, stored
@@ -96,12 +72,6 @@ class RolloutConfig:
     stacked along the rows ([A, obs_stack * N, 5]); the older frames of a fresh episode repeat
     its first observation. 1 is the paper's memoryless policy; more lets the policy average the
     noise that an attack draws afresh at every decision (a method option, off by default)."""
-    obs_stride: int = 1
-    """Decisions between the stacked observations: with ``obs_stack`` S and stride D the networks
-    read the observations 0, D, .., (S - 1) D decisions old, so S frames span (S - 1) D + 1
-    decisions (the ``window`` each policy remembers) at the cost of S (a method option; 1 reads
-    the last S decisions)."""
-
     lane_features: bool = False
     """Besides each observation's rows, the networks read per lane (the ego's and its two
     neighbours) the observed vehicle nearest ahead and the one nearest behind: whether there is
@@ -110,63 +80,29 @@ class RolloutConfig:
     which come nearest first whatever their lane, so the network need not learn which row is
     the leader. Computed from the observation the policy receives (attacked or not); a method
     option, off by default."""
-    critic_lane_features: bool = False
-    """The critic alone reads ``lane_neighbours`` (as ``lane_features`` gives them to both): a
-    sharper value estimate to learn from, while the actor, the only network that acts (and that
-    an attack reaches at evaluation), keeps the paper's input. In training the critic reads the
-    observation the AV receives, noisy where the AV is attacked. Exclusive with
-    ``lane_features``; a method option, off by default."""
-
     lane_by_road: bool = False
-    """With ``lane_features`` or ``critic_lane_features``: a row's lane is the road's lane whose
-    centre line passes nearest to the row's absolute position (the ego row's absolute x, y plus
-    the row's offsets, on the scenario's road), and its lane offset that lane's index
-    minus the ego's, instead of its relative y over the lane width, rounded. On the ramp's curve
-    (x 220-320 m, 6.5 m down) relative y reads a ramp vehicle 40 m ahead as one lane over.
-    Measured (3 seeds): the same noise-free success, 0.81-0.87 instead of 0.64-0.79 under the
-    paper's noise on one AV (docs/experiments.md, 2026-12-21). A method option, off by
-    default."""
-
-    lane_frames: int | None = None
-    """With ``lane_features`` or ``critic_lane_features`` and ``obs_stack`` S > 1: the
-    networks read the lane features of the newest ``lane_frames`` frames only (24 inputs each),
-    not of all S; None reads all S. The older frames' rows stay in the input; a frame's lane
-    features already hold its closing speeds, so the older frames' may add little for their 24
-    inputs each (measured, one seed: within a seed's spread, docs/experiments.md, 2026-12-21;
-    a method option)."""
+    """With ``lane_features``: a row's lane is the road's lane whose centre line passes nearest
+    to the row's absolute position (the ego row's absolute x, y plus the row's offsets, on the
+    scenario's road), and its lane offset that lane's index minus the ego's, instead of its
+    relative y over the lane width, rounded. On the ramp's curve (x 220-320 m, 6.5 m down)
+    relative y reads a ramp vehicle 40 m ahead as one lane over, and noise on y moves rows
+    between lanes (docs/experiments.md). A method option, off by default."""
 
     def __post_init__(self) -> None:
-        require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack",
-                            "obs_stride"))
-        if self.lane_frames is not None:
-            if not (self.lane_features or self.critic_lane_features):
-                raise ScenarioError(f"lane_frames={self.lane_frames!r} is invalid without "
-                                    "lane_features=True or critic_lane_features=True")
-            if (not isinstance(self.lane_frames, int) or isinstance(self.lane_frames, bool)
-                    or not 1 <= self.lane_frames <= self.obs_stack):
-                raise ScenarioError(f"lane_frames={self.lane_frames!r} is invalid: allowed an "
-                                    f"integer from 1 to obs_stack={self.obs_stack}, or None")
-        if self.obs_stride > 1 and self.obs_stack == 1:
-            raise ScenarioError(f"obs_stride={self.obs_stride} is invalid with obs_stack=1: "
-                                "allowed 1 (a stride needs at least two stacked observations)")
+        require_ints(self, ("num_envs", "num_steps", "total_env_steps", "obs_stack"))
         for name in ("gamma", "gae_lambda"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ScenarioError(f"{name}={value!r} is invalid: must be in [0, 1]")
         positive(self, ("reward_scale",))
-        for name in ("central_critic", "obs_norm", "value_norm", "lane_features",
-                     "critic_lane_features", "lane_by_road"):
+        for name in ("obs_norm", "value_norm", "lane_features", "lane_by_road"):
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r} is invalid: must be True or "
                                     "False")
-        if self.lane_features and self.critic_lane_features:
-            raise ScenarioError("critic_lane_features=True is invalid with lane_features=True: "
-                                "the critic reads them already (choose one)")
-        if self.lane_by_road and not (self.lane_features or self.critic_lane_features):
-            raise ScenarioError("lane_by_road=True is invalid without lane_features=True or "
-                                "critic_lane_features=True: it sets how their lanes are found")
-        for name in ("collision_weight", "merge_weight", "lane_change_weight", "headway_weight",
-                     "speed_weight"):
+        if self.lane_by_road and not self.lane_features:
+            raise ScenarioError("lane_by_road=True is invalid without lane_features=True: it "
+                                "sets how their lanes are found")
+        for name in ("collision_weight", "merge_weight", "headway_weight"):
             if getattr(self, name) is not None:
                 positive(self, (name,), allow_zero=True)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
@@ -175,7 +111,7 @@ class RolloutConfig:
     @property
     def window(self) -> int:
         """Observations each policy keeps: the oldest it reads is ``window`` - 1 decisions old."""
-        return memory_window(self.obs_stack, self.obs_stride)
+        return self.obs_stack
 
     @property
     def steps_per_update(self) -> int:
@@ -218,26 +154,17 @@ OBS_NORM_CLIP = 10.0  # standardised inputs are clipped to +-10 (CleanRL / gymna
 
 class ActorCritic(nn.Module):
     """Actor logits [.., A, 5] and critic values [.., A] from the AVs' observations [.., A, N, 5]
-    (with ``obs_stack`` S > 1 the policy's memory of its last ``window`` observations,
-    [.., A, window * N, 5]: ``advance_stack``, of which it reads every ``obs_stride``-th).
-
-    The actor reads each AV's own rows; the critic too, unless ``central_critic``, when every AV's
-    value also sees the (flattened) observations of all A slots, its own first. ``lane_features``
-    adds each frame's ``lane_neighbours`` to both inputs, ``critic_lane_features`` to the
-    critic's only.
+    (with ``obs_stack`` S > 1 the policy's memory of its last S observations, [.., A, S * N, 5]:
+    ``advance_stack``). Both networks read each AV's own rows (the paper's decentralised critic);
+    ``lane_features`` adds each frame's ``lane_neighbours`` to both inputs.
     """
 
     hidden: tuple[int, ...]
-    central_critic: bool = False
     obs_norm: bool = False
     value_norm: bool = False
     obs_stack: int = 1
-    obs_stride: int = 1
     lane_features: bool = False
-    critic_lane_features: bool = False
     lane_by_road: bool = False
-    lane_frames: int | None = None
-    """The newest frames whose lane features the networks read; None all ``obs_stack``."""
     obs_range: tuple[float, ...] = Scenario.obs_range
     """The scenario's normalisation (x, y, vx, vy) and lane width, for ``lane_features``."""
     lane_width: float = Scenario.lane_width
@@ -246,31 +173,27 @@ class ActorCritic(nn.Module):
 
     @property
     def window(self) -> int:
-        return memory_window(self.obs_stack, self.obs_stride)
+        return self.obs_stack
 
     def inputs(self, obs):
-        """[.., A, S * N * 5] the rows the networks read of the policy input [.., A, window * N,
-        5] (the frames it reads), flattened: what ``obs_norm`` standardises."""
-        obs = frames_read(obs, self.obs_stack, self.obs_stride)
+        """[.., A, S * N * 5] the policy input [.., A, S * N, 5] flattened: what ``obs_norm``
+        standardises."""
         return obs.reshape(obs.shape[:-2] + (-1,))
 
     def lanes(self, obs):
-        """[.., A, F * 24] the ``lane_neighbours`` of each of the newest F = ``lane_frames`` (None:
-        all S) frames read (``lane_features``), oldest first. They join the
-        input after the standardisation: they are scaled already, and a rare one (a closing
-        rate that is 0 in most states) standardised by its tiny variance would turn noise in
-        the rows into inputs of many standard deviations."""
-        obs = frames_read(obs, self.obs_stack, self.obs_stride)
+        """[.., A, S * 24] the ``lane_neighbours`` of each of the S frames (``lane_features``),
+        oldest first. They join the input after the standardisation: they are scaled already,
+        and a rare one (a closing rate that is 0 in most states) standardised by its tiny
+        variance would turn noise in the rows into inputs of many standard deviations."""
         frames = obs.reshape(obs.shape[:-2] + (self.obs_stack, -1, obs.shape[-1]))
-        frames = frames[..., self.obs_stack - (self.lane_frames or self.obs_stack):, :, :]
         lanes = lane_neighbours(frames, self.obs_range, self.lane_width,
-                                self.lane_by_road, self.road)  # [.., A, F, 24]
+                                self.lane_by_road, self.road)  # [.., A, S, 24]
         return lanes.reshape(lanes.shape[:-2] + (-1,))
 
     @property
     def reads_lanes(self) -> bool:
-        """Whether an input of either network is ``lanes``."""
-        return self.lane_features or self.critic_lane_features
+        """Whether the networks' input includes ``lanes``."""
+        return self.lane_features
 
     @nn.compact
     def __call__(self, obs, lanes=None):
@@ -291,15 +214,7 @@ class ActorCritic(nn.Module):
         if self.lane_features:
             own = jnp.concatenate([own, lanes], axis=-1)
         logits = MLP(self.hidden, N_ACTIONS, 0.01, name="actor")(own)
-        critic_own = jnp.concatenate([own, lanes], axis=-1) \
-            if self.critic_lane_features else own
-        critic_in = critic_own  # the central critic reads every AV's instead
-        if self.central_critic:
-            n = own.shape[-2]
-            # Row i: AV i's rows, then the others' in slot order (rolled so "self" comes first).
-            rolled = jnp.stack([jnp.roll(critic_own, -i, axis=-2) for i in range(n)], axis=-3)
-            critic_in = rolled.reshape(rolled.shape[:-2] + (-1,))
-        value = MLP(self.hidden, 1, 1.0, name="critic")(critic_in)[..., 0]
+        value = MLP(self.hidden, 1, 1.0, name="critic")(own)[..., 0]
         if self.value_norm:  # the head predicts standardised returns; scale them back
             mean = self.param("ret_mean", nn.initializers.zeros, ())
             var = self.param("ret_var", nn.initializers.ones, ())
@@ -313,10 +228,8 @@ def make_network(cfg: RolloutConfig, scenario: Scenario | None = None) -> ActorC
     """The actor-critic of ``cfg`` for observations of ``scenario`` (its normalisation and lane
     width matter with ``lane_features`` only; None: the default scenario's)."""
     sc = Scenario() if scenario is None else scenario
-    return ActorCritic(tuple(cfg.hidden), bool(cfg.central_critic), bool(cfg.obs_norm),
-                       bool(cfg.value_norm), int(cfg.obs_stack), int(cfg.obs_stride),
-                       bool(cfg.lane_features), bool(cfg.critic_lane_features),
-                       bool(cfg.lane_by_road), cfg.lane_frames,
+    return ActorCritic(tuple(cfg.hidden), bool(cfg.obs_norm), bool(cfg.value_norm),
+                       int(cfg.obs_stack), bool(cfg.lane_features), bool(cfg.lane_by_road),
                        tuple(float(v) for v in sc.obs_range), float(sc.lane_width),
                        road_shape(sc))
 
@@ -382,26 +295,6 @@ def lane_neighbours(rows, obs_range, lane_width: float, by_road: bool = False,
             inv_ttc = jnp.minimum(jnp.maximum(closing, 0.0) / jnp.maximum(gap, 1.0), MAX_INV_TTC)
             out += [found.astype(rows.dtype), gap / x_range, closing / vx_range, inv_ttc]
     return jnp.stack(out, axis=-1)
-
-
-def memory_window(obs_stack: int, obs_stride: int) -> int:
-    """Observations a policy that reads ``obs_stack`` of them ``obs_stride`` decisions apart
-    keeps: (S - 1) D + 1."""
-    return (obs_stack - 1) * obs_stride + 1
-
-
-def frames_read(memory, obs_stack: int, obs_stride: int):
-    """The observations a network reads from its memory [.., A, window * N, 5] (oldest first):
-    every ``obs_stride``-th, newest included, [.., A, obs_stack * N, 5]."""
-    if obs_stride == 1:
-        return memory
-    window = memory_window(obs_stack, obs_stride)
-    if memory.shape[-2] % window:  # shapes are static: this fails at trace time
-        raise ValueError(f"a policy input of {memory.shape[-2]} rows is not a memory of {window} "
-                         f"observations (obs_stack={obs_stack}, obs_stride={obs_stride})")
-    n = memory.shape[-2] // window
-    frames = memory.reshape(memory.shape[:-2] + (window, n, memory.shape[-1]))
-    return frames[..., ::obs_stride, :, :].reshape(memory.shape[:-2] + (obs_stack * n, -1))
 
 
 def stacked(obs, frames: int):
@@ -545,12 +438,10 @@ class Rollout(NamedTuple):
 
 def training_scenario(cfg: RolloutConfig, scenario: Scenario) -> Scenario:
     """The scenario the learner collects experience in: ``scenario`` with the learner's
-    collision, speed, headway, merging and lane-change weights, where it sets them."""
+    collision, headway and merging weights, where it sets them."""
     weights = {field: float(w) for field, w in (("w_collision", cfg.collision_weight),
-                                                 ("w_speed", cfg.speed_weight),
                                                  ("w_headway", cfg.headway_weight),
-                                                 ("w_merge", cfg.merge_weight),
-                                                 ("w_lane_change", cfg.lane_change_weight))
+                                                 ("w_merge", cfg.merge_weight))
                if w is not None}
     return scenario.replace(**weights) if weights else scenario
 

@@ -18,9 +18,8 @@ checkpoints, policy.msgpack; resumable); ``camappo evaluate RUN_DIR --attack lea
 ATLA-style hardening (Zhang et al. 2021, "Robust Reinforcement Learning on State Observations
 with Learned Optimal Adversary"; ``make_atla_update``, ``camappo train --algo atla --victim
 RUN_DIR``): a trained policy goes on learning while a director learns against it. Each update
-is one PPO update of a director (fresh, or with ``--director`` a trained adversary's, e.g. the
-one ``camappo attack`` trained against the policy before this round) against the current
-policy, then one PPO update of the policy on experience in which the attacked AVs see the
+is one PPO update of a director (fresh at the round's start) against the current policy,
+then one PPO update of the policy on experience in which the attacked AVs see the
 director's perturbations (``rollout_under``). The policy keeps its network (memory included);
 the hardened run is a run directory like any other, to be attacked afresh (``camappo
 attack``) to measure it. Mixed hardening (an option beyond ATLA; ``--population``,
@@ -179,8 +178,7 @@ def goals(key, director_net: ActorCritic, params, population, who, clean, mask):
 
 
 def rollout_under(director_net: ActorCritic, director_init, population=None,
-                  population_share: float = 0.0, gaussian_share: float = 0.0,
-                  gaussian_every_av: bool = False):
+                  population_share: float = 0.0, gaussian_share: float = 0.0):
     """``rollout_of`` for ``ppo.make_update``: the AVs' experience while the attacked AVs see
     the learned attack of a director whose runner (``RunnerState`` of its own PPO) travels in
     ``RunnerState.memory`` with the clean physical rows, the fresh flags and each
@@ -193,9 +191,8 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
     ``population``: the parameters of P frozen directors stacked on a leading axis (or None):
     an episode is attacked by one of them with probability ``population_share`` (so the policy
     keeps resisting the adversaries of earlier rounds), by the paper's Gaussian noise at the
-    same K with probability ``gaussian_share``, by the learning director otherwise. The
-    Gaussian episodes perturb the attacked AVs, or every AV with ``gaussian_every_av`` (the
-    directors keep the training target: one straight AV, say, while the noise falls on all)."""
+    same K with probability ``gaussian_share`` (on the same attacked AVs), by the learning
+    director otherwise."""
     n_pop = 0 if population is None else jax.tree_util.tree_leaves(population)[0].shape[0]
     if population_share and not n_pop:
         raise ValueError("population_share > 0 needs a population")
@@ -240,8 +237,7 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
                 obs = pushed_stack(sc, k_pgd, net, r.params, rows, attacked, r.mask, goal,
                                    r.obs, fresh)
                 if gaussian_share:
-                    noisy = noisy_stack(sc, jax.random.fold_in(k_pgd, 1), rows,
-                                        r.agent if gaussian_every_av else attacked,
+                    noisy = noisy_stack(sc, jax.random.fold_in(k_pgd, 1), rows, attacked,
                                         r.obs, fresh)  # PGD ran there too: per-environment
                     obs = jnp.where((who == n_pop + 1)[:, None, None, None], noisy, obs)
                 logits, value = net.apply(r.params, obs)
@@ -279,34 +275,25 @@ def director_config(cfg: ppo.PPOConfig) -> ppo.PPOConfig:
                          total_env_steps=cfg.num_updates * cfg.steps_per_update)
 
 
-def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params,
-                     director_params=None, population=None, population_share: float = 0.0,
-                     gaussian_share: float = 0.0, gaussian_every_av: bool = False):
+def make_atla_update(cfg: ppo.PPOConfig, env_params: Scenario, start_params, population=None,
+                     population_share: float = 0.0, gaussian_share: float = 0.0):
     """``ppo.make_update``'s (network, optimizer, init, update) for hardening the policy
     ``start_params`` (a network of ``cfg``): each update is one director update against the
     current policy, then one update of the policy under the director's attack. The director
-    starts fresh, or from ``director_params`` (a trained adversary's, of ``director_config``'s
-    network; a fresh optimizer state). ``population``, ``population_share``, ``gaussian_share``,
-    ``gaussian_every_av``: the mixed hardening of ``rollout_under`` (frozen directors of ``director_config``'s network).
+    starts fresh. ``population``, ``population_share``, ``gaussian_share``: the mixed hardening
+    of ``rollout_under`` (frozen directors of ``director_config``'s network).
     ``env_params``: the training scenario (its attack target and K set the director's box and
     whom it attacks). The director's runner lives in the policy runner's memory, so the
     checkpoints of the run hold both and resume both."""
     dcfg = director_config(cfg)
     victim_net = make_network(cfg, env_params)
     director_net = make_network(dcfg, env_params)
-    _, d_tx, d_fresh, d_update = ppo.make_update(dcfg, env_params,
+    _, _, d_init, d_update = ppo.make_update(dcfg, env_params,
                                                  rollout_against(victim_net, start_params))
-
-    def d_init(key):
-        runner = d_fresh(key)
-        if director_params is None:
-            return runner
-        return runner._replace(params=director_params, opt_state=d_tx.init(director_params))
 
     net, tx, v_init, v_update = ppo.make_update(cfg, env_params,
                                                 rollout_under(director_net, d_init, population,
-                                                              population_share, gaussian_share,
-                                                              gaussian_every_av))
+                                                              population_share, gaussian_share))
 
     def init(key):
         runner = v_init(key)  # fresh network: replaced by the policy being hardened

@@ -1,8 +1,8 @@
 """MAPPO (Section 4.1.1), the learner of MAPPO, Ad-MAPPO and CA-MAPPO, in one file.
 
 One actor and one critic shared by all AVs (parameter sharing), each AV acting on its own
-observation (decentralised execution; the critic also sees only the AV's observation, the paper's
-default, or with ``central_critic`` all AVs' observations). PPO's clipped objective (Eq. 10), the
+observation (decentralised execution; the critic also sees only the AV's observation, the
+paper's default). PPO's clipped objective (Eq. 10), the
 Huber critic loss (Eq. 11), GAE (Eq. 12), an entropy bonus, Adam, several epochs of minibatches
 per rollout. Action masks are applied to the logits, absent AV slots are masked out of every loss,
 rewards are scaled for learning only, and the value bootstraps through truncation (the time
@@ -32,7 +32,6 @@ from camappo.algos.actor_critic import (
     gae, log_prob, make_network, make_rollout, masked_logits, normalised, policy_fn, positive,
     stacked, standardised_value, update_obs_stats, update_return_stats, weighted_mean,
 )
-from camappo.recipes import RECIPES
 from camappo.scenario import Scenario, ScenarioError, require_ints
 from camappo.sim import attack
 from camappo.sim.observation import feature_scale, normalise
@@ -41,42 +40,29 @@ from camappo.sim.observation import feature_scale, normalise
 # ---------------------------------------------------------------------------------------------
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
-_LATE_FRAC = 0.6  # the default share of training before the late speed phase
-_SELECT_FROM, _SELECT_EPISODES = 0.5, 256  # checkpoint selection's defaults (select_every)
-# PPOConfig.select_score: how a validation's two success rates (sampled, greedy) make its score
-SELECT_SCORES = {"mean": np.mean, "worst": np.min}
-
-
 @dataclasses.dataclass(frozen=True)
 class PPOConfig(RolloutConfig):
-    """PPO's hyperparameters (the rollout fields are documented on RolloutConfig)."""
+    """PPO's hyperparameters (the rollout fields are documented on RolloutConfig). The defaults
+    are the paper's method as this project trains it (``camappo.configs``: ``paper``); the
+    measurements behind them are in docs/experiments.md."""
 
     num_envs: int = 128
     """Environments stepped in parallel (vmapped)."""
     num_steps: int = 64
     """Decisions per environment per rollout (8,192 decisions per update with num_envs)."""
     total_env_steps: int = 3_200_000
-    """Training budget in environment decisions: under 10 minutes on one CPU core (MAPPO
-    ~520 s pinned to one core, two runs side by side). 4M gave 0.942 against 0.925 success
-    (one seed, within the seeds' spread) but 615-740 s (docs/experiments.md, 2026-12-16 night)."""
+    """Training budget in environment decisions: a run within 10 minutes on 2 CPU cores."""
     hidden: tuple[int, ...] = (128, 128)
-    """Hidden layer widths of the actor and of the critic. 64 x 64 trains 1.6x faster on 2
-    cores and is as good for MAPPO, but CA-MAPPO loses ~0.06 success with it
-    (docs/experiments.md, "Hyperparameters"), so the default stays 128 x 128."""
+    """Hidden layer widths of the actor and of the critic."""
     obs_norm: bool = True
-    """Standardise the networks' input with running statistics (RolloutConfig.obs_norm). On by
-    default: relative speeds reach the network divided by 80 m/s, and with standardised inputs
-    CA-MAPPO K_target 5 keeps 0.83 / 0.78 / 0.72 success where it kept 0.72 / 0.70 / 0.64 without
-    (docs/experiments.md, "Standardised network inputs"). MAACKTR keeps False (K-FAC
-    registers dense layers)."""
+    """Standardise the networks' input with running statistics (RolloutConfig.obs_norm): relative
+    speeds reach the network divided by 80 m/s, too small to learn from otherwise. MAACKTR keeps
+    False (K-FAC registers dense layers only)."""
     value_norm: bool = True
     """The critic learns standardised returns (RolloutConfig.value_norm, Yu et al. 2022's
-    ValueNorm). On by default: over three seeds MAPPO's noise-free success rose from 0.930 to
-    0.942 sampled and 0.950 greedy, and 0.05-0.07 under attack (docs/experiments.md,
-    2026-12-16 evening). MAACKTR keeps False (K-FAC registers dense layers only)."""
+    ValueNorm). MAACKTR keeps False (K-FAC registers dense layers only)."""
     learning_rate: float = 5e-4
-    """Adam step size (at the start; see anneal_lr). 1e-3 on ``road-lanes-fast`` (seed 0):
-    1.7 m/s faster for 0.02-0.03 less success (results/probes/fast_learner)."""
+    """Adam step size (at the start; see anneal_lr)."""
     anneal_lr: bool = True
     """Decay the learning rate linearly to 0 over training."""
     clip_eps: float = 0.2
@@ -88,8 +74,7 @@ class PPOConfig(RolloutConfig):
     explore early, then let the policy sharpen (0.03 throughout leaves it dithering). A
     negative value turns the bonus into an entropy cost once the schedule crosses 0, which
     pushes the policy towards decisive actions, so that sampling it acts as the argmax does
-    (-0.01 with ent_anneal_frac 0.6: +0.04-0.06 sampled success under attack, docs/usage.md;
-    the default 0 only stops rewarding entropy)."""
+    (the default 0 only stops rewarding entropy)."""
     ent_anneal_frac: float = 1.0
     """Share of training over which the entropy weight falls from ent_coef to ent_coef_final;
     it stays there for the rest (1: the whole run). Below 1 the policy has the last part of
@@ -101,9 +86,7 @@ class PPOConfig(RolloutConfig):
     max_grad_norm: float = 0.5
     """Global gradient-norm clip."""
     update_epochs: int = 4
-    """Passes over each rollout. 2 costs the defaults 0.11-0.13 success (docs/experiments.md,
-    2026-12-16); on the ``road-lanes`` recipe it keeps the success and drives 1.4 m/s slower in
-    about half the time (``road-lanes-fast``, 3 seeds, 2026-12-21)."""
+    """Passes over each rollout."""
     num_minibatches: int = 4
     """Minibatches per pass (the rollout is split over environments)."""
     smooth_coef: float = 0.0
@@ -115,98 +98,10 @@ class PPOConfig(RolloutConfig):
     the whole stack, as the mad attack does at evaluation."""
     smooth_k: float = 5.0
     """Noise intensity K of the box of the smoothness regulariser (eps = K sigma per feature)."""
-    distill_decisions: int = 0
-    """Planner distillation before PPO (an option, 0 = off as in the paper): the actor is first
-    trained by DAgger on this many decisions labelled with the planner's value of each first
-    action (``camappo.algos.distill``, its other settings DistillConfig's defaults), then PPO
-    trains on from it for ``total_env_steps``. With 60,000, in twice the training time
-    (results/distill): CA-MAPPO K_target 5 0.95 / 0.88 / 0.64 success (ideal / attack-first /
-    attack-second, +0.06 / +0.04 / -0.13) at 22.4 m/s, trained against either straight 0.93 /
-    0.87 / 0.83 (+0.05 / +0.02 / +0.06) but 0.28 with every AV attacked (-0.16); MAPPO 0.89
-    (-0.04) at 24.4 m/s, 0.24 under attack. Off by default: it changes the paper's method and
-    helps unevenly. With ``obs_stack`` the student reads its stack of observations."""
-
-    speed_weight_late: float | None = None
-    """Eq. 3's weight in the training reward from ``late_frac`` of training on (an option, None
-    = one weight throughout as in the paper): the AVs learn to merge at ``speed_weight`` (or
-    the scenario's 1), then are asked for speed. The second phase is a second compiled update,
-    its compilation inside the run's time. Like ``speed_weight`` a training weight only;
-    evaluations score with the scenario's. Measured on ``road-lanes-fast``
-    (results/probes/speed_schedule): 1 -> 2 lost 0.05 / 0.11 success (sampled / greedy); 2 -> 1
-    over 3 seeds +1.2 m/s for -0.007 / -0.012, along the frontier of speed and success."""
-    late_frac: float = _LATE_FRAC
-    """Share of the updates after which ``speed_weight_late`` applies (0 < late_frac < 1)."""
-
-    select_every: int = 0
-    """Checkpoint selection (an option, 0 = off: the run keeps its last policy, as in the
-    paper): from ``select_from`` of the updates on, every ``select_every`` updates and after
-    the last one the policy plays ``select_episodes`` validation episodes with sampled and
-    again with greedy actions in the scenario it trains in at that moment, and
-    ``policy.msgpack`` is the policy of the best validation (score: ``select_score`` of the
-    two success rates; a tie keeps the later). The
-    validation episodes are the same at every validation, so that policies are compared on
-    the same traffic, and their keys come from the training stream, never the evaluation's.
-    The last policy is kept beside it (``policy_last.msgpack``); the validations run inside
-    the run's time."""
-    select_from: float = _SELECT_FROM
-    """Share of the updates after which ``select_every``'s validations start (0 <= . < 1)."""
-    select_episodes: int = _SELECT_EPISODES
-    """Episodes per action choice of each validation of ``select_every``."""
-    select_min_speed: float = 0.0
-    """Speed floor of checkpoint selection, m/s (0 = none): a validation whose mean speed (of
-    its sampled and greedy episodes) is below it ranks after every one that reaches it, so the
-    run keeps the most successful of the checkpoints that drive at least this fast, and the
-    most successful of all only when none does. Success and speed trade against each other
-    late in training (docs/experiments.md); the floor says which speed a user asks for."""
-    select_score: str = "mean"
-    """How a validation's two success rates (sampled, greedy) make its score: ``mean`` (their
-    mean) or ``worst`` (the lower of the two: the kept policy must be safe whichever way its
-    actions are chosen; a checkpoint that is safe only when sampled ranks low)."""
-    average_from: float | None = None
-    """Weight averaging (an option, None = off, as in the paper): from this share of the updates
-    on, the run keeps the mean of the parameters after each update (every update's weight
-    equal, as stochastic weight averaging does) and writes it as ``policy_average.msgpack``;
-    that average is the run's ``policy.msgpack`` unless ``select_every`` chooses one, and the
-    last policy is kept as ``policy_last.msgpack``. The input and return statistics of
-    ``obs_norm`` / ``value_norm`` are averaged with the weights."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         require_ints(self, ("update_epochs", "num_minibatches"))
-        if self.speed_weight_late is not None:
-            positive(self, ("speed_weight_late",), allow_zero=True)
-        if not (isinstance(self.late_frac, (int, float)) and 0.0 < self.late_frac < 1.0):
-            raise ScenarioError(f"late_frac={self.late_frac!r} is invalid: allowed 0 < late_frac "
-                                "< 1 (a share of training)")
-        if self.speed_weight_late is None and self.late_frac != _LATE_FRAC:
-            raise ScenarioError(f"late_frac={self.late_frac!r} is invalid without "
-                                "speed_weight_late: it says when that weight applies; allowed "
-                                "0.6 (the default) or a speed_weight_late")
-        require_ints(self, ("distill_decisions", "select_every"), minimum=0)
-        require_ints(self, ("select_episodes",))
-        if not (isinstance(self.select_from, (int, float)) and 0.0 <= self.select_from < 1.0):
-            raise ScenarioError(f"select_from={self.select_from!r} is invalid: allowed 0 <= "
-                                "select_from < 1 (a share of training)")
-        avg = self.average_from
-        if avg is not None and not (isinstance(avg, (int, float)) and not isinstance(avg, bool)
-                                    and 0.0 <= avg < 1.0):
-            raise ScenarioError(f"average_from={avg!r} is invalid: allowed 0 <= average_from "
-                                "< 1 (a share of training) or None (off)")
-        floor = self.select_min_speed
-        if not (isinstance(floor, (int, float)) and not isinstance(floor, bool)
-                and math.isfinite(floor) and floor >= 0.0):
-            raise ScenarioError(f"select_min_speed={floor!r} is invalid: allowed a speed in m/s "
-                                ">= 0 (0: no floor)")
-        if self.select_score not in SELECT_SCORES:
-            raise ScenarioError(f"select_score={self.select_score!r} is invalid: allowed "
-                                f"{', '.join(SELECT_SCORES)}")
-        if not self.select_every and (self.select_from != _SELECT_FROM
-                                      or self.select_episodes != _SELECT_EPISODES
-                                      or self.select_min_speed or self.select_score != "mean"):
-            raise ScenarioError("select_from, select_episodes, select_min_speed and select_score "
-                                "are invalid without select_every: they set checkpoint "
-                                f"selection; allowed their defaults ({_SELECT_FROM}, "
-                                f"{_SELECT_EPISODES}, 0, mean) or a select_every > 0")
         if self.num_envs % self.num_minibatches:
             raise ScenarioError(
                 f"num_minibatches={self.num_minibatches} is invalid: must divide "
@@ -224,16 +119,6 @@ class PPOConfig(RolloutConfig):
             raise ScenarioError(f"ent_anneal_frac={self.ent_anneal_frac!r} is invalid: allowed "
                                 "0 < ent_anneal_frac <= 1 (a share of training)")
 
-    def late_phase(self) -> tuple[int, "PPOConfig"] | None:
-        """(the first update of the late phase, the configuration it trains with), or None
-        without ``speed_weight_late``. The two configurations differ in the speed weight only,
-        so that the schedules of the step size and the entropy run on across the switch."""
-        if self.speed_weight_late is None:
-            return None
-        start = min(max(round(self.late_frac * self.num_updates), 1), self.num_updates)
-        return start, dataclasses.replace(self, speed_weight=self.speed_weight_late,
-                                          speed_weight_late=None, late_frac=_LATE_FRAC)
-
     def entropy_weight(self, update):
         """The entropy bonus weight at ``update`` (0-based) of ``num_updates``."""
         if self.ent_coef_final is None:
@@ -241,17 +126,6 @@ class PPOConfig(RolloutConfig):
         span = max(self.ent_anneal_frac * (self.num_updates - 1), 1.0)
         frac = jnp.minimum(update / span, 1.0)
         return self.ent_coef + frac * (self.ent_coef_final - self.ent_coef)
-
-
-def recipe_options(name: str, allow_none: bool = False) -> tuple[str, ...]:
-    """The FIELD=VALUE overrides of the recipe ``name``; with ``allow_none`` the name "none"
-    (the paper's method) has none. An unknown name fails, naming the allowed ones."""
-    if allow_none and name == "none":
-        return ()
-    if name not in RECIPES:
-        allowed = ("none",) * allow_none + tuple(RECIPES)
-        raise ScenarioError(f"recipe={name!r} is invalid: allowed {', '.join(allowed)}")
-    return RECIPES[name]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -184,8 +184,7 @@ def physical_rows(state: EnvState, seen, params: Scenario):
     if seen is None:
         seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
     vx, vy = tr.speed * jnp.cos(tr.heading), tr.speed * jnp.sin(tr.heading)
-    return observation.kinematic_rows(tr.x, tr.y, vx, vy, tr.present, seen,
-                                      params.max_avs if params.obs_is_av else None)
+    return observation.kinematic_rows(tr.x, tr.y, vx, vy, tr.present, seen)
 
 
 def observation_of(key, state: EnvState, seen, params: Scenario):

@@ -306,8 +306,7 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     if overrides:
         base = base.with_overrides(**overrides)
     evaluator = run_evaluator(net, episodes, base.horizon)
-    single = None if net.central_critic else run_evaluator(net, episodes, base.horizon,
-                                                           single_target=True)
+    single = run_evaluator(net, episodes, base.horizon, single_target=True)
     inputs = evaluator_input(params, policy)
     if attack == "learned":  # each target has its own adversary; nobody attacks "ideal"
         for name in todo:
@@ -318,8 +317,8 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
                 continue
             director, d_params, _ = load_adversary(run_dir, target, k, policy)
             run = run_evaluator(net, episodes, base.horizon, director=director)
-            one = None if net.central_critic else run_evaluator(
-                net, episodes, base.horizon, single_target=True, director=director)
+            one = run_evaluator(net, episodes, base.horizon, single_target=True,
+                                director=director)
             out["results"].update(evaluate_scenarios(
                 run, evaluator_input(params, policy, d_params), base, k, seed, (name,), attack,
                 one))

@@ -183,7 +183,7 @@ def curves(trials, metric: str):
         label = tr["algo"]
         if tr["k_target"] is not None:
             label += trained_against(tr.get("train_attack"))
-        variant = variant_of(tr, t["conf"].get("scenario"))
+        variant = variant_of(tr)
         label += f", {variant}" if variant else ""
         out[(label, tr["k_target"])].append(
             (np.array([m["env_steps"] for m in t["metrics"]]),
@@ -357,15 +357,17 @@ def robustness_check(rows, threshold: float = ROBUST_SUCCESS) -> list[str]:
                    "`results/`; `benchmarks/diagnose_crashes.py` shows where a run crashes).", ""]
 
 
-def recipe_text(recipe: str | None) -> str:
-    """" The PPO family trained with the recipe ..." for a preset's line ("" without one)."""
-    if not recipe:
-        return ""
-    from camappo.algos.ppo import RECIPES
+def config_text(name: str | None) -> str:
+    """" The PPO family trained with the configuration ..." for a preset's line ("" for the
+    paper's method)."""
+    from camappo.configs import CONFIGS
 
-    options = " ".join(f"--hp {o}" for o in RECIPES.get(recipe, ()))
-    return (f" The PPO family trained with the recipe `{recipe}` (`{options}`: options beyond "
-            "the paper's method and training reward; MAACKTR has none).")
+    named = CONFIGS.get(name or "paper")
+    if named is None or not (named.options or named.run):
+        return ""
+    options = " ".join(f"--hp {o}" for o in named.options + named.run)
+    return (f" The PPO family trained with the options of the configuration `{name}` "
+            f"(`{options}`: beyond the paper's method and training reward; MAACKTR has none).")
 
 
 def curriculum_lines(trials) -> list[str]:
@@ -382,7 +384,7 @@ def curriculum_lines(trials) -> list[str]:
         k0 = (c.get("curriculum") or {}).get("k0", t["metrics"][0]["k"])
         reached = next((m["env_steps"] for m in t["metrics"] if m["k"] >= c["k_target"]), None)
         groups[(c["k_target"], c.get("train_attack", PAPER_TRAIN_ATTACK),
-                variant_of(c, t["conf"].get("scenario")))].append(
+                variant_of(c))].append(
             (k0, reached, t["metrics"][-1]["env_steps"]))
     if not groups:
         return []
@@ -543,7 +545,7 @@ def report(out: str, progress: bool = True) -> str:
                   f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
                   f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "
                   f"disjoint from training's), {preset['ppo_steps']:,} env steps (PPO family), "
-                  f"{preset['acktr_steps']:,} (MAACKTR)." + recipe_text(preset.get("recipe")),
+                  f"{preset['acktr_steps']:,} (MAACKTR)." + config_text(preset.get("config")),
                   ""]
     lines += [CELLS + (" The planner row (`camappo plan`, one evaluation stream, Wilson "
                        "intervals) is the ceiling: it acts on the true state, so the attacks do "

@@ -82,6 +82,9 @@ class Preset:
     attack_targets: tuple[str, ...] = ()
     """Test scenarios of the robustness table (attack-first, attack-second, attack-random,
     attack-all); the Gaussian attack is evaluated in them too."""
+    learned_targets: tuple[str, ...] | None = None
+    """The scenarios of ``attack_targets`` in which the learned attack is evaluated (one
+    adversary trained per run, target and action choice); None: all of them."""
     adversary_steps: int = 300_000
     """Training budget (env decisions) of each learned adversary, one per run, attacked target
     and K, where ``attacks`` has "learned" (~70-130 s each on one core)."""
@@ -97,24 +100,23 @@ class Preset:
     """Override of the learners' num_envs (small budgets need small rollouts)."""
     num_steps: int | None = None
     """Override of the learners' num_steps."""
-    recipe: str | None = None
-    """Named bundle of method options (``ppo.RECIPES``, ``camappo train --recipe``) that the
-    PPO-family learners train with; MAACKTR takes none. None: the paper's method."""
+    config: str = "paper"
+    """The named configuration (``camappo.configs``) whose method and run options the
+    PPO-family learners train with; MAACKTR takes none. "paper": the paper's method."""
 
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
-    # What results/ holds: the hardest level only, the PPO family on the narrow road-lane recipe
-    # (checkpoint selection with a speed floor; 3.8M env steps: 453-518 s a run on 2 cores,
-    # up to 1.2x that on a slow hour, BENCHMARKS.md). Ad- and
-    # CA-MAPPO train against either straight (does the curriculum help?), CA-MAPPO also against
-    # the paper's first straight alone.
+    # What results/ holds: the hardest level only, the PPO family on the recommended
+    # configuration's options and budget (a run within 10 minutes on 2 cores, BENCHMARKS.md).
+    # Ad- and CA-MAPPO train against either straight (does the curriculum help?), CA-MAPPO also
+    # against the paper's first straight alone.
     "results": Preset("results", seeds=(0, 1, 2),
                       algos=("mappo", "maacktr", "ad-mappo", "ca-mappo"),
                       train_attacks=("either-straight", PAPER_TRAIN_ATTACK),
                       variant_algos=("ca-mappo",),
                       k_targets=(5.0,), eval_ks=(5.0,), obs_sweep=(), ppo_steps=3_800_000,
-                      recipe="road-lanes-narrow"),
+                      config="recommended"),
     # Does the curriculum help at K_target 3? Ad- and CA-MAPPO tested at K = 3 (Table 4's
     # setting); K_target 5 is the results preset's.
     "curriculum": Preset("curriculum", seeds=(0, 1, 2), algos=("ad-mappo", "ca-mappo"),
@@ -125,6 +127,14 @@ PRESETS = {
                          attacks=("uniform", "mad", "critic", "learned"),
                          attack_targets=("attack-first", "attack-second", "attack-random",
                                          "attack-all")),
+    # The defence (camappo.configs.DEFENCE), every round of it, under the robustness table's
+    # attacks at K = 5 with sampled and greedy actions; its learned adversaries (1M steps, one
+    # per seed and action choice) attack the second straight, the defence's weakest target.
+    "defence": Preset("defence", seeds=(0, 1, 2), algos=("defence",), k_targets=(5.0,),
+                      eval_ks=(5.0,), obs_sweep=(), mpc_plans=0,
+                      attacks=("uniform", "mad", "critic", "learned"),
+                      attack_targets=("attack-first", "attack-second", "attack-all"),
+                      learned_targets=("attack-second",), adversary_steps=1_000_000),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64,
                     mpc_plans=32, mpc_horizon=6),
@@ -157,7 +167,7 @@ def grid(preset: Preset) -> list[Trial]:
     for level, k in enumerate(sorted(preset.k_targets, reverse=True)):
         for seed in preset.seeds:
             for algo in preset.algos:
-                if algo in ("mappo", "maacktr"):
+                if algo in ("mappo", "maacktr", "defence"):
                     if level == 0:
                         trials.append(Trial(algo, None, seed))
                 else:
@@ -172,15 +182,19 @@ def grid(preset: Preset) -> list[Trial]:
     return trials
 
 
-def train_config(trial: Trial, preset: Preset):
-    from camappo.experiments.train import PPO_FAMILY, config_from_args
+def train_config(trial: Trial, preset: Preset, run_dir: str):
+    """The TrainConfig of a trial trained into ``run_dir`` (the defence: its last round's)."""
+    from camappo.configs import DEFENCE
+    from camappo.experiments.train import PPO_FAMILY, config_from_args, defence_config
 
+    if trial.algo == "defence":
+        return defence_config(trial.seed, len(DEFENCE.rounds), run_dir)
     steps = preset.acktr_steps if trial.algo == "maacktr" else preset.ppo_steps
     if trial.sweep:
         steps = preset.sweep_steps
-    recipe = preset.recipe if trial.algo in PPO_FAMILY else None
+    config = preset.config if trial.algo in PPO_FAMILY else None
     return config_from_args(trial.algo, trial.k_target, trial.seed, steps,
-                            _rollout_overrides(preset), trial.train_attack, recipe=recipe)
+                            _rollout_overrides(preset), trial.train_attack, config=config)
 
 
 def _rollout_overrides(preset: Preset) -> list[str]:
@@ -196,28 +210,32 @@ def trial_scenario(trial: Trial):
 
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and evaluate one trial; returns its done.json record."""
-    from camappo.experiments.evaluate import PAPER_SCENARIOS
-    from camappo.experiments.evaluate import evaluate_run
-    from camappo.experiments.train import Run
+    from camappo.experiments.evaluate import PAPER_SCENARIOS, evaluate_run
+    from camappo.experiments.train import Run, train_defence
 
     run_dir = os.path.join(root, "trials", trial.name)
     done_path = os.path.join(run_dir, "done.json")
     finished = os.path.exists(done_path)  # perhaps by another preset sharing the trial
     t0 = time.perf_counter()
     if not finished and not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
-        resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
-        Run(train_config(trial, preset), run_dir, trial_scenario(trial), resume=resume,
-            progress=progress).train()
+        if trial.algo == "defence":
+            train_defence(trial.seed, run_dir, trial_scenario(trial), progress)
+        else:
+            resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
+            Run(train_config(trial, preset, run_dir), run_dir, trial_scenario(trial),
+                resume=resume, progress=progress).train()
     for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
         for policy in preset.policies:
             evaluate_run(run_dir, k, preset.episodes, policy,
                          scenarios=PAPER_SCENARIOS + tuple(
                              s for s in preset.attack_targets if s not in PAPER_SCENARIOS))
             for attack in preset.attacks:
+                targets = preset.attack_targets
                 if attack == "learned":
+                    targets = _learned_targets(preset)
                     _train_adversaries(run_dir, k, preset, progress, policy)
                 evaluate_run(run_dir, k, preset.episodes, policy, attack=attack,
-                             scenarios=preset.attack_targets)
+                             scenarios=targets)
     if finished:
         with open(done_path) as f:
             return json.load(f)
@@ -236,7 +254,7 @@ def _train_adversaries(run_dir: str, k: float, preset: Preset, progress: bool,
     from camappo.experiments.rundir import adversary_dir
     from camappo.experiments.train import train_adversary
 
-    for name in preset.attack_targets:
+    for name in _learned_targets(preset):
         if TARGET_OF[name] == "none":  # nobody is attacked in "ideal"
             continue
         out = adversary_dir(run_dir, TARGET_OF[name], k, policy)
@@ -246,6 +264,10 @@ def _train_adversaries(run_dir: str, k: float, preset: Preset, progress: bool,
         train_adversary(run_dir, TARGET_OF[name], k, preset.adversary_steps,
                         overrides=_rollout_overrides(preset), resume=interrupted,
                         progress=progress, policy=policy)
+
+
+def _learned_targets(preset: Preset) -> tuple[str, ...]:
+    return preset.attack_targets if preset.learned_targets is None else preset.learned_targets
 
 
 def _unfinished(trials: list[Trial], root: str, preset: Preset) -> list[Trial]:
@@ -486,12 +508,10 @@ def planner_row(out: str, preset: Preset, progress: bool = True) -> None:
 
 def reproduce(preset_name: str, out: str, executor: str = "local",
               progress: bool = True, cpus_per_trial: int | None = None,
-              jobs: int = 1, eval_ks: tuple[float, ...] | None = None,
-              recipe: str | None = None) -> dict[str, Any]:
+              jobs: int = 1, eval_ks: tuple[float, ...] | None = None) -> dict[str, Any]:
     """Run (or resume) the preset's grid into ``out`` and write its report; ``jobs`` trials at a
     time with the local executor, each pinned to its share of the cores; ``eval_ks`` replaces
-    the preset's evaluation K, ``recipe`` its recipe ("none": the paper's method; preset.json
-    records what ran)."""
+    the preset's evaluation K (preset.json records what ran)."""
     if preset_name not in PRESETS:
         raise ScenarioError(f"preset={preset_name!r} is invalid: allowed {', '.join(PRESETS)}")
     if executor not in EXECUTORS:
@@ -507,17 +527,12 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
         if not ks or not all(math.isfinite(k) and k >= 0 for k in ks):
             raise ScenarioError(f"eval_ks={eval_ks!r} is invalid: one or more finite K >= 0")
         preset = dataclasses.replace(preset, eval_ks=ks)
-    if recipe is not None:
-        from camappo.algos.ppo import recipe_options
-
-        recipe_options(recipe, allow_none=True)  # fails for an unknown name, before any work
-        preset = dataclasses.replace(preset, recipe=None if recipe == "none" else recipe)
     trials = grid(preset)
     from camappo.experiments.train import require_same_config
 
     for trial in trials:  # before any work: a run of other settings must not be reused or resumed
         run_dir = os.path.join(out, "trials", trial.name)
-        config = train_config(trial, preset)  # (raises for an invalid recipe or option)
+        config = train_config(trial, preset, run_dir)  # (raises for an invalid option)
         if os.path.exists(os.path.join(run_dir, "config.json")):
             require_same_config(run_dir, config, trial_scenario(trial))
     os.makedirs(out, exist_ok=True)

@@ -28,12 +28,11 @@ class CheckpointError(RuntimeError):
 
 
 # the PPOConfig fields that shape the network: a hardened policy keeps its victim's
-NETWORK_FIELDS = ("hidden", "central_critic", "obs_norm", "value_norm", "obs_stack",
-                  "obs_stride", "lane_features", "critic_lane_features", "lane_by_road",
-                  "lane_frames")
+NETWORK_FIELDS = ("hidden", "obs_norm", "value_norm", "obs_stack", "lane_features",
+                  "lane_by_road")
 
 
-RUN_PATHS = ("victim", "director", "population")  # fields naming other run directories
+RUN_PATHS = ("victim", "population")  # fields naming other run directories
 
 
 def each_path(value, fn):
@@ -74,8 +73,8 @@ def network_fields(learner: dict[str, Any]) -> dict[str, Any]:
 
 def load_policy(run_dir: str, weights: str = "kept"):
     """(net, params, config dict) of a finished run's ``policy.msgpack``, or of the weights
-    ``WEIGHT_FILES`` names (``last``: written with ``select_every`` or ``average_from``;
-    ``average``: with ``average_from``)."""
+    ``WEIGHT_FILES`` names (``last``: written by runs with checkpoint selection,
+    ``select_every``)."""
     if weights not in WEIGHT_FILES:
         raise ScenarioError(f"weights={weights!r} is invalid: allowed "
                             f"{', '.join(WEIGHT_FILES)}")
@@ -91,8 +90,7 @@ def load_policy(run_dir: str, weights: str = "kept"):
         # the fields the network and its input shape depend on (a run's other fields may
         # predate the current Scenario)
         shape = Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
-                         lane_width=sc.get("lane_width", Scenario.lane_width),
-                         obs_is_av=sc.get("obs_is_av", False))
+                         lane_width=sc.get("lane_width", Scenario.lane_width))
         net = make_network(ppo.PPOConfig(**network_fields(learner)), shape)
         obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"],
                          shape.obs_shape[1]))
@@ -102,11 +100,11 @@ def load_policy(run_dir: str, weights: str = "kept"):
     path = os.path.join(run_dir, WEIGHT_FILES[weights])
     if not os.path.exists(path):
         if weights != "kept" and os.path.exists(os.path.join(run_dir, WEIGHT_FILES["kept"])):
-            options = "select_every or average_from" if weights == "last" else "average_from"
             allowed = [w for w, f in WEIGHT_FILES.items()
                        if os.path.exists(os.path.join(run_dir, f))]
             raise ScenarioError(f"weights={weights!r} is invalid for {run_dir!r}: it has no "
-                                f"{WEIGHT_FILES[weights]} (only runs with {options} write it); "
+                                f"{WEIGHT_FILES[weights]} (only runs with checkpoint selection, "
+                                "select_every, write it); "
                                 f"allowed: {', '.join(allowed)}")
         raise CheckpointError(f"{path} is missing: the run has not finished (resume it first)")
     try:
@@ -118,9 +116,8 @@ def load_policy(run_dir: str, weights: str = "kept"):
 
 
 # The weights a finished run keeps, by name: the policy it stands for (its last, or what
-# checkpoint selection or weight averaging chose) and, beside it, what those options set aside.
-WEIGHT_FILES = {"kept": "policy.msgpack", "last": "policy_last.msgpack",
-                "average": "policy_average.msgpack"}
+# checkpoint selection chose) and, beside it, the last update's where selection set it aside.
+WEIGHT_FILES = {"kept": "policy.msgpack", "last": "policy_last.msgpack"}
 
 
 def eval_path(run_dir: str, k: float, policy: str, attack: str = "gaussian",
@@ -154,8 +151,7 @@ def load_adversary(run_dir: str, target: str, k: float, policy: str = "sample"):
 
 def training_time(run_dir: str) -> dict[str, float]:
     """Wall time, env steps and env steps/s of a run (its last metrics line; a resumed run's
-    wall time counts its last invocation only); the wall time includes the planner
-    distillation before PPO, if the run had one (``distill.json``)."""
+    wall time goes on from its last logged line)."""
     last: dict[str, Any] = {}
     path = os.path.join(run_dir, "metrics.jsonl")
     if os.path.exists(path):
@@ -163,10 +159,5 @@ def training_time(run_dir: str) -> dict[str, float]:
             for line in f:
                 if line.strip():
                     last = json.loads(line)
-    wall = last.get("wall_s")
-    distilled = os.path.join(run_dir, "distill.json")
-    if wall is not None and os.path.exists(distilled):
-        with open(distilled) as f:
-            wall += json.load(f)["wall_s"]
-    return {"train_env_steps": last.get("env_steps"), "train_wall_s": wall,
+    return {"train_env_steps": last.get("env_steps"), "train_wall_s": last.get("wall_s"),
             "train_steps_per_s": last.get("steps_per_s")}

@@ -32,42 +32,31 @@ ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo", "atla")
 SCENARIO_ORDER = tuple(TEST_SCENARIOS)
 # The learner options that add to the paper's method (a training stage or a loss term), with
 # their "off" value: a run with one of them on is another learner (``variant``), never averaged
-# with, or compared to the paper beside, the runs without. obs_stack and obs_stride change the
-# policy's input.
-METHOD_OPTIONS = {"distill_decisions": 0, "smooth_coef": 0.0, "obs_stack": 1, "obs_stride": 1,
-                  "merge_weight": None, "lane_change_weight": None, "headway_weight": None,
-                  "speed_weight": None, "speed_weight_late": None, "late_frac": 0.6,
-                  "lane_features": False, "critic_lane_features": False,
-                  "lane_by_road": False, "lane_frames": None, "select_every": 0,
-                  "select_from": 0.5, "select_episodes": 256, "select_min_speed": 0.0,
-                  "select_score": "mean", "average_from": None}
+# with, or compared to the paper beside, the runs without. obs_stack and lane_features change
+# the policy's input.
+METHOD_OPTIONS = {"smooth_coef": 0.0, "obs_stack": 1, "merge_weight": None,
+                  "headway_weight": None, "lane_features": False, "lane_by_road": False}
+# The run's options (TrainConfig) that choose which weights it keeps: a run with one on is
+# another learner too.
+RUN_OPTIONS = {"select_every": 0, "select_min_speed": 0.0, "select_score": "mean"}
 
 
-# The scenario fields that change what the policy observes (options of the project, off as in
-# the paper): like METHOD_OPTIONS, a run with one on is another learner.
-OBSERVATION_OPTIONS = {"obs_is_av": False}
-
-
-def variant_of(train: dict[str, Any], scenario: dict[str, Any] | None = None) -> str:
-    """The method options a run's ``config.json`` ("train") turned on, as "field=value, ..."
-    ("" for the paper's learner; fields a config predates count as off), the observation
-    options of its ``scenario`` (OBSERVATION_OPTIONS), and a hardened run's ATLA round (and
-    whether its director started from a trained adversary)."""
+def variant_of(train: dict[str, Any]) -> str:
+    """The method and run options a run's ``config.json`` ("train") turned on, as
+    "field=value, ..." ("" for the paper's learner; fields a config predates count as off), and
+    a hardened run's ATLA round."""
     learner = train.get("acktr" if train.get("algo") == "maacktr" else "ppo") or {}
     options = [f"{name}={_shown(learner[name])}" for name, off in METHOD_OPTIONS.items()
                if learner.get(name, off) != off]
-    options += [f"{name}={_shown(scenario[name])}" for name, off in OBSERVATION_OPTIONS.items()
-                if (scenario or {}).get(name, off) != off]
+    options += [f"{name}={_shown(train[name])}" for name, off in RUN_OPTIONS.items()
+                if train.get(name, off) != off]
     if train.get("algo") == "atla":  # a second round is another learner than the first
         options.append(f"hardening_round={train.get('hardening_round', 1)}")
-        if train.get("director") is not None:
-            options.append("director=trained")
         if train.get("population"):
             options.append(f"population={len(train['population'])}"
                            f"@{_shown(train.get('population_share', 0.0))}")
         if train.get("gaussian_share"):
-            options.append(f"gaussian_share={_shown(train['gaussian_share'])}"
-                           + (" on every AV" if train.get("gaussian_every_av") else ""))
+            options.append(f"gaussian_share={_shown(train['gaussian_share'])}")
     return ", ".join(options)
 
 
@@ -132,8 +121,6 @@ def shared_settings(runs: list[tuple[dict[str, Any], list[dict[str, Any]]]]) -> 
         said = {v.split("=")[0] for v in variant.split(", ")}  # already in the label
         if "population" in said:  # "population=N@P" names its share too
             said.add("population_share")
-        if "on every AV" in variant:  # "gaussian_share=G on every AV" names the option
-            said.add("gaussian_every_av")
         shared = {n: v for n, v in sorted(settings[0].items())
                   if n not in said and _canon(v) != _canon(default.get(n))
                   and all(_canon(s.get(n)) == _canon(v) for s in settings)}
@@ -161,7 +148,6 @@ def _settings(train: dict[str, Any]) -> dict[str, Any]:
     top.update(train)
     for name in ("seed", "ppo", "acktr", "curriculum", "victim", "scenario"):
         top.pop(name, None)
-    top["director"] = top.get("director") is not None  # seeded or not; the path is per seed
     top["population"] = len(top.get("population") or ())  # its paths are per seed too
     learner = dataclasses.asdict(ACKTRConfig() if acktr else PPOConfig())
     learner.update(train.get("acktr" if acktr else "ppo") or {})
@@ -184,7 +170,7 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
                "train_attack": (train.get("train_attack", PAPER_TRAIN_ATTACK)
                                 if train["k_target"] is not None else None),
-               "variant": variant_of(train, config.get("scenario")), "scenario": scenario,
+               "variant": variant_of(train), "scenario": scenario,
                "attack": evaluation.get("attack", "gaussian"),
                "target": TARGET_OF[scenario], "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
@@ -215,13 +201,13 @@ def cell(values, ref: float | None = None) -> str:
 
 def learner_label(algo: str, k_target: float | None, attack: str | None = None,
                   variant: str = "") -> str:
-    """A learner's name in tables: "ca-mappo (K_target 5), trained vs all, distill_decisions=60000"."""
+    """A learner's name in tables: "ca-mappo (K_target 5), trained vs all, obs_stack=4"."""
     return (algo if k_target is None else f"{algo} (K_target {k_target:g})") \
         + learner_suffix(attack, variant)
 
 
 def learner_suffix(attack: str | None = None, variant: str = "") -> str:
-    """What sets a learner apart from the paper's: ", trained vs all, distill_decisions=60000"."""
+    """What sets a learner apart from the paper's: ", trained vs all, obs_stack=4"."""
     return (f", trained{trained_against(attack)}" if trained_against(attack) else "") \
         + (f", {variant}" if variant else "")
 

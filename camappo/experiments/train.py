@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from camappo.algos import acktr, distill, ppo
+from camappo.algos import acktr, ppo
 from camappo.algos.actor_critic import RunnerState, make_network
 from camappo.algos.curriculum import Curriculum, CurriculumConfig, default_curriculum
 from camappo.experiments import evaluate as ev
@@ -53,13 +53,11 @@ NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
 
-# PPOConfig options that only the AVs' own learners have: (field, its "off" value, what it does)
-_AV_POLICY_OPTIONS = (
-    ("distill_decisions", 0, "planner distillation pre-trains the AVs' policy"),
-    ("speed_weight_late", None, "the late speed phase trains the AVs' policy"),
-    ("select_every", 0, "checkpoint selection keeps the best AV policy"),
-    ("average_from", None, "weight averaging keeps the mean AV policy"),
-)
+# Checkpoint selection (TrainConfig.select_every): validation episodes per action choice, and
+# the share of the updates after which the validations start.
+SELECT_EPISODES, SELECT_FROM = 256, 0.5
+# TrainConfig.select_score: how a validation's two success rates (sampled, greedy) make its score
+SELECT_SCORES = {"mean": np.mean, "worst": np.min}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,11 +101,6 @@ class TrainConfig:
     """The run directory of the policy an adversary attacks, or that atla hardens (algos
     adversary and atla only; atla starts from its policy.msgpack and keeps its network).
     ``config.json`` records it relative to the run directory, so results stay valid when moved."""
-    director: str | None = None
-    """atla only, an option (None: a fresh director, as in ATLA): the run directory of a learned
-    adversary (``camappo attack``'s ``VICTIM/adversary/<target>_k<K>``) whose director the
-    hardening's director starts from, so that the policy meets a strong adversary from its
-    first update. Recorded relative to the run directory, like ``victim``."""
     population: tuple[str, ...] = ()
     """atla only, an option beyond ATLA (mixed hardening): run directories of learned
     adversaries (e.g. those ``camappo attack`` trained against the earlier rounds) kept frozen;
@@ -123,13 +116,29 @@ class TrainConfig:
     """adversary only: how the frozen victim chooses its action while the adversary trains:
     ``sample`` (from its masked logits, as evaluations do by default) or ``greedy`` (the most
     likely action: the adversary for a greedy evaluation)."""
-    gaussian_every_av: bool = False
-    """atla only, an option beyond ATLA: the Gaussian episodes of ``gaussian_share`` perturb
-    every AV's observation instead of the training attack's target, while the directors keep
-    that target (e.g. one straight AV): one round hardens against both test conditions."""
     hardening_round: int = 0
     """atla only, derived from the victim when left 0: 1 for a hardened plain run, 1 + the
     victim's round for a hardened atla run (summaries never average two rounds)."""
+    select_every: int = 0
+    """Checkpoint selection, a run option (0 = off: the run keeps its last policy, as in the
+    paper): from half of the updates on, every ``select_every`` updates and after the last one
+    the policy plays 256 validation episodes with sampled and again with greedy actions in the
+    scenario it trains in at that moment, and ``policy.msgpack`` is the policy of the best
+    validation (``select_min_speed``, then ``select_score``; a tie keeps the later). The
+    validation episodes are the same at every validation, so that policies are compared on the
+    same traffic, and their keys come from the training stream, never the evaluation's. The
+    last policy is kept beside it (``policy_last.msgpack``); the validations run inside the
+    run's time. The PPO family only."""
+    select_min_speed: float = 0.0
+    """Speed floor of checkpoint selection, m/s (0 = none): a validation whose mean speed (of
+    its sampled and greedy episodes) is below it ranks after every one that reaches it, so the
+    run keeps the most successful of the checkpoints that drive at least this fast, and the
+    most successful of all only when none does. Success and speed trade against each other
+    late in training; the floor says which speed a user asks for."""
+    select_score: str = "mean"
+    """How a validation's two success rates (sampled, greedy) make its score: ``mean`` (their
+    mean) or ``worst`` (the lower of the two: the kept policy must be safe whichever way its
+    actions are chosen)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -151,20 +160,27 @@ class TrainConfig:
         if self.test_policy not in ("greedy", "sample"):
             raise ScenarioError(f"test_policy={self.test_policy!r} is invalid: allowed greedy, "
                                 "sample")
-        if self.algo in ("maacktr", "adversary", "atla"):
-            for name, off, what in _AV_POLICY_OPTIONS:
-                value = getattr(self.ppo, name)
-                if value != off:
-                    raise ScenarioError(f"{name}={value!r} is invalid for algo={self.algo!r}: "
-                                        f"{what} of mappo, ad-mappo and ca-mappo only; "
-                                        f"allowed {off!r}")
+        require_ints(self, ("select_every",), minimum=0)
+        if self.select_every and self.algo in ("maacktr", "adversary", "atla"):
+            raise ScenarioError(f"select_every={self.select_every!r} is invalid for algo="
+                                f"{self.algo!r}: checkpoint selection keeps the best AV policy "
+                                "of mappo, ad-mappo and ca-mappo only; allowed 0")
+        floor = self.select_min_speed
+        if not (isinstance(floor, (int, float)) and not isinstance(floor, bool)
+                and math.isfinite(floor) and floor >= 0.0):
+            raise ScenarioError(f"select_min_speed={floor!r} is invalid: allowed a speed in m/s "
+                                ">= 0 (0: no floor)")
+        if self.select_score not in SELECT_SCORES:
+            raise ScenarioError(f"select_score={self.select_score!r} is invalid: allowed "
+                                f"{', '.join(SELECT_SCORES)}")
+        if not self.select_every and (self.select_min_speed or self.select_score != "mean"):
+            raise ScenarioError("select_min_speed and select_score are invalid without "
+                                "select_every: they set checkpoint selection; allowed their "
+                                "defaults (0, mean) or a select_every > 0")
         if self.algo == "adversary" and self.ppo.obs_stack != 1:
             raise ScenarioError(f"obs_stack={self.ppo.obs_stack} is invalid for algo='adversary':"
                                 " the adversary reads the attacked AV's current observation; "
                                 "allowed 1")
-        if self.director is not None and self.algo != "atla":
-            raise ScenarioError(f"director={self.director!r} is invalid for algo={self.algo!r}: "
-                                "only atla starts its director from a trained one; allowed None")
         if isinstance(self.population, str):  # tuple() would split it into characters
             raise ScenarioError(f"population={self.population!r} is invalid: allowed a list of "
                                 "run directories")
@@ -184,12 +200,6 @@ class TrainConfig:
             raise ScenarioError(f"victim_policy={self.victim_policy!r} is invalid for algo="
                                 f"{self.algo!r}: only an adversary has a frozen victim; "
                                 "allowed sample")
-        if not isinstance(self.gaussian_every_av, bool):
-            raise ScenarioError(f"gaussian_every_av={self.gaussian_every_av!r} is invalid: "
-                                "allowed true or false")
-        if self.gaussian_every_av and not self.gaussian_share:
-            raise ScenarioError("gaussian_every_av=True is invalid with gaussian_share=0: "
-                                "allowed only with Gaussian episodes (gaussian_share > 0)")
         if self.population_share + self.gaussian_share > 1:
             raise ScenarioError(f"population_share={self.population_share!r} + gaussian_share="
                                 f"{self.gaussian_share!r} is invalid: allowed a sum <= 1")
@@ -240,12 +250,10 @@ class TrainConfig:
             attacked = _training_scenario(self, scenario, float(self.k_target))
             population = None
             if self.population:  # one pytree, the directors stacked on a leading axis
-                members = [load_director(self, path, "population") for path in self.population]
+                members = [load_director(self, path) for path in self.population]
                 population = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *members)
-            return make_atla_update(
-                self.ppo, attacked, victim_params,
-                None if self.director is None else load_director(self), population,
-                self.population_share, self.gaussian_share, self.gaussian_every_av)
+            return make_atla_update(self.ppo, attacked, victim_params, population,
+                                    self.population_share, self.gaussian_share)
         return ppo.make_update(self.ppo, scenario)
 
     def to_dict(self) -> dict[str, Any]:
@@ -260,26 +268,31 @@ CURRICULUM_FIELDS = ("k0", "k_step", "test_every", "test_episodes", "test_av_cou
                      "test_policy")
 
 
+RUN_OPTIONS = ("select_every", "select_min_speed", "select_score")
+"""TrainConfig fields that ``--hp FIELD=VALUE`` (``overrides``) may set beside the learner's."""
+
+
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
                      overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
-                     curriculum=(), victim: str | None = None,
-                     director: str | None = None, population=(), population_share: float = 0.0,
-                     gaussian_share: float = 0.0, gaussian_every_av: bool = False,
-                     victim_policy: str = "sample", recipe: str | None = None) -> TrainConfig:
+                     curriculum=(), victim: str | None = None, population=(),
+                     population_share: float = 0.0, gaussian_share: float = 0.0,
+                     victim_policy: str = "sample", config: str | None = None) -> TrainConfig:
     """A TrainConfig from command-line style values; ``overrides`` are FIELD=VALUE strings for
-    the learner's config (PPOConfig, or ACKTRConfig for maacktr), ``curriculum`` for CA-MAPPO's
-    Algorithm 1 (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and
-    the tests' action choice). ``recipe`` names a bundle of PPOConfig overrides
-    (``ppo.RECIPES``) applied before ``overrides``."""
+    the learner's config (PPOConfig, or ACKTRConfig for maacktr) or for the run's options
+    (``RUN_OPTIONS``: checkpoint selection), ``curriculum`` for CA-MAPPO's Algorithm 1
+    (CURRICULUM_FIELDS: K0, dK, T_testing in updates, c, the tested AV counts and the tests'
+    action choice). ``config`` names a configuration of ``camappo.configs`` whose method and run
+    options apply before ``overrides`` (its algorithm and budget are the caller's to take)."""
+    from camappo.configs import config_named
     from camappo.util import parse_overrides
 
-    if recipe is not None:
-        options = ppo.recipe_options(recipe)
+    if config is not None:
+        named = config_named(config)
         if algo not in PPO_FAMILY or algo == "atla":
-            raise ScenarioError(f"recipe={recipe!r} is invalid for algo={algo!r}: recipes are "
-                                "for mappo, ad-mappo and ca-mappo (atla keeps its victim's "
+            raise ScenarioError(f"config={config!r} is invalid for algo={algo!r}: its options "
+                                "are for mappo, ad-mappo and ca-mappo (atla keeps its victim's "
                                 "network; maacktr has no such options)")
-        overrides = list(options) + list(overrides)
+        overrides = list(named.options) + list(named.run) + list(overrides)
 
     cur = parse_overrides(list(curriculum))
     for name in cur:
@@ -289,11 +302,13 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
     if cur and algo != "ca-mappo":
         raise ScenarioError(f"curriculum settings are invalid for algo={algo!r}: only ca-mappo "
                             "has a curriculum")
+    over = parse_overrides(list(overrides))
+    run = {n: over.pop(n) for n in RUN_OPTIONS if n in over}
     base = TrainConfig(algo=algo, k_target=k_target, seed=seed, train_attack=train_attack,
-                       victim=victim, director=director, population=tuple(population),
+                       victim=victim, population=tuple(population),
                        population_share=population_share, gaussian_share=gaussian_share,
-                       gaussian_every_av=gaussian_every_av, victim_policy=victim_policy,
-                       **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur})
+                       victim_policy=victim_policy,
+                       **{n: cur[n] for n in CURRICULUM_FIELDS[2:] if n in cur}, **run)
     if algo == "atla":  # the network of the policy it hardens
         conf = load_policy(victim)[2]
         require_ppo_victim(victim, conf)
@@ -305,29 +320,26 @@ def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | 
         base = dataclasses.replace(
             base, curriculum=dataclasses.replace(base.curriculum_config(), **steps))
     learner = base.learner
-    over = parse_overrides(list(overrides))
     known = {f.name for f in dataclasses.fields(learner)}
     for name in over:
         if name not in known:
             raise ScenarioError(f"{name}=...: unknown {type(learner).__name__} field; known: "
-                                f"{', '.join(sorted(known))}")
+                                f"{', '.join(sorted(known))} (and the run's "
+                                f"{', '.join(RUN_OPTIONS)})")
     if total_env_steps:
         over["total_env_steps"] = total_env_steps
     field = "acktr" if algo == "maacktr" else "ppo"
     cfg = dataclasses.replace(base, **{field: dataclasses.replace(learner, **over)})
-    if cfg.director is not None:
-        load_director(cfg)  # a missing or unfit director fails here, not after the compile
     for path in cfg.population:
-        load_director(cfg, path, "population")
+        load_director(cfg, path)  # a missing or unfit adversary fails here, not after compiling
     return cfg
 
 
-def load_director(cfg: TrainConfig, path: str | None = None, field: str = "director"):
-    """The parameters of the adversary in ``path`` (default ``cfg.director``), checked to fit
-    atla's director; errors name ``field``."""
+def load_director(cfg: TrainConfig, path: str, field: str = "population"):
+    """The parameters of the learned adversary in ``path``, checked to fit atla's director;
+    errors name ``field``."""
     from camappo.algos.adversary import director_config
 
-    path = cfg.director if path is None else path
     try:
         net, params, conf = load_policy(path)
     except CheckpointError as err:
@@ -375,9 +387,6 @@ class Run:
         self.metrics_path = os.path.join(out, "metrics.jsonl")
         if os.path.exists(out) and not os.path.isdir(out):
             raise ScenarioError(f"out={out!r} is invalid: it is a file, not a run directory")
-        # a planner distillation left in ``out`` is this run's only when its settings were
-        # checked: --resume of a run killed before its first checkpoint
-        self.reuse_distilled = False
         if resume and not os.path.exists(self.ckpt_path):
             if not os.path.exists(os.path.join(out, "config.json")):
                 raise CheckpointError(f"--resume: {out!r} holds no run (no config.json, no "
@@ -387,25 +396,18 @@ class Run:
             if progress:
                 print(f"--resume: {out!r} has no checkpoint yet (killed before the first); "
                       "starting it over")
-            resume, self.reuse_distilled = False, True
+            resume = False
         elif not resume and os.path.exists(self.ckpt_path):
             raise ScenarioError(f"out={out!r} already holds a run: pass --resume or a new folder")
         elif resume:  # a checkpoint of other settings would train on under the new ones, silently
             require_same_config(out, cfg, self.scenario)
         self.resume = resume
         self.net, _, self._init, self._update = cfg.make_update(self.scenario)
-        late = cfg.ppo.late_phase() if cfg.algo != "maacktr" else None
-        # (first update, update function) of the late speed phase: compiled when first called
-        self._late = None if late is None else (
-            late[0], dataclasses.replace(cfg, ppo=late[1]).make_update(self.scenario)[3])
         self.curriculum = Curriculum(cfg.curriculum_config()) if cfg.algo == "ca-mappo" else None
-        # checkpoint selection (PPOConfig.select_every): the best validation so far
-        self.selecting = cfg.algo != "maacktr" and bool(cfg.ppo.select_every)
+        # checkpoint selection (TrainConfig.select_every): the best validation so far
+        self.selecting = bool(cfg.select_every)
         self.best: dict[str, Any] = {"update": None, "score": -math.inf, "fast": False,
                                      "params": None}
-        # weight averaging (PPOConfig.average_from): the mean of the parameters and its count
-        self.averaging = cfg.algo != "maacktr" and cfg.ppo.average_from is not None
-        self.average: dict[str, Any] = {"count": 0, "params": None}
 
     # -- persistence ------------------------------------------------------------------------
     def _save(self, runner: RunnerState) -> None:
@@ -417,11 +419,6 @@ class Run:
             "leaves": {str(i): np.asarray(leaf) for i, leaf in enumerate(jax.device_get(leaves))},
             "curriculum": self.curriculum.state_dict() if self.curriculum else {},
         }
-        if self.averaging and self.average["params"] is not None:
-            state["average"] = {
-                "count": self.average["count"],
-                "leaves": {str(i): np.asarray(leaf) for i, leaf in enumerate(
-                    jax.device_get(jax.tree_util.tree_leaves(self.average["params"])))}}
         if self.selecting and self.best["params"] is not None:
             state["selection"] = {
                 "update": self.best["update"], "score": self.best["score"],
@@ -456,11 +453,6 @@ class Run:
             self.curriculum.load_state_dict(raw["curriculum"])
         runner = jax.tree_util.tree_unflatten(treedef, leaves)
         p_leaves, p_def = jax.tree_util.tree_flatten(runner.params)
-        if self.averaging and raw.get("average"):
-            mean = [jnp.asarray(raw["average"]["leaves"][str(i)], dtype=jnp.asarray(t).dtype)
-                    for i, t in enumerate(p_leaves)]
-            self.average = {"count": int(raw["average"]["count"]),
-                            "params": jax.tree_util.tree_unflatten(p_def, mean)}
         if self.selecting and raw.get("selection"):
             sel = raw["selection"]
             best = [np.asarray(sel["leaves"][str(i)], dtype=np.asarray(t).dtype)
@@ -481,28 +473,6 @@ class Run:
         atomic_write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in kept))
         return float(kept[-1]["wall_s"]) if kept else 0.0
 
-    def _distilled(self, params):
-        """The network after planner distillation (``distill.pretrain``), kept in
-        ``distilled.msgpack`` so that a run resumed before its first checkpoint reuses it (a
-        fresh run in the folder distils again and overwrites it)."""
-        path = os.path.join(self.out, "distilled.msgpack")
-        if self.reuse_distilled and os.path.exists(path):
-            try:
-                with open(path, "rb") as f:
-                    return serialization.from_bytes(params, f.read())
-            except Exception as err:
-                raise CheckpointError(f"{path} is corrupt: {err}") from None
-        dcfg = distill.DistillConfig(decisions=self.cfg.ppo.distill_decisions)
-        t0 = time.perf_counter()
-        params, records = distill.pretrain(
-            dcfg, self.net, params, self.scenario,
-            jax.random.fold_in(ev.train_key(self.cfg.seed), 3_000_000), self.progress)
-        atomic_write_text(os.path.join(self.out, "distill.json"), json.dumps(
-            {"config": dataclasses.asdict(dcfg), "wall_s": time.perf_counter() - t0,
-             "iterations": records}, indent=1) + "\n")
-        atomic_write_bytes(path, serialization.to_bytes(jax.device_get(params)))
-        return params
-
     # -- curriculum tests ---------------------------------------------------------------------
     def _test_reward(self, params, k: float, index: int) -> float:
         # the evaluation's own compiled program (one per network and episode count), the
@@ -522,7 +492,7 @@ class Run:
         validation episodes: the same keys at every validation (from the training stream, apart
         from the curriculum tests' and the evaluation's), in the scenario the run trains in at
         K. Selection scores the success rates; the speeds are logged beside them."""
-        evaluator = run_evaluator(self.net, self.cfg.ppo.select_episodes, self.scenario.horizon)
+        evaluator = run_evaluator(self.net, SELECT_EPISODES, self.scenario.horizon)
         sc = _training_scenario(self.cfg, self.scenario, k)
         key = jax.random.fold_in(ev.train_key(self.cfg.seed), 2_000_000)
         out = {"success": [], "avg_speed": []}
@@ -533,11 +503,10 @@ class Run:
         return out
 
     def _selects_at(self, done: int) -> bool:
-        ppo_cfg = self.cfg.ppo
         # the last policy always competes, whatever the spacing
         last = self.cfg.learner.num_updates
-        return (self.selecting and (done % ppo_cfg.select_every == 0 or done == last)
-                and done > ppo_cfg.select_from * last)
+        return (self.selecting and (done % self.cfg.select_every == 0 or done == last)
+                and done > SELECT_FROM * last)
 
     # -- the loop ---------------------------------------------------------------------------
     def train(self) -> dict[str, Any]:
@@ -551,11 +520,8 @@ class Run:
         if self.resume:
             runner = self._load(runner)
             logged_wall = self._trim_metrics(int(runner.update))
-        else:
-            if os.path.exists(self.metrics_path):  # lines of a run killed before its checkpoint
-                os.remove(self.metrics_path)
-            if cfg.algo != "maacktr" and cfg.ppo.distill_decisions:
-                runner = runner._replace(params=self._distilled(runner.params))
+        elif os.path.exists(self.metrics_path):  # lines of a run killed before its checkpoint
+            os.remove(self.metrics_path)
         k = self.curriculum.k if self.curriculum else (cfg.k_target or 0.0)
         steps_per_update = cfg.learner.steps_per_update
         start, total = int(runner.update), cfg.learner.num_updates
@@ -571,8 +537,7 @@ class Run:
         t_start = time.perf_counter()
         last: dict[str, Any] = {}
         for u in range(start, total):
-            update = self._late[1] if self._late and u >= self._late[0] else self._update
-            runner, metrics = update(runner, _training_scenario(cfg, self.scenario, k))
+            runner, metrics = self._update(runner, _training_scenario(cfg, self.scenario, k))
             metrics = {name: float(v) for name, v in jax.device_get(metrics).items()}
             done = u + 1
             elapsed = time.perf_counter() - t0
@@ -580,16 +545,10 @@ class Run:
             if self.curriculum and done % cfg.test_every == 0:
                 test_reward = self._test_reward(runner.params, k, done)
                 k = self.curriculum.update(test_reward)
-            if self.averaging and done > cfg.ppo.average_from * total:
-                n = self.average["count"] + 1
-                mean = self.average["params"]
-                self.average = {"count": n, "params": runner.params if mean is None else
-                                _running_mean(mean, runner.params, jnp.float32(n))}
             validation = None
             if self._selects_at(done):
                 validation = self._validate(runner.params, k)
-                fast, score = selection_rank(validation, cfg.ppo.select_min_speed,
-                                             cfg.ppo.select_score)
+                fast, score = selection_rank(validation, cfg.select_min_speed, cfg.select_score)
                 if (fast, score) >= (self.best["fast"], self.best["score"]):
                     self.best = {"update": done, "score": score, "fast": fast,
                                  "params": jax.device_get(runner.params)}
@@ -613,21 +572,16 @@ class Run:
         if bar is not None:
             bar.close()
         final = jax.device_get(runner.params)
-        if self.selecting or self.averaging:
+        if self.selecting:
             atomic_write_bytes(os.path.join(self.out, WEIGHT_FILES["last"]),
                                serialization.to_bytes(final))
-        if self.averaging and self.average["params"] is not None:
-            final = jax.device_get(self.average["params"])
-            atomic_write_bytes(os.path.join(self.out, WEIGHT_FILES["average"]),
-                               serialization.to_bytes(final))
-        if self.selecting:
             if self.best["params"] is not None:  # no validation: a run shorter than its period
                 final = self.best["params"]
             atomic_write_text(os.path.join(self.out, "selection.json"), json.dumps(
                 {"update": self.best["update"], "score": self.best["score"],
-                 "last_update": total, "episodes": cfg.ppo.select_episodes,
-                 "min_speed": cfg.ppo.select_min_speed, "reaches_min_speed": self.best["fast"],
-                 "score_of": cfg.ppo.select_score},
+                 "last_update": total, "episodes": SELECT_EPISODES,
+                 "min_speed": cfg.select_min_speed, "reaches_min_speed": self.best["fast"],
+                 "score_of": cfg.select_score},
                 indent=1) + "\n")
         atomic_write_bytes(os.path.join(self.out, "policy.msgpack"),
                            serialization.to_bytes(final))
@@ -638,17 +592,10 @@ def selection_rank(validation: dict[str, list[float]], min_speed: float,
                    score: str = "mean") -> tuple[bool, float]:
     """How checkpoint selection ranks a validation (``Run._validate``'s rates and speeds,
     [sampled, greedy]): first whether its mean speed reaches ``min_speed`` (m/s,
-    PPOConfig.select_min_speed), then its success score (PPOConfig.select_score: the mean of
-    the two rates, or the worst); the larger pair wins."""
+    TrainConfig.select_min_speed), then its success score (TrainConfig.select_score: the mean
+    of the two rates, or the worst); the larger pair wins."""
     return (float(np.mean(validation["avg_speed"])) >= min_speed,
-            float(ppo.SELECT_SCORES[score](validation["success"])))
-
-
-@jax.jit
-def _running_mean(mean, params, count):
-    """The mean of ``count`` parameter sets from the mean of the first count - 1 and the newest:
-    one compiled program per network (``count`` is traced), not one dispatch per leaf."""
-    return jax.tree_util.tree_map(lambda m, p: m + (p - m) / count, mean, params)
+            float(SELECT_SCORES[score](validation["success"])))
 
 
 def _is_key(leaf) -> bool:
@@ -698,7 +645,7 @@ def require_same_config(run_dir: str, cfg: TrainConfig, scenario: Scenario) -> N
         # config and TrainConfig).
         learner = "acktr" if cfg.algo == "maacktr" else "ppo"
         defaults = _as_json(config_record(TrainConfig(
-            algo=cfg.algo, k_target=cfg.k_target, victim=cfg.victim, director=cfg.director,
+            algo=cfg.algo, k_target=cfg.k_target, victim=cfg.victim,
             **{learner: type(getattr(cfg, learner))()}), Scenario()))
         train = {**defaults["train"], **stored["train"]}
         if isinstance(stored["train"].get(learner), dict):
@@ -741,3 +688,77 @@ def train_adversary(run_dir: str, target: str, k: float, steps: int = ADVERSARY_
     return Run(cfg, adversary_dir(run_dir, target, k, policy), ev.scenario_of(conf),
                resume=resume,
                progress=progress).train()
+
+
+# ---------------------------------------------------------------------------------------------
+# The defence (camappo.configs.DEFENCE): a base learner, then its hardening rounds
+# ---------------------------------------------------------------------------------------------
+def defence_stage_dir(out: str, stage: int, defence=None) -> str:
+    """Where stage ``stage`` (0: the base learner, 1..R: the hardening rounds) of the defence
+    trained into ``out`` lives: the last round in ``out`` itself (the defended policy), the
+    others in ``out/stages/``."""
+    from camappo.configs import DEFENCE
+
+    defence = defence or DEFENCE
+    if stage == len(defence.rounds):
+        return out
+    return os.path.join(out, "stages", "base" if stage == 0 else f"round{stage}")
+
+
+def defence_config(chain: int, stage: int, out: str, defence=None) -> TrainConfig:
+    """The TrainConfig of stage ``stage`` of the defence chain of seed ``chain`` trained into
+    ``out``: the base learner (``DEFENCE.base``), or hardening round ``stage``, which trains on
+    from the stage before it against a director learning beside it, a population of the
+    adversaries trained against the rounds before it, and the paper's noise. Built from the
+    definition alone (no stage needs to exist), so that a finished defence is checked against
+    it."""
+    from camappo.configs import DEFENCE
+    from camappo.util import parse_overrides
+
+    defence = defence or DEFENCE
+    if stage == 0:
+        base = defence.base
+        return config_from_args(base.algo, base.k_target, chain, base.total_env_steps,
+                                base.options, base.train_attack)
+    rnd = defence.rounds[stage - 1]
+    learner = dataclasses.replace(ppo.PPOConfig(), total_env_steps=defence.round_steps,
+                                  **parse_overrides(list(defence.round_options + rnd.options)))
+    population = tuple(adversary_dir(defence_stage_dir(out, j, defence), defence.adversary_target,
+                                     defence.k_target) for j in range(1, stage)
+                       ) if rnd.population_share else ()
+    return TrainConfig(algo="atla", k_target=defence.k_target, seed=rnd.seed(chain), ppo=learner,
+                       train_attack=rnd.train_attack,
+                       victim=defence_stage_dir(out, stage - 1, defence), population=population,
+                       population_share=rnd.population_share, gaussian_share=rnd.gaussian_share,
+                       hardening_round=stage)
+
+
+def train_defence(chain: int, out: str, scenario: Scenario | None = None, progress: bool = True,
+                  defence=None) -> None:
+    """Train (or resume) the defence chain of seed ``chain`` into ``out``: each stage that has
+    no policy yet (resumed from its checkpoint if it has one), and after each round but the last
+    the learned adversary that joins the next rounds' population. Finished stages are checked
+    against the definition and kept."""
+    from camappo.configs import DEFENCE
+
+    defence = defence or DEFENCE
+    scenario = scenario or Scenario()
+    last = len(defence.rounds)
+    for stage in range(last + 1):
+        run_dir = defence_stage_dir(out, stage, defence)
+        cfg = defence_config(chain, stage, out, defence)
+        if os.path.exists(os.path.join(run_dir, "config.json")):
+            require_same_config(run_dir, cfg, scenario)
+        if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
+            if progress:
+                print(f"defence seed {chain}: stage {stage} of {last} "
+                      f"({'base' if stage == 0 else f'hardening round {stage}'})", flush=True)
+            resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
+            Run(cfg, run_dir, scenario, resume=resume, progress=progress).train()
+        if 1 <= stage < last and any(r.population_share for r in defence.rounds[stage:]):
+            adv = adversary_dir(run_dir, defence.adversary_target, defence.k_target)
+            if not os.path.exists(os.path.join(adv, "policy.msgpack")):
+                train_adversary(run_dir, defence.adversary_target, defence.k_target,
+                                defence.adversary_steps, progress=progress,
+                                resume=os.path.exists(os.path.join(adv, "checkpoints",
+                                                                   "latest.msgpack")))

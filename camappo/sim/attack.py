@@ -97,8 +97,8 @@ def project(sc: Scenario, delta, obs, attacked, k):
 
 
 def apply(obs, delta):
-    """The perturbed observation: ``delta`` added to x, y, vx, vy; the flags (presence, and
-    is_av with the scenario's obs_is_av) untouched."""
+    """The perturbed observation: ``delta`` added to x, y, vx, vy; the presence flag
+    untouched."""
     return obs.at[..., 1:5].add(delta)
 
 

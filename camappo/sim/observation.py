@@ -1,7 +1,6 @@
 """The AV observation (Section 3.2; highway-env ``KinematicObservation``), written once.
 
-Per AV: N rows x (presence, x, y, vx, vy), and a 6th column ``is_av`` with the scenario's
-``obs_is_av`` option (1 where the row's vehicle is an AV; the ego's row always). Row 0 is the
+Per AV: N rows x (presence, x, y, vx, vy). Row 0 is the
 ego in absolute coordinates; rows 1..N-1 are the nearest other vehicles within
 ``perception_distance`` (Euclidean, nearest first), relative to the ego; rows beyond what is
 seen are zero with presence 0. The merge-end obstacle is not a vehicle and is not observed.
@@ -53,9 +52,8 @@ def nearest_vehicles(sc: Scenario, x, y, present, n_observers: int) -> Seen:
     return Seen(index, valid)
 
 
-def kinematic_rows(x, y, vx, vy, present, seen: Seen, n_avs: int | None = None):
-    """[A, N, 5] observation in physical units (m, m/s), before noise and normalisation; with
-    ``n_avs`` (the AV slots are the first ``n_avs`` vehicles) [A, N, 6], the 6th column is_av."""
+def kinematic_rows(x, y, vx, vy, present, seen: Seen):
+    """[A, N, 5] observation in physical units (m, m/s), before noise and normalisation."""
     n_obs = seen.index.shape[0]
     feats = jnp.stack([x, y, vx, vy], axis=-1)  # [V, 4]
     ego = feats[:n_obs]  # [A, 4]
@@ -65,24 +63,18 @@ def kinematic_rows(x, y, vx, vy, present, seen: Seen, n_avs: int | None = None):
     ego = jnp.where(ego_present[:, None], ego, 0.0)
     rows = jnp.concatenate([ego[:, None, :], others], axis=1)  # [A, N, 4]
     presence = jnp.concatenate([ego_present[:, None], seen.valid], axis=1).astype(rows.dtype)
-    out = jnp.concatenate([presence[..., None], rows], axis=-1)
-    if n_avs is None:
-        return out
-    other_av = seen.valid & (seen.index < n_avs)  # the observer itself is an AV: row 0 is one
-    is_av = jnp.concatenate([ego_present[:, None], other_av], axis=1).astype(rows.dtype)
-    return jnp.concatenate([out, is_av[..., None]], axis=-1)
+    return jnp.concatenate([presence[..., None], rows], axis=-1)
 
 
 def feature_scale(sc: Scenario, dtype=jnp.float32):
-    """[F] what each column is divided by to normalise it: highway-env's ranges for x, y, vx,
-    vy; 1 for the flags (presence, is_av)."""
-    extra = (1.0,) * (len(sc.features) - 5)
-    return jnp.asarray((1.0,) + tuple(sc.obs_range) + extra, dtype)
+    """[5] what each column is divided by to normalise it: highway-env's ranges for x, y, vx,
+    vy; 1 for the presence flag."""
+    return jnp.asarray((1.0,) + tuple(sc.obs_range), dtype)
 
 
 def normalise(sc: Scenario, obs):
     """Map x, y, vx, vy by highway-env's feature ranges onto [-1, 1] (clip at +-obs_clip); the
-    flags stay as they are."""
+    presence flag stays as it is."""
     out = jnp.clip(obs[..., 1:5] / feature_scale(sc, obs.dtype)[1:5], -sc.obs_clip, sc.obs_clip)
     return jnp.concatenate([obs[..., :1], out, obs[..., 5:]], -1)
 
