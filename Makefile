@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: run test test-all bench results curriculum paper robustness clean
+.PHONY: run test test-all bench results curriculum paper robustness defence clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -48,7 +48,7 @@ bench: $(VENV)/.installed
 
 # What results/ holds: MAPPO, MAACKTR, Ad-MAPPO and CA-MAPPO (K_target 5, trained against either
 # straight), CA-MAPPO trained against the paper's first straight, 3 seeds, evaluated at K = 5;
-# the PPO family on the road-lanes-narrow recipe. One trial at a time on both cores, so that each
+# the PPO family on the recommended configuration's options. One trial at a time on both cores, so that each
 # run's training time is the learner's alone (about 2 hours; rerun to resume). Trials already in
 # runs/results/trials (e.g. the paper grid's MAACKTR, copied there) are only evaluated. The run
 # directories stay in runs/results.
@@ -81,16 +81,30 @@ paper: $(VENV)/.installed
 	   runs/paper/mpc.json runs/paper/preset.json runs/paper/*.png results/paper/
 	$(call copy_policies,paper,results/paper)
 
-# What results/robustness holds: the four learners at K_target 5 under every attack kind and
-# target at K = 5 (the robustness preset restricted to K = 5; without --eval-k also K = 3 and 1).
-# Its trials are the paper's method at K_target 5 (the paper grid's, not the results preset's,
-# whose PPO family trains on a recipe): copy those of runs/paper/trials/ into
-# runs/robustness/trials/ first to reuse them.
+# What results/robustness/learners holds: the paper's four learners at K_target 5 under every
+# attack kind and target at K = 5 (the robustness preset restricted to K = 5; without --eval-k
+# also K = 3 and 1). Its trials are the paper grid's K_target 5 trials: copy those of
+# runs/paper/trials/ into runs/robustness/trials/ first to reuse them.
 robustness: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset robustness --out runs/robustness --eval-k 5 --jobs 2
-	mkdir -p results/robustness
+	mkdir -p results/robustness/learners
 	cp runs/robustness/REPORT.md runs/robustness/summary.json runs/robustness/runs.json \
-	   runs/robustness/preset.json runs/robustness/*.png results/robustness/
+	   runs/robustness/preset.json runs/robustness/*.png results/robustness/learners/
+
+# What results/robustness holds: the defence (camappo/configs.py), all its stages, 3 seeds,
+# under every attack at K = 5, sampled and greedy (about 2 h a seed on one core; rerun to
+# resume). Copy results/robustness/trials/* into runs/defence/trials/ first to evaluate the
+# committed policies only. Its trials keep their last round, evaluations and adversaries.
+defence: $(VENV)/.installed
+	$(BIN)/camappo reproduce --preset defence --out runs/defence --jobs 2
+	mkdir -p results/robustness
+	cp runs/defence/REPORT.md runs/defence/summary.json runs/defence/runs.json \
+	   runs/defence/preset.json runs/defence/*.png results/robustness/
+	for d in runs/defence/trials/*/; do n=$$(basename $$d); mkdir -p results/robustness/trials/$$n; \
+	  cp $$d/config.json $$d/policy.msgpack $$d/metrics.jsonl $$d/done.json $$d/eval_*.json \
+	     results/robustness/trials/$$n/; \
+	  for a in $$d/adversary/*/; do m=results/robustness/trials/$$n/adversary/$$(basename $$a); \
+	    mkdir -p $$m; cp $$a/config.json $$a/policy.msgpack $$m/; done; done
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .jax_cache

@@ -541,12 +541,20 @@ def report(out: str, progress: bool = True) -> str:
     lines = [f"# Reproduction report: `{out}`", ""]
     if preset is not None:
         attacks = ", ".join(("gaussian",) + tuple(preset.get("attacks", ())))
+        if tuple(preset["algos"]) == ("defence",):
+            from camappo.configs import DEFENCE
+
+            budget = (f"the defence of `camappo.configs` (a base learner of "
+                      f"{DEFENCE.base.total_env_steps:,} env steps, then {len(DEFENCE.rounds)} "
+                      f"hardening rounds of {DEFENCE.round_steps:,}; the rows are its last "
+                      "round's).")
+        else:
+            budget = (f"{preset['ppo_steps']:,} env steps (PPO family), "
+                      f"{preset['acktr_steps']:,} (MAACKTR)." + config_text(preset.get("config")))
         lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, evaluated at K = "
                   f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
                   f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "
-                  f"disjoint from training's), {preset['ppo_steps']:,} env steps (PPO family), "
-                  f"{preset['acktr_steps']:,} (MAACKTR)." + config_text(preset.get("config")),
-                  ""]
+                  f"disjoint from training's), " + budget, ""]
     lines += [CELLS + (" The planner row (`camappo plan`, one evaluation stream, Wilson "
                        "intervals) is the ceiling: it acts on the true state, so the attacks do "
                        "not reach it." if os.path.exists(os.path.join(out, "mpc.json")) else ""),
