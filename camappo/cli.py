@@ -1,6 +1,6 @@
 """The ``camappo`` command line.
 
-    camappo run                  the main job: the quick reproduction into runs/quick
+    camappo run                  the main job: the paper's tables from the committed policies
     camappo simulate [...]       random-policy episodes: outcomes and throughput
     camappo bench [...]          policy steps per second at several batch sizes
     camappo fidelity [...]       does the fast backend match highway-env?
@@ -57,7 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="camappo", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    sub.add_parser("run", help="the main job: the quick reproduction (reproduce --preset quick)")
+    p_run = sub.add_parser("run", help="the main job: the paper's tables and figures from the "
+                                      "committed trained policies, and a short training run")
+    p_run.add_argument("--out", default="runs/main", help="output folder (default runs/main)")
 
     p_sim = sub.add_parser("simulate", help="random-policy episodes: outcomes and throughput")
     p_sim.add_argument("--episodes", type=_positive_int, default=1000,
@@ -158,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_rep = sub.add_parser("reproduce", help="the paper's grid: train, evaluate, report")
     p_rep.add_argument("--preset", choices=["quick", "paper", "results", "curriculum",
-                                            "robustness", "defence"],
+                                            "robustness", "defence", "main"],
                        default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
                             "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5, "
@@ -495,14 +497,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "run":
-            from camappo.experiments.reproduce import cpu_groups
+            from camappo.experiments.reproduce import main_job
 
-            args.jobs = 2 if cpu_groups(2) else 1  # 2 pinned trials at a time: ~1.3x sooner
-            print("camappo main job: the quick reproduction of the paper's study (small "
-                  "budgets; `camappo reproduce --preset paper` is the full one) into runs/quick, "
-                  f"{args.jobs} trial(s) at a time")
-            args.preset, args.out, args.executor = "quick", "runs/quick", "local"
-            return _reproduce(args)
+            result = main_job(args.out)
+            trained = ", ".join(f"{k} {v:.2f}" for k, v in result["short_success"].items())
+            print(f"main job done in {result['wall_s']:.0f} s: {result['trials']} trained "
+                  f"policies evaluated, {len(result['failures'])} failed; report in "
+                  f"{args.out}/REPORT.md, GIF in {result['gif']}; the short training run "
+                  f"({result['short']}) succeeds in {trained} of 100 episodes (a tiny budget)")
+            return 1 if result["failures"] else 0
         if args.command == "simulate":
             return _simulate(args, args.episodes, args.seed, args.json)
         if args.command == "bench":

@@ -12,6 +12,8 @@ import pytest
 from camappo import cli
 from camappo.experiments import reproduce as rp
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 # Sampled and greedy evaluations, and a planner row of 4 plans x 2 decisions
 TINY = rp.Preset("tiny", seeds=(0,), k_targets=(1.0,), eval_ks=(1.0,), episodes=2,
                  ppo_steps=4 * 16 * 2, acktr_steps=4 * 16 * 2, obs_sweep=(), num_envs=4,
@@ -671,3 +673,54 @@ def test_the_paper_grid_is_what_the_default_method_trains_now(tmp_path):
     timing = ("wall_s", "steps_per_s")
     assert {k: v for k, v in now.items() if k not in timing} == \
         {k: v for k, v in then.items() if k not in timing}
+
+
+def test_the_defence_is_its_definition_and_the_committed_runs_match_it():
+    from camappo.configs import DEFENCE
+    from camappo.experiments.train import defence_config, defence_stage_dir, require_same_config
+
+    out = "runs/d/trials/defence_s1"
+    stages = [defence_config(1, s, out) for s in range(len(DEFENCE.rounds) + 1)]
+    base, rounds = stages[0], stages[1:]
+    assert (base.algo, base.k_target, base.train_attack, base.ppo.obs_stack,
+            base.ppo.total_env_steps) == ("ad-mappo", 5.0, "all-or-none", 4, 3_200_000)
+    assert [c.seed for c in rounds] == [1, 4, 7, 13, 16, 19, 25]
+    assert [c.hardening_round for c in rounds] == list(range(1, 8))
+    # each round trains on from the stage before it; the mixed rounds are attacked by the
+    # adversaries of every round before them
+    assert [os.path.relpath(c.victim, out) for c in rounds] == [
+        "stages/base"] + [f"stages/round{r}" for r in range(1, 7)]
+    assert [len(c.population) for c in rounds] == [0, 0, 0, 3, 4, 5, 6]
+    assert rounds[-1].population[0] == os.path.join(out, "stages", "round1", "adversary",
+                                                    "second-straight_k5")
+    assert [(c.population_share, c.gaussian_share, c.ppo.smooth_coef) for c in rounds][-4:] == \
+        [(0.3, 0.3, 0.0), (0.5, 0.2, 0.0), (0.5, 0.2, 0.1), (0.5, 0.2, 0.1)]
+    assert all((c.ppo.learning_rate, c.ppo.ent_coef, c.ppo.total_env_steps, c.ppo.obs_stack)
+               == (0.0002, 0.005, 1_000_000, 4) for c in rounds)
+    assert defence_stage_dir(out, 7) == out and defence_config(3, 7, out).seed == 21 + 100 + 3
+    # the committed defence is this definition's last round, field by field
+    for chain in (0, 1, 2):
+        run_dir = os.path.join(ROOT, "results", "robustness", "trials", f"defence_s{chain}")
+        require_same_config(run_dir, defence_config(chain, 7, run_dir), rp.Scenario())
+    # the preset trains it by seed, one trial a chain, and evaluates the learned attack on the
+    # second straight only
+    preset = rp.PRESETS["defence"]
+    assert [t.name for t in rp.grid(preset)] == ["defence_s0", "defence_s1", "defence_s2"]
+    assert rp._learned_targets(preset) == ("attack-second",)
+    assert preset.policies == ("sample", "greedy") and preset.episodes == 1000
+
+
+def test_the_main_job_reads_the_paper_grids_policies_and_names_what_is_missing(tmp_path):
+    from camappo.scenario import ScenarioError
+
+    assert {t.name for t in rp.grid(rp.PRESETS["main"])} == {
+        t.name for t in rp.grid(rp.PRESETS["paper"])}
+    assert all(os.path.exists(os.path.join(ROOT, rp.MAIN_SOURCE, t.name, "policy.msgpack"))
+               for t in rp.grid(rp.PRESETS["main"]))
+    with pytest.raises(ScenarioError, match="source='nowhere' is invalid: no such folder"):
+        rp.main_job(str(tmp_path / "out"), "nowhere", progress=False)
+    (tmp_path / "src" / "mappo_s0").mkdir(parents=True)
+    (tmp_path / "src" / "mappo_s0" / "policy.msgpack").write_bytes(b"")
+    with pytest.raises(ScenarioError, match="lacks the policies of ad-mappo_k1_s0"):
+        rp.main_job(str(tmp_path / "out"), str(tmp_path / "src"), progress=False)
+    assert not (tmp_path / "out").exists()

@@ -76,6 +76,8 @@ class Preset:
     (~7 against ~35 ms per decision, BENCHMARKS.md), one ceiling row for every preset."""
     mpc_horizon: int = 8
     """Decisions per plan of the planner row."""
+    mpc_episodes: int | None = None
+    """Episodes of the planner row (None: ``episodes``)."""
     attacks: tuple[str, ...] = ()
     """Attack kinds (``camappo.sim.attack``) evaluated besides the paper's Gaussian noise, at
     every evaluation K, in the ``attack_targets`` scenarios: the robustness table."""
@@ -135,6 +137,10 @@ PRESETS = {
                       attacks=("uniform", "mad", "critic", "learned"),
                       attack_targets=("attack-first", "attack-second", "attack-all"),
                       learned_targets=("attack-second",), adversary_steps=1_000_000),
+    # The main job's (camappo run): the paper grid's committed policies (results/paper/trials),
+    # evaluated afresh on fewer episodes, sampled actions; nothing is trained.
+    "main": Preset("main", seeds=(0, 1, 2), episodes=200, policies=("sample",), mpc_plans=64,
+                   mpc_horizon=8, mpc_episodes=100),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64,
                     mpc_plans=32, mpc_horizon=6),
@@ -493,16 +499,17 @@ def planner_row(out: str, preset: Preset, progress: bool = True) -> None:
 
     path = os.path.join(out, "mpc.json")
     cfg = MPCConfig(n_plans=preset.mpc_plans, horizon=preset.mpc_horizon)
+    episodes = preset.mpc_episodes or preset.episodes
     if os.path.exists(path):
         with open(path) as f:
             kept = json.load(f)
         if kept.get("planner") == json.loads(json.dumps(dataclasses.asdict(cfg))) and \
-                kept.get("episodes") == preset.episodes:
+                kept.get("episodes") == episodes:
             return
     if progress:
         print(f"planner row: {cfg.n_plans} plans x {cfg.horizon} decisions, "
-              f"{preset.episodes} episodes", flush=True)
-    result = run_planner(Scenario(), cfg, preset.episodes, seed=0, progress=progress)
+              f"{episodes} episodes", flush=True)
+    result = run_planner(Scenario(), cfg, episodes, seed=0, progress=progress)
     atomic_write_text(path, json.dumps(result, indent=2) + "\n")
 
 
@@ -564,3 +571,69 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
 
     report(out, progress=progress)
     return {"trials": len(trials), "failures": failures}
+
+
+MAIN_SOURCE = os.path.join("results", "paper", "trials")
+"""Where the main job takes its trained policies from (relative to the working directory: the
+repository's root, as ``make run`` runs it)."""
+MAIN_COPIED = ("config.json", "policy.msgpack", "metrics.jsonl")  # what a trial needs: no evals
+
+
+def main_job(out: str = os.path.join("runs", "main"), source: str = MAIN_SOURCE,
+             progress: bool = True) -> dict[str, Any]:
+    """``camappo run``: the paper's Tables 2-5 and Figs. 3, 5, 6, 7 from the committed trained
+    policies of ``source`` (the paper grid's, ``results/paper/trials``), evaluated afresh in
+    ``out`` (the ``main`` preset: 200 sampled episodes per scenario, K and seed; the planner
+    row), the GIF of one CA-MAPPO episode under attack, and one short CA-MAPPO training (the
+    recommended configuration on a tiny budget) that shows the training pipeline works.
+    Rerunning reuses what is there."""
+    import shutil
+
+    if not os.path.isdir(source):
+        raise ScenarioError(f"source={source!r} is invalid: no such folder; run camappo run in "
+                            "the repository's root (it reads the committed policies of "
+                            "results/paper/trials), or train them: camappo reproduce --preset "
+                            "paper")
+    names = {t.name for t in grid(PRESETS["main"])}
+    missing = sorted(n for n in names if not os.path.exists(
+        os.path.join(source, n, "policy.msgpack")))
+    if missing:
+        raise ScenarioError(f"source={source!r} is invalid: it lacks the policies of "
+                            f"{', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}; "
+                            "allowed: a folder of the paper grid's trials")
+    t0 = time.perf_counter()
+    for name in sorted(names):
+        dst = os.path.join(out, "trials", name)
+        os.makedirs(dst, exist_ok=True)
+        for f in MAIN_COPIED:
+            if os.path.exists(os.path.join(source, name, f)) and not os.path.exists(
+                    os.path.join(dst, f)):
+                shutil.copy(os.path.join(source, name, f), os.path.join(dst, f))
+    if progress:
+        print(f"camappo main job: the paper grid's {len(names)} trained policies ({source}) "
+              f"evaluated afresh into {out}", flush=True)
+    result = reproduce("main", out, progress=progress)
+    from camappo.experiments.render import render_run
+
+    gif = os.path.join(out, "episode.gif")
+    if not os.path.exists(gif):
+        render_run(os.path.join(out, "trials", "ca-mappo_k5_s0"), gif, "attack-first", 3.0)
+    short = os.path.join(out, "short")
+    if not os.path.exists(os.path.join(short, "policy.msgpack")):
+        from camappo.experiments.train import Run, config_from_args
+
+        if progress:
+            print("a short training run (the recommended CA-MAPPO on 49,152 env steps, "
+                  f"into {short}): the pipeline, not a policy", flush=True)
+        cfg = config_from_args("ca-mappo", 5.0, 0, 49_152,
+                               ["num_envs=32", "num_steps=64", "select_every=0",
+                                "select_min_speed=0", "select_score=mean"], "either-straight",
+                               config="recommended")
+        resume = os.path.exists(os.path.join(short, "checkpoints", "latest.msgpack"))
+        Run(cfg, short, resume=resume, progress=progress).train()
+    from camappo.experiments.evaluate import evaluate_run
+
+    trained = evaluate_run(short, 5.0, 100)["results"]
+    result.update(wall_s=time.perf_counter() - t0, gif=gif, short=short,
+                  short_success={k: v["success_rate"] for k, v in trained.items()})
+    return result
