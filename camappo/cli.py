@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "more K adds their evaluations to the finished trials")
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
-                            "cores (2 finishes a grid ~1.3x sooner on 2 cores; default 1)")
+                            "cores (2 finishes a grid sooner on 2 cores; default 1)")
 
     p_report = sub.add_parser("report", help="REPORT.md, summary.json and figures of a reproduction")
     p_report.add_argument("out", help="a reproduction's folder")

@@ -155,9 +155,8 @@ class Scenario:
     attack_absent_rows: bool = static(False)  # decision: padding rows (presence 0) stay zero
     attack_kind: str = static("gaussian")  # one of ATTACK_KINDS; gaussian is Eq. 13
     attack_steps: int = static(3)  # projected-gradient steps of the adaptive attacks
-    # ^ decision: 3 steps hurt about as much as 10 (MAPPO seed 0 of results/, K = 5, first
-    #   straight, 1,000 episodes: success 0.203 vs 0.180, overlapping Wilson intervals) at a
-    #   third of the gradient steps
+    # ^ decision: 3 steps hurt about as much as 10 at a third of the gradient steps
+    #   (docs/experiments.md)
     attack_k: float = 0.0  # dynamic: noise intensity K >= 0
     attack_target: int | str = ATTACK_NONE  # dynamic: index into ATTACK_TARGETS (or its name)
 

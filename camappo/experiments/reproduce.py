@@ -17,8 +17,8 @@ Executors: ``local`` (default, no server) runs the trials on this machine: with 
 after another in this process (XLA spreads one training over all cores), with ``jobs=J`` in J
 worker processes at a time, each pinned to its own 1/J of the cores. One training does not fill
 two cores (XLA parallelises the large matrix products, not the environment steps nor the many
-small operations of an update: pinned to one core it runs at ~75-80 % of its two-core speed), so
-two pinned trials at once finish a grid ~1.3 times sooner on 2 cores (BENCHMARKS.md). A trial's
+small operations of an update), so two pinned trials at once finish a grid sooner on 2 cores
+than one trial at a time (BENCHMARKS.md). A trial's
 numbers depend on the cores XLA sees (the order of floating-point sums in its matrix products),
 so the same seed is bit-identical between runs with the same cores per trial, not between
 ``jobs=1`` and ``jobs=2``. ``ray`` runs the same trial function under Ray Tune (``tune.Tuner``, one trial per grid
@@ -67,13 +67,13 @@ class Preset:
     """Noise intensities of the evaluations (Tables 3-5)."""
     episodes: int = 1000
     """Evaluation episodes per scenario, K, seed and action choice (the fast backend makes
-    1,000 cheap; they resolve differences of ~0.03 in a success rate near 0.9)."""
+    1,000 cheap; a Wilson interval near a rate of 0.9 is then about +-0.02)."""
     policies: tuple[str, ...] = ("sample", "greedy")
     """Action choices evaluated: sampled from the policy, and its argmax."""
     mpc_plans: int = 64
     """Plans per decision of the planner row (``camappo plan``); 0 skips the planner. 64 x 8,
-    not ``camappo plan``'s 128 x 10: 0.99 success over 1,000 episodes at a fifth of the cost
-    (~7 against ~35 ms per decision, BENCHMARKS.md), one ceiling row for every preset."""
+    not ``camappo plan``'s 128 x 10: as safe at a fraction of the cost (BENCHMARKS.md), one
+    ceiling row for every preset."""
     mpc_horizon: int = 8
     """Decisions per plan of the planner row."""
     mpc_episodes: int | None = None
@@ -89,7 +89,7 @@ class Preset:
     adversary trained per run, target and action choice); None: all of them."""
     adversary_steps: int = 300_000
     """Training budget (env decisions) of each learned adversary, one per run, attacked target
-    and K, where ``attacks`` has "learned" (~70-130 s each on one core)."""
+    and K, where ``attacks`` has "learned"."""
     ppo_steps: int = 3_200_000
     """Training budget of the PPO family (env decisions; PPOConfig.total_env_steps)."""
     acktr_steps: int = 2_000_000
