@@ -284,7 +284,10 @@ def _train(args) -> int:
     k_target = args.k_target
     if k_target is None and named is not None and algo not in NOISELESS:
         k_target = named.k_target
-    train_attack = args.train_attack or (named.train_attack if named else PAPER_TRAIN_ATTACK)
+    # a noise-free learner has no training attack: the record keeps the default, as the
+    # preset's runs of it do
+    train_attack = args.train_attack or (named.train_attack if named and algo not in NOISELESS
+                                         else PAPER_TRAIN_ATTACK)
     steps = args.total_env_steps or (named.total_env_steps if named else None)
     cfg = config_from_args(algo, k_target, args.seed, steps,
                            args.hp_overrides, train_attack, args.curriculum,
