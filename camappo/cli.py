@@ -30,6 +30,7 @@ from camappo.scenario import (
     ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
     ScenarioError,
 )
+from camappo.util import markdown_table
 
 # camappo evaluate --target: the attacked AV(s), and the test scenario that attacks them
 EVAL_TARGETS = {ATTACK_TARGETS[code]: name for name, code in TEST_SCENARIOS.items()
@@ -367,14 +368,15 @@ def _evaluate(args) -> int:
                            attack=args.attack, scenarios=scenarios,
                            overrides=overrides, weights=args.weights)["results"]
     lines = [head + f"{episodes} episodes per scenario; evaluation stream seed {args.seed}",
-             "", "| scenario | success rate | avg. speed [m/s] | avg. reward | collision rate | "
-             "episode length |", "|---|---|---|---|---|---|"]
-    for name in scenarios:
-        r = results[name]
-        lines.append(
-            f"| {name} | {rate(r, 'success_rate')} | {stats.fmt(r['avg_speed'], r['avg_speed_ci95'])} | "
-            f"{stats.fmt(r['avg_reward'], r['avg_reward_ci95'])} | {rate(r, 'collision_rate')} | "
-            f"{stats.fmt(r['episode_length'], r['episode_length_ci95'], 1)} |")
+             ""] + markdown_table(
+        ["scenario", "success rate", "avg. speed [m/s]", "avg. reward", "collision rate",
+         "episode length"],
+        [[name, rate(results[name], "success_rate"),
+          stats.fmt(results[name]["avg_speed"], results[name]["avg_speed_ci95"]),
+          stats.fmt(results[name]["avg_reward"], results[name]["avg_reward_ci95"]),
+          rate(results[name], "collision_rate"),
+          stats.fmt(results[name]["episode_length"], results[name]["episode_length_ci95"], 1)]
+         for name in scenarios])
     lines += ["", "Rates: Wilson 95% interval in brackets; means: ± the 95% t interval over "
               "episodes."]
     table = "\n".join(lines)
@@ -394,19 +396,19 @@ def _evaluate_backends(args, scenarios, overrides, head) -> int:
     from camappo.experiments.fidelity import evaluate_backends
 
     episodes = args.episodes or 200
-    lines = [head + f"{episodes} episodes per scenario and backend, the same initial states on "
-             "both", "", "| scenario | metric | jax | highway-env | difference (95% CI) | agree |",
-             "|---|---|---|---|---|---|"]
+    body = []
     for name in scenarios:
         with tqdm(total=2 * episodes, desc=name, unit="episode") as bar:
             r = evaluate_backends(args.run_dir, name, args.k, episodes, args.policy, args.seed,
                                   args.attack, overrides, lambda done: bar.update(1),
                                   args.weights)
-        for m, a in r["metrics"].items():
-            lines.append(f"| {name} | {m} | {stats.fmt(a['jax'], a['jax_ci95'])} | "
-                         f"{stats.fmt(a['highway_env'], a['highway_env_ci95'])} | "
-                         f"{a['difference']:+.3f} ± {a['difference_ci95']:.3f} | "
-                         f"{'yes' if a['agree'] else 'NO'} |")
+        body += [[name, m, stats.fmt(a["jax"], a["jax_ci95"]),
+                  stats.fmt(a["highway_env"], a["highway_env_ci95"]),
+                  f"{a['difference']:+.3f} ± {a['difference_ci95']:.3f}",
+                  "yes" if a["agree"] else "NO"] for m, a in r["metrics"].items()]
+    lines = [head + f"{episodes} episodes per scenario and backend, the same initial states on "
+             "both", ""] + markdown_table(
+        ["scenario", "metric", "jax", "highway-env", "difference (95% CI)", "agree"], body)
     lines += ["", "Rates ± half the Wilson 95% interval, means ± the 95% t interval over "
               "episodes; the two backends agree on a metric when Welch's 95% interval of the "
               "difference contains 0."]
@@ -535,13 +537,11 @@ def main(argv: list[str] | None = None) -> int:
                 for name, ref in refs.items():
                     print(f"{bench.REFERENCE_LABELS[name]}, batch 1: "
                           f"{ref['steps_per_s']:.1f} policy steps/s")
-                print("| loop | batch | devices | steps/s | "
-                      + " | ".join(f"x {name}" for name in refs) + " |\n"
-                      + "|---" * (4 + len(refs)) + "|")
-                for r in result["comparison"]:
-                    print(f"| {r['mode']} | {r['batch']} | {r['devices']} | "
-                          f"{r['steps_per_s']:,.0f} | "
-                          + " | ".join(f"{r['ratio_to_' + name]:,.0f}" for name in refs) + " |")
+                print("\n".join(markdown_table(
+                    ["loop", "batch", "devices", "steps/s", *(f"x {name}" for name in refs)],
+                    [[r["mode"], r["batch"], r["devices"], f"{r['steps_per_s']:,.0f}",
+                      *(f"{r['ratio_to_' + name]:,.0f}" for name in refs)]
+                     for r in result["comparison"]])))
             if args.json:
                 bench.write_json(result, args.json)
                 print(f"wrote {args.json}")

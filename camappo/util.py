@@ -56,3 +56,10 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
 
 def scenario_from_overrides(items: list[str] | None) -> Scenario:
     return Scenario().with_overrides(**parse_overrides(items))
+
+
+def markdown_table(header, rows) -> list[str]:
+    """The lines of a markdown table: ``header`` (column titles) and ``rows`` (cells, each
+    turned into text). Every table the package prints or writes comes from here."""
+    return (["| " + " | ".join(str(h) for h in header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])

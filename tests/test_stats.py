@@ -54,3 +54,11 @@ def test_difference_interval_welch():
     from scipy import stats as st
     assert diff == pytest.approx(-1.5)
     assert half == pytest.approx(st.t.ppf(0.975, dof) * math.sqrt(va + vb))
+
+
+def test_markdown_tables_have_a_header_a_rule_and_a_row_per_entry():
+    from camappo.util import markdown_table
+
+    assert markdown_table(["a", "b"], [[1, "x"], [2.5, ""]]) == [
+        "| a | b |", "|---|---|", "| 1 | x |", "| 2.5 |  |"]
+    assert markdown_table(["only"], []) == ["| only |", "|---|"]

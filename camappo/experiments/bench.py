@@ -31,7 +31,7 @@ import numpy as np
 
 from camappo.envs import merge, wrappers
 from camappo.scenario import Scenario, ScenarioError, require_ints
-from camappo.util import atomic_write_text
+from camappo.util import atomic_write_text, markdown_table
 
 MODES = ("step", "autoreset")
 
@@ -234,22 +234,20 @@ def compare_rows(result: dict[str, Any], references: dict[str, dict[str, Any]]):
     return rows
 
 
+HEADINGS = ("loop", "batch", "devices", "steps/s best", "steps/s med.", "compile s",
+            "XLA temp MB", "peak RSS MB")
+
+
 def format_row(row: dict[str, Any]) -> str:
+    """One row of the table under ``HEADER`` (printed as each batch size is measured)."""
     temp = "-" if row["xla_temp_mb"] is None else f"{row['xla_temp_mb']:.1f}"
-    return (
-        f"| {row['mode']:<9} | {row['batch']:>5} | {row['devices']:>7} | "
-        f"{row['steps_per_s']:>12,.0f} | "
-        f"{row['steps_per_s_median']:>12,.0f} | {row['compile_s']:>7.2f} | {temp:>8} | "
-        f"{row['peak_rss_mb']:>8.0f} |"
-    )
+    return markdown_table(HEADINGS, [[
+        row["mode"], row["batch"], row["devices"], f"{row['steps_per_s']:,.0f}",
+        f"{row['steps_per_s_median']:,.0f}", f"{row['compile_s']:.2f}", temp,
+        f"{row['peak_rss_mb']:.0f}"]])[2]
 
 
-HEADER = (
-    "| loop      | batch | devices | steps/s best | steps/s med. | compile s | XLA temp MB "
-    "| peak RSS MB |\n"
-    "|-----------|-------|---------|--------------|--------------|-----------|-------------"
-    "|-------------|"
-)
+HEADER = "\n".join(markdown_table(HEADINGS, []))
 
 
 def write_json(result: dict[str, Any], path: str) -> None:

@@ -26,6 +26,7 @@ from camappo.envs import merge
 from camappo.envs import single
 from camappo.experiments.evaluate import RATES  # 0/1 per episode: Wilson intervals
 from camappo.scenario import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, Scenario
+from camappo.util import markdown_table
 
 Policy = single.Policy
 
@@ -203,30 +204,23 @@ def statistical(sc: Scenario, n: int = 200, seed: int = 0, progress=None) -> lis
 
 
 def format_deterministic(rows) -> str:
-    lines = [
-        "| case | steps | max pos. diff m | max speed diff m/s | lane mismatch | first crash jax / hw | ok |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['case']} | {r['steps_compared']} | {r['max_position_diff_m']:.3f} | "
-            f"{r['max_speed_diff_mps']:.3f} | {r['lane_mismatch_share']:.3f} | "
-            f"{r['crash_step_jax']} / {r['crash_step_highway_env']} | "
-            f"{'yes' if r['within_tolerance'] else 'NO'} |"
-        )
-    return "\n".join(lines)
+    return "\n".join(markdown_table(
+        ["case", "steps", "max pos. diff m", "max speed diff m/s", "lane mismatch",
+         "first crash jax / hw", "ok"],
+        [[r["case"], r["steps_compared"], f"{r['max_position_diff_m']:.3f}",
+          f"{r['max_speed_diff_mps']:.3f}", f"{r['lane_mismatch_share']:.3f}",
+          f"{r['crash_step_jax']} / {r['crash_step_highway_env']}",
+          "yes" if r["within_tolerance"] else "NO"] for r in rows]))
 
 
 def format_statistical(rows) -> str:
-    lines = ["| policy | metric | jax (95% CI) | highway-env (95% CI) | difference (95% CI) | agree |",
-             "|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(
-            f"| {r['policy']} | {r['metric']} | {r['jax']:.3f} ± {r['jax_ci95']:.3f} | "
-            f"{r['highway_env']:.3f} ± {r['highway_env_ci95']:.3f} | "
-            f"{r['difference']:+.3f} ± {r['difference_ci95']:.3f} | {'yes' if r['agree'] else 'NO'} |"
-        )
-    return "\n".join(lines)
+    return "\n".join(markdown_table(
+        ["policy", "metric", "jax (95% CI)", "highway-env (95% CI)", "difference (95% CI)",
+         "agree"],
+        [[r["policy"], r["metric"], f"{r['jax']:.3f} ± {r['jax_ci95']:.3f}",
+          f"{r['highway_env']:.3f} ± {r['highway_env_ci95']:.3f}",
+          f"{r['difference']:+.3f} ± {r['difference_ci95']:.3f}",
+          "yes" if r["agree"] else "NO"] for r in rows]))
 
 
 def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,

@@ -20,6 +20,7 @@ from camappo import stats
 from camappo.algos import mpc
 from camappo.experiments import evaluate as ev
 from camappo.scenario import Scenario
+from camappo.util import markdown_table
 
 
 def run_planner(params: Scenario, cfg: mpc.MPCConfig, episodes: int, seed: int = 0,
@@ -52,12 +53,15 @@ def format_report(r: dict[str, Any]) -> str:
         f"episodes (evaluation seed {r['seed']}); acts on the true state, so the observation "
         "attacks do not reach it",
         "",
-        "| success rate | collision rate | avg. speed [m/s] | avg. reward | ms per decision |",
-        "|---|---|---|---|---|",
-        f"| {stats.fmt_rate(r['success_rate'], r['success_rate_ci95_lo'], r['success_rate_ci95_hi'])}"
-        f" | {stats.fmt_rate(r['collision_rate'], r['collision_rate_ci95_lo'], r['collision_rate_ci95_hi'])}"
-        f" | {stats.fmt(r['avg_speed'], r['avg_speed_ci95'])} | "
-        f"{stats.fmt(r['avg_reward'], r['avg_reward_ci95'])} | {r['ms_per_decision']:.1f} |",
+        *markdown_table(
+            ["success rate", "collision rate", "avg. speed [m/s]", "avg. reward",
+             "ms per decision"],
+            [[stats.fmt_rate(r["success_rate"], r["success_rate_ci95_lo"],
+                             r["success_rate_ci95_hi"]),
+              stats.fmt_rate(r["collision_rate"], r["collision_rate_ci95_lo"],
+                             r["collision_rate_ci95_hi"]),
+              stats.fmt(r["avg_speed"], r["avg_speed_ci95"]),
+              stats.fmt(r["avg_reward"], r["avg_reward_ci95"]), f"{r['ms_per_decision']:.1f}"]]),
         "",
         "Rates: Wilson 95% interval in brackets; means: ± the 95% t interval over episodes. "
         "ms per decision: all episodes planned together (vmapped), wall time / decisions.",

@@ -37,7 +37,7 @@ from camappo.experiments.summary import (
 )
 from camappo.scenario import ATTACK_KINDS
 from camappo.stats import fmt_rate
-from camappo.util import atomic_write_text
+from camappo.util import atomic_write_text, markdown_table
 
 PAPER_ALGOS = ("mappo", "maacktr", "ad-mappo", "ca-mappo")  # the paper's four, in its order
 
@@ -80,16 +80,14 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any], policy: str = "sam
     """One of Tables 2-5 for one action choice; ``ceiling`` (the planner's result) is its first
     row, the same in every scenario (the attacks do not reach it)."""
     groups = group(rows, policy)
-    lines = ["| algorithm | scenario | seeds | " + " | ".join(NAMES[f] for f in FIELDS) + " |",
-             "|---|---|---|" + "---|" * len(FIELDS)]
+    body = []
     if ceiling is not None:
         p = ceiling["planner"]
         label = f"mpc planner, true state ({p['n_plans']} plans x {p['horizon']})"
         values = [fmt_rate(ceiling[f], ceiling[f + "_ci95_lo"], ceiling[f + "_ci95_hi"])
                   if f + "_ci95_lo" in ceiling else stats.fmt(ceiling[f], ceiling[f + "_ci95"])
                   for f in FIELDS]
-        lines.append(f"| {label} | every scenario (unattacked by construction) | – | "
-                     + " | ".join(values) + " |")
+        body.append([label, "every scenario (unattacked by construction)", "–", *values])
     attacks = sorted({key[2] for key in groups if key[2] is not None}, key=lambda a: (
         a != PAPER_TRAIN_ATTACK, a))
     variants = sorted({key[3] for key in groups})  # "" (the paper's learner) first
@@ -104,9 +102,9 @@ def table(rows, k: float, algos, paper_cells: dict[str, Any], policy: str = "sam
                     ref = ({} if trained_against(atk) or var
                            else paper_cells.get(algo, {}).get(sc, {}))
                     cells = [cell([r[f] for r in g], ref.get(f)) for f in FIELDS]
-                    lines.append(f"| {learner_label(algo, kt, atk, var)} | {sc} | {len(g)} | "
-                                 + " | ".join(cells) + " |")
-    return "\n".join(lines)
+                    body.append([learner_label(algo, kt, atk, var), sc, len(g), *cells])
+    return "\n".join(markdown_table(["algorithm", "scenario", "seeds"]
+                                    + [NAMES[f] for f in FIELDS], body))
 
 
 def robustness_tables(rows) -> list[str]:
@@ -139,8 +137,6 @@ def robustness_tables(rows) -> list[str]:
         by_kind = {a: group(rows, policy, a) for a in kinds}
         ks = sorted({key[4] for g in by_kind.values() for key in g}, reverse=True)
         for k in ks:
-            head = ["| algorithm | scenario | ideal | " + " | ".join(kinds) + " | worst case |",
-                    "|---|---|---|" + "---|" * (len(kinds) + 1)]
             body = []
             for algo, kt, atk, var in learners:
                 label = learner_label(algo, kt, atk, var)
@@ -163,13 +159,12 @@ def robustness_tables(rows) -> list[str]:
                             [min(v[s] for v in per_kind.values()) for s in seeds])
                     cells = [stats.fmt_across(list(per_kind[a].values())) if a in per_kind
                              else "–" for a in kinds]
-                    body.append(f"| {label} | {sc} | "
-                                + (stats.fmt_across([r["success_rate"] for r in ideal])
-                                   if ideal else "–")
-                                + " | " + " | ".join(cells) + f" | {worst} |")
+                    body.append([label, sc, stats.fmt_across([r["success_rate"] for r in ideal])
+                                 if ideal else "–", *cells, worst])
             if body:
                 how = "sampled" if policy == "sample" else "greedy"
-                lines += [f"### K = {k:g} ({how} actions)", ""] + head + body + [""]
+                lines += [f"### K = {k:g} ({how} actions)", ""] + markdown_table(
+                    ["algorithm", "scenario", "ideal", *kinds, "worst case"], body) + [""]
     return lines
 
 
@@ -388,9 +383,7 @@ def curriculum_lines(trials) -> list[str]:
             (k0, reached, t["metrics"][-1]["env_steps"]))
     if not groups:
         return []
-    lines = ["## CA-MAPPO's curriculum", "",
-             "| K_target | seeds | K at the start | env steps until K = K_target (per seed) | note |",
-             "|---|---|---|---|---|"]
+    body = []
     for (kt, atk, var), runs in sorted(groups.items(), key=lambda kv: str(kv[0])):
         label = f"{kt:g}{learner_suffix(atk, var)}"
         steps = ", ".join("not reached" if r is None else f"{r:,}" for _, r, _ in runs)
@@ -398,9 +391,11 @@ def curriculum_lines(trials) -> list[str]:
         note = ("K0 = K_target: the curriculum cannot move; each run trains exactly as "
                 "Ad-MAPPO's of the same seed (a grid with that Ad-MAPPO run copies it instead "
                 "of training it again)" if all(k0 >= kt for k0, _, _ in runs) else "")
-        lines.append(f"| {label} | {len(runs)} | {', '.join(f'{k:g}' for k in start)} | "
-                     f"{steps} (of {runs[0][2]:,}) | {note} |")
-    return lines + [""]
+        body.append([label, len(runs), ", ".join(f"{k:g}" for k in start),
+                     f"{steps} (of {runs[0][2]:,})", note])
+    return ["## CA-MAPPO's curriculum", ""] + markdown_table(
+        ["K_target", "seeds", "K at the start", "env steps until K = K_target (per seed)",
+         "note"], body) + [""]
 
 
 def curriculum_effect_lines(rows) -> list[str]:
@@ -418,15 +413,14 @@ def curriculum_effect_lines(rows) -> list[str]:
             diff = [r["success_rate"] - by_seed[r["seed"]] for r in ca if r["seed"] in by_seed]
             if diff:
                 label = f"{kt:g}{learner_suffix(atk, var)}"
-                out.append(f"| {label} | {k:g} | {sc} | {policy} | {len(diff)} | "
-                           f"{stats.fmt_across(diff, digits=3)} |")
+                out.append([label, f"{k:g}", sc, policy, len(diff),
+                            stats.fmt_across(diff, digits=3)])
     if not out:
         return []
     return ["## Does the curriculum help? CA-MAPPO minus Ad-MAPPO", "",
             "Success rate of CA-MAPPO minus Ad-MAPPO's of the same seed (paired), mean ± the "
-            "95% t interval across seeds.", "",
-            "| K_target | eval K | scenario | actions | seeds | CA-MAPPO − Ad-MAPPO |",
-            "|---|---|---|---|---|---|"] + out + [""]
+            "95% t interval across seeds.", ""] + markdown_table(
+        ["K_target", "eval K", "scenario", "actions", "seeds", "CA-MAPPO − Ad-MAPPO"], out) + [""]
 
 
 def tables_lines(rows, paper: dict[str, Any], ceiling: dict[str, Any] | None = None

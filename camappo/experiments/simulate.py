@@ -16,6 +16,7 @@ import numpy as np
 from camappo import stats as st
 from camappo.envs import merge
 from camappo.scenario import Scenario, require_ints
+from camappo.util import markdown_table
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,12 +64,11 @@ def format_report(stats: dict[str, float]) -> str:
         f"throughput: {stats['steps_per_s']:,.0f} policy steps/s "
         f"(compile {stats['compile_s']:.1f} s, run {stats['run_s']:.2f} s)",
         "",
-        "| outcome | mean, 95% interval |",
-        "|---|---|",
     ]
-    for name, label in (("success_rate", "success rate"), ("collision_rate", "collision rate")):
-        lines.append(f"| {label} | {st.fmt_rate(stats[name], stats[name + '_ci95_lo'], stats[name + '_ci95_hi'])} |")
-    for name, label in (("avg_speed", "avg. speed [m/s]"), ("avg_reward", "avg. reward"),
-                        ("episode_length", "episode length [decisions]")):
-        lines.append(f"| {label} | {st.fmt(stats[name], stats[name + '_ci95'], 3)} |")
-    return "\n".join(lines)
+    body = [[label, st.fmt_rate(stats[name], stats[name + "_ci95_lo"], stats[name + "_ci95_hi"])]
+            for name, label in (("success_rate", "success rate"),
+                                ("collision_rate", "collision rate"))]
+    body += [[label, st.fmt(stats[name], stats[name + "_ci95"], 3)]
+             for name, label in (("avg_speed", "avg. speed [m/s]"), ("avg_reward", "avg. reward"),
+                                 ("episode_length", "episode length [decisions]"))]
+    return "\n".join(lines + markdown_table(["outcome", "mean, 95% interval"], body))

@@ -26,6 +26,7 @@ from camappo.experiments.evaluate import TARGET_OF
 from camappo.experiments.rundir import training_time
 from camappo.experiments.train import TrainConfig
 from camappo.scenario import PAPER_TRAIN_ATTACK, TEST_SCENARIOS
+from camappo.util import markdown_table
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
 ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo", "atla")
@@ -260,18 +261,19 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def timing_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| run | env steps | training wall time [s] | env steps/s |", "|---|---|---|---|"]
+    body = []
     seen = set()
     for r in rows:
         if r["run"] in seen:
             continue
         seen.add(r["run"])
         if r.get("same_as"):
-            lines.append(f"| {r['run']} | {r['train_env_steps']:,} | not trained: a copy of "
-                         f"{r['same_as']} (identical) | – |")
+            body.append([r["run"], f"{r['train_env_steps']:,}",
+                         f"not trained: a copy of {r['same_as']} (identical)", "–"])
             continue
         if r.get("train_wall_s") is None:
             continue
-        lines.append(f"| {r['run']} | {r['train_env_steps']:,} | {r['train_wall_s']:.0f} | "
-                     f"{r['train_steps_per_s']:,.0f} |")
-    return "\n".join(lines)
+        body.append([r["run"], f"{r['train_env_steps']:,}", f"{r['train_wall_s']:.0f}",
+                     f"{r['train_steps_per_s']:,.0f}"])
+    return "\n".join(markdown_table(["run", "env steps", "training wall time [s]",
+                                     "env steps/s"], body))
