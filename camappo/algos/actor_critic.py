@@ -446,8 +446,70 @@ def training_scenario(cfg: RolloutConfig, scenario: Scenario) -> Scenario:
     return scenario.replace(**weights) if weights else scenario
 
 
+class Decision(NamedTuple):
+    """What a learner decided at one decision of a rollout (``collect``'s ``decide``)."""
+
+    obs: jnp.ndarray  # [E, A, ...] the learner's input
+    logits: jnp.ndarray  # [E, A, 5] its masked logits
+    value: jnp.ndarray  # [E, A] its critic's value
+    action: jnp.ndarray  # [E, A] its action (what the loss scores)
+    env_action: jnp.ndarray  # [E, A] the AVs' actions the environments take
+    env_key: jnp.ndarray  # the key of this decision's environment step
+    extra: Any = None  # what the learner's ``advance`` needs besides
+
+
+def collect(cfg: RolloutConfig, net: ActorCritic, runner: RunnerState, scenario: Scenario, v_step,
+            decide, advance, final_input, last_input, reward_of=None):
+    """One rollout of ``cfg.num_steps`` decisions of the vmapped auto-resetting environments
+    (``lax.scan``): the one collector of every learner (the AVs' own, the learned adversary's
+    and ATLA's), which differ in what they decide and observe.
+
+    ``decide(r) -> (Decision, r)``: the learner's decision (``r`` with its key advanced);
+    ``advance(r, d, out, env_state, done, info) -> r``: the runner after the environments' step
+    (``out``: what they returned as observation); ``final_input(r, d, info)``: the learner's
+    input of each environment's final observation; ``last_input(runner)``: its input after the
+    last decision (GAE's bootstrap); ``reward_of(reward, info, d)``: its reward [E, A] (default:
+    the AVs' own). With no more decisions per rollout than per episode, an environment reaches
+    the time limit at most once in a rollout: its final input is kept and valued once, after the
+    loop, instead of a critic pass over the whole batch at every decision."""
+    once = cfg.num_steps <= scenario.horizon
+
+    def env_step(carry, _):
+        r, final_in = carry
+        d, r = decide(r)
+        out, env_state, reward, done, info = v_step(
+            jax.random.split(d.env_key, cfg.num_envs), r.env_state, d.env_action, scenario)
+        final = final_input(r, d, info)
+        trunc = info["truncated"]
+        if once:
+            final_in = jnp.where(trunc.reshape(trunc.shape + (1,) * (final.ndim - 1)), final,
+                                 final_in)
+            final_value = jnp.zeros(d.value.shape, d.value.dtype)  # filled in after the loop
+        else:
+            final_value = truncation_bootstrap(net, r.params, final, trunc)
+        if reward_of is not None:
+            reward = reward_of(reward, info, d)
+        t = Transition(
+            obs=d.obs, mask=r.mask, agent=r.agent, action=d.action,
+            logp=log_prob(d.logits, d.action), value=d.value, reward=reward / cfg.reward_scale,
+            done=done.astype(jnp.float32), trunc=trunc.astype(jnp.float32),
+            final_value=final_value, episode=info["episode"],
+        )
+        return (advance(r, d, out, env_state, done, info), final_in), t
+
+    (runner, final_in), traj = jax.lax.scan(env_step, (runner, runner.obs), None,
+                                            length=cfg.num_steps)
+    if once:
+        per_env = truncation_bootstrap(net, runner.params, final_in,
+                                       jnp.ones((cfg.num_envs,), bool))
+        traj = traj._replace(final_value=jnp.where(traj.trunc[..., None] > 0,
+                                                   per_env[None], 0.0))
+    return runner, with_advantages(cfg, net, runner.params, traj, last_input(runner))
+
+
 def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
-    """(reset(key, params, opt_state) -> RunnerState, rollout(runner, scenario) -> (runner, Rollout)).
+    """(reset(key, params, opt_state) -> RunnerState, rollout(runner, scenario) -> (runner, Rollout)):
+    the AVs driving on their own (stacked) observations.
 
     Neither function is jitted here: each learner jits them inside its own update.
     """
@@ -464,59 +526,33 @@ def make_rollout(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         return RunnerState(params, opt_state, env_state, stacked(obs, cfg.window),
                            v_mask(env_state, env_params), agent, k_run, jnp.zeros((), jnp.int32))
 
+    def decide(r: RunnerState):
+        key, k_act, k_env = jax.random.split(r.key, 3)
+        logits, value = net.apply(r.params, r.obs)
+        logits = masked_logits(logits, r.mask)
+        action = jax.random.categorical(k_act, logits)
+        return Decision(r.obs, logits, value, action, action, k_env), r._replace(key=key)
+
+    def advance(r: RunnerState, d, obs, env_state, done, info):
+        # r.obs is the policy input (the stacked frames): a fresh episode starts its own
+        return r._replace(env_state=env_state, obs=advance_stack(r.obs, obs, done),
+                          mask=info["action_mask"], agent=env_state.env.traffic.present[:, :n_av])
+
+    def final_input(r: RunnerState, d, info):  # the final observation extends the episode's stack
+        return advance_stack(r.obs, info["final_obs"], False)
+
     def rollout(runner: RunnerState, scenario: Scenario):
-        scenario = training_scenario(cfg, scenario)
-        # With no more decisions per rollout than per episode, an environment reaches the time
-        # limit at most once in a rollout: its final input is kept and valued once, after the
-        # loop, instead of a critic pass over the whole batch at every decision.
-        once = cfg.num_steps <= scenario.horizon
-
-        def env_step(carry, _):
-            r, final_in = carry
-            key, k_act, k_env = jax.random.split(r.key, 3)
-            logits, value = net.apply(r.params, r.obs)
-            logits = masked_logits(logits, r.mask)
-            action = jax.random.categorical(k_act, logits)
-            obs, env_state, reward, done, info = v_step(
-                jax.random.split(k_env, cfg.num_envs), r.env_state, action, scenario
-            )
-            # r.obs is the policy input (the stacked frames); the final observation extends the
-            # finished episode's stack, a fresh episode starts its own
-            final = advance_stack(r.obs, info["final_obs"], False)
-            trunc = info["truncated"]
-            if once:
-                final_in = jnp.where(trunc[:, None, None, None], final, final_in)
-                final_value = jnp.zeros(value.shape, value.dtype)  # filled in after the loop
-            else:
-                final_value = truncation_bootstrap(net, r.params, final, trunc)
-            t = Transition(
-                obs=r.obs, mask=r.mask, agent=r.agent, action=action,
-                logp=log_prob(logits, action), value=value, reward=reward / cfg.reward_scale,
-                done=done.astype(jnp.float32), trunc=trunc.astype(jnp.float32),
-                final_value=final_value, episode=info["episode"],
-            )
-            agent = env_state.env.traffic.present[:, :n_av]
-            r = r._replace(env_state=env_state, obs=advance_stack(r.obs, obs, done),
-                           mask=info["action_mask"], agent=agent, key=key)
-            return (r, final_in), t
-
-        (runner, final_in), traj = jax.lax.scan(env_step, (runner, runner.obs), None,
-                                                length=cfg.num_steps)
-        if once:
-            per_env = truncation_bootstrap(net, runner.params, final_in,
-                                           jnp.ones((cfg.num_envs,), bool))
-            traj = traj._replace(final_value=jnp.where(traj.trunc[..., None] > 0,
-                                                       per_env[None], 0.0))
-        return runner, with_advantages(cfg, net, runner.params, traj, runner.obs)
+        return collect(cfg, net, runner, training_scenario(cfg, scenario), v_step, decide,
+                       advance, final_input, lambda r: r.obs)
 
     return reset, rollout
 
 
 def truncation_bootstrap(net: ActorCritic, params, final_input, trunc):
     """[E, A] the value of each environment's final policy input where it reached the time limit
-    (``trunc`` [E]), 0 elsewhere: GAE bootstraps through those only. ``make_rollout`` calls it
-    once per rollout where an environment can reach the limit at most once in it (no more
-    decisions than the horizon), else at every decision."""
+    (``trunc`` [E]), 0 elsewhere: GAE bootstraps through those only. ``collect`` calls it once
+    per rollout where an environment can reach the limit at most once in it (no more decisions
+    than the horizon), else at every decision."""
     return jnp.where(trunc[:, None], net.apply(params, final_input)[1], 0.0)
 
 

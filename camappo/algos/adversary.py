@@ -36,8 +36,8 @@ import jax.numpy as jnp
 
 from camappo.algos import ppo
 from camappo.algos.actor_critic import (
-    ActorCritic, RolloutConfig, RunnerState, Transition, advance_stack, log_prob, make_network,
-    masked_logits, stacked, training_scenario, truncation_bootstrap, with_advantages,
+    ActorCritic, Decision, RolloutConfig, RunnerState, advance_stack, collect, make_network,
+    masked_logits, stacked, training_scenario,
 )
 from camappo.envs import wrappers
 from camappo.scenario import Scenario
@@ -52,17 +52,6 @@ def row_envs():
             jax.vmap(lambda k, s, a, p: wrappers.step(k, s, a, p, rows=True),
                      in_axes=(0, 0, 0, None)),
             jax.vmap(wrappers.action_mask, in_axes=(0, None)))
-
-
-def transition(cfg: RolloutConfig, obs, r: RunnerState, action, logits, value, reward, done, info,
-               final_value) -> Transition:
-    """One decision of a learner's experience: its input ``obs``, ``action`` from the masked
-    ``logits``, the unscaled ``reward`` [E, A] and the step's ``done`` / ``info``."""
-    return Transition(
-        obs=obs, mask=r.mask, agent=r.agent, action=action, logp=log_prob(logits, action),
-        value=value, reward=reward / cfg.reward_scale, done=done.astype(jnp.float32),
-        trunc=info["truncated"].astype(jnp.float32), final_value=final_value,
-        episode=info["episode"])
 
 
 def pushed_stack(sc: Scenario, key, victim_net: ActorCritic, victim_params, rows, attacked,
@@ -116,7 +105,7 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
         def rollout(runner: RunnerState, scenario: Scenario):
             sc = training_scenario(cfg, scenario)
 
-            def env_step(r: RunnerState, _):
+            def decide(r: RunnerState):
                 key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
                 clean = normalise(sc, r.obs)  # r.obs: the clean rows in physical units
                 logits, value = net.apply(r.params, clean)
@@ -129,21 +118,19 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
                 v_logits = masked_logits(v_logits, r.mask)
                 action = (jnp.argmax(v_logits, -1) if greedy
                           else jax.random.categorical(k_act, v_logits))
-                rows, env_state, _, done, info = v_step(
-                    jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
-                final_value = truncation_bootstrap(
-                    net, r.params, normalise(sc, info["final_obs"]), info["truncated"])
-                reward = -jnp.broadcast_to(info["mean_reward"][:, None], goal.shape)
-                t = transition(cfg, clean, r, goal, logits, value, reward, done, info,
-                               final_value)
-                r = r._replace(env_state=env_state, obs=rows, mask=info["action_mask"],
-                               agent=agents(env_state), key=key,
-                               memory=(victim_params, stack, done))
-                return r, t
+                return Decision(clean, logits, value, goal, action, k_env, stack), \
+                    r._replace(key=key)
 
-            runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
-            return runner, with_advantages(cfg, net, runner.params, traj,
-                                           normalise(sc, runner.obs))
+            def advance(r: RunnerState, d, rows, env_state, done, info):
+                return r._replace(env_state=env_state, obs=rows, mask=info["action_mask"],
+                                  agent=agents(env_state), memory=(r.memory[0], d.extra, done))
+
+            return collect(cfg, net, runner, sc, v_step, decide, advance,
+                           lambda r, d, info: normalise(sc, info["final_obs"]),
+                           lambda r: normalise(sc, r.obs),
+                           # minus the team's reward, for each attacked AV
+                           lambda reward, info, d: -jnp.broadcast_to(
+                               info["mean_reward"][:, None], d.action.shape))
 
         return reset, rollout
 
@@ -228,7 +215,7 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
         def rollout(runner: RunnerState, scenario: Scenario):
             sc = training_scenario(cfg, scenario)
 
-            def env_step(r: RunnerState, _):
+            def decide(r: RunnerState):
                 key, k_goal, k_pgd, k_act, k_env = jax.random.split(r.key, 5)
                 director, rows, fresh, who = r.memory
                 goal = goals(k_goal, director_net, director.params, population, who,
@@ -243,23 +230,23 @@ def rollout_under(director_net: ActorCritic, director_init, population=None,
                 logits, value = net.apply(r.params, obs)
                 logits = masked_logits(logits, r.mask)
                 action = jax.random.categorical(k_act, logits)
-                rows, env_state, reward, done, info = v_step(
-                    jax.random.split(k_env, cfg.num_envs), r.env_state, action, sc)
-                final_value = truncation_bootstrap(
-                    net, r.params, advance_stack(obs, normalise(sc, info["final_obs"]), False),
-                    info["truncated"])
-                t = transition(cfg, obs, r, action, logits, value, reward, done, info,
-                               final_value)
-                who = jnp.where(done, draw(k_env), who)  # a new episode, a new attacker
-                r = r._replace(env_state=env_state, obs=obs, mask=info["action_mask"],
-                               agent=env_state.env.traffic.present[:, :n_av], key=key,
-                               memory=(director, rows, done, who))
-                return r, t
+                return Decision(obs, logits, value, action, action, k_env), r._replace(key=key)
 
-            runner, traj = jax.lax.scan(env_step, runner, None, length=cfg.num_steps)
-            _, rows, fresh, _ = runner.memory
-            last = advance_stack(runner.obs, normalise(sc, rows), fresh)
-            return runner, with_advantages(cfg, net, runner.params, traj, last)
+            def advance(r: RunnerState, d, rows, env_state, done, info):
+                director, _, _, who = r.memory
+                who = jnp.where(done, draw(d.env_key), who)  # a new episode, a new attacker
+                return r._replace(env_state=env_state, obs=d.obs, mask=info["action_mask"],
+                                  agent=env_state.env.traffic.present[:, :n_av],
+                                  memory=(director, rows, done, who))
+
+            def last_input(r: RunnerState):
+                _, rows, fresh, _ = r.memory
+                return advance_stack(r.obs, normalise(sc, rows), fresh)
+
+            return collect(cfg, net, runner, sc, v_step, decide, advance,
+                           lambda r, d, info: advance_stack(
+                               d.obs, normalise(sc, info["final_obs"]), False),
+                           last_input)
 
         return reset, rollout
 
