@@ -28,6 +28,8 @@ define copy_policies
 	    if [ -f $$d/$$f ]; then cp $$d/$$f $(2)/trials/$$n/; fi; done; done
 endef
 
+# The main job: the paper's tables and figures from the committed policies of results/paper,
+# evaluated afresh, and one short training run (runs/main; about 4 minutes on 2 cores).
 run: $(VENV)/.installed
 	$(BIN)/camappo run
 
@@ -62,13 +64,12 @@ results: $(VENV)/.installed
 	$(call copy_policies,results,results)
 
 # What results/curriculum holds: Ad-MAPPO and CA-MAPPO at K_target 3, 3 seeds, tested at K = 3
-# (K_target 5 is in results/; about 35 minutes on 2 cores, two trials at a time).
+# (about 35 minutes on 2 cores, two trials at a time): its report and summary only (the same
+# trials are the paper grid's K_target 3 trials, whose policies results/paper keeps).
 curriculum: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset curriculum --out runs/curriculum --jobs 2
 	mkdir -p results/curriculum
-	cp runs/curriculum/REPORT.md runs/curriculum/summary.json runs/curriculum/runs.json \
-	   runs/curriculum/curves.json runs/curriculum/*.png results/curriculum/
-	$(call copy_policies,curriculum,results/curriculum)
+	cp runs/curriculum/REPORT.md runs/curriculum/summary.json results/curriculum/
 
 # What results/paper holds: the whole study (MAPPO and MAACKTR, Ad- and CA-MAPPO at K_target 1, 3
 # and 5, 3 seeds, evaluated at K = 1, 3, 5; the Fig. 3 sweep; about 3.5 h on 2 cores, two trials
@@ -80,6 +81,8 @@ paper: $(VENV)/.installed
 	cp runs/paper/REPORT.md runs/paper/summary.json runs/paper/runs.json runs/paper/curves.json \
 	   runs/paper/mpc.json runs/paper/preset.json runs/paper/*.png results/paper/
 	$(call copy_policies,paper,results/paper)
+	# the main job (make run) draws Figs. 6 and 7 from these runs' learning curves
+	for d in runs/paper/trials/*/; do cp $$d/metrics.jsonl results/paper/trials/$$(basename $$d)/; done
 
 # What results/robustness/learners holds: the paper's four learners at K_target 5 under every
 # attack kind and target at K = 5 (the robustness preset restricted to K = 5; without --eval-k

@@ -8,7 +8,9 @@ them faster made them less safe, and the other way round (docs/experiments.md). 
 Reads the evaluations kept in each trial folder under results/*/trials and
 results/probes/*/trials and the per-seed rows (`runs.json`) of results/, its grids and its
 probes (1,000 episodes each, the ideal scenario, sampled and greedy; each run once), and
-results/mpc.json for the planner. Prints the runs it plotted, fastest last.
+results/mpc.json for the planner. Prints the runs it plotted, fastest last. The probes' run
+folders it reads were dropped from the tree after 8f53e11 (their summaries stay): run it in a
+checkout of 8f53e11 to redraw docs/frontier.png.
 """
 import glob
 import json

@@ -6,6 +6,8 @@ What an observation attack on that AV cannot take away from a policy that would 
 input there (docs/experiments.md, 2026-12-17 late). Usage:
 
     python docs/probes/lane_keeping.py results/memory/trials/aon4_s0 1000
+
+(that run folder is in the history: check out 8f53e11, or pass any run directory)
 """
 import json
 import math
