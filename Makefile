@@ -74,14 +74,14 @@ curriculum: $(VENV)/.installed
 # What results/paper holds: the whole study (MAPPO and MAACKTR, Ad- and CA-MAPPO at K_target 1, 3
 # and 5, 3 seeds, evaluated at K = 1, 3, 5; the Fig. 3 sweep; about 3.5 h on 2 cores, two trials
 # at a time; rerun to resume). Copy results/curriculum/trials/* into runs/paper/trials/ first to
-# reuse the K_target 3 trials (the same configurations: the grid only evaluates them).
+# reuse the K_target 3 trials (the same configurations: the grid only evaluates them). The
+# trials' learning curves are kept too: the main job (make run) draws Figs. 6 and 7 from them.
 paper: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset paper --out runs/paper --jobs 2
 	mkdir -p results/paper
 	cp runs/paper/REPORT.md runs/paper/summary.json runs/paper/runs.json runs/paper/curves.json \
 	   runs/paper/mpc.json runs/paper/preset.json runs/paper/*.png results/paper/
 	$(call copy_policies,paper,results/paper)
-	# the main job (make run) draws Figs. 6 and 7 from these runs' learning curves
 	for d in runs/paper/trials/*/; do cp $$d/metrics.jsonl results/paper/trials/$$(basename $$d)/; done
 
 # What results/robustness/learners holds: the paper's four learners at K_target 5 under every
