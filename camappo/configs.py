@@ -83,6 +83,9 @@ class Defence:
     """Whom the learned adversary trained after each round attacks (it joins the population)."""
     adversary_steps: int
     """Training budget of each such adversary."""
+    adversary_options: tuple[str, ...] = ()
+    """PPOConfig overrides of those adversaries (their rollout size; the network stays
+    ``camappo attack``'s, which the rounds' population requires)."""
 
 
 _RECOMMENDED_OPTIONS = (

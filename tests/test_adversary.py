@@ -338,3 +338,40 @@ def _as_json_record(cfg, run_dir):
     from camappo.experiments.train import config_record
 
     return json.loads(json.dumps(config_record(cfg, Scenario(), run_dir), default=list))
+
+
+@pytest.mark.slow  # a base, an adversary and two ATLA rounds to compile (~17-30 s); make test-all
+def test_the_defence_trains_every_stage_into_its_layout_and_resumes_without_retraining(tmp_path):
+    from camappo.configs import Config, Defence, Round
+    from camappo.experiments.train import train_defence
+
+    net = ("obs_stack=2", "hidden=(16, 16)", "num_envs=4", "num_steps=16", "num_minibatches=2",
+           "update_epochs=1")
+    tiny = Defence(base=Config("ad-mappo", 5.0, "all-or-none", 64, net),
+                   rounds=(Round((5,), "all-or-none"),
+                           Round((6,), "either-straight", population_share=0.5,
+                                 gaussian_share=0.2, options=("smooth_coef=0.1",))),
+                   round_options=net, round_steps=64, k_target=5.0,
+                   adversary_target="second-straight", adversary_steps=64,
+                   adversary_options=("num_envs=4", "num_steps=16", "num_minibatches=2"))
+    out = tmp_path / "defence"
+    train_defence(0, str(out), progress=False, defence=tiny)
+    base, first = out / "stages" / "base", out / "stages" / "round1"
+    adv = first / "adversary" / "second-straight_k5"
+    for d in (base, first, adv, out):
+        assert (d / "policy.msgpack").exists()
+    last = json.load(open(out / "config.json"))["train"]
+    assert (last["algo"], last["seed"], last["hardening_round"], last["victim"]) == \
+        ("atla", 6, 2, os.path.join("stages", "round1"))
+    assert last["population"] == [os.path.join("stages", "round1", "adversary",
+                                               "second-straight_k5")]
+    assert last["ppo"]["smooth_coef"] == 0.1 and last["gaussian_share"] == 0.2
+    assert json.load(open(base / "config.json"))["train"]["train_attack"] == "all-or-none"
+    # a rerun finds every stage finished: nothing is trained again
+    stamps = {d: (d / "policy.msgpack").stat().st_mtime_ns for d in (base, first, adv, out)}
+    train_defence(0, str(out), progress=False, defence=tiny)
+    assert stamps == {d: (d / "policy.msgpack").stat().st_mtime_ns for d in stamps}
+    # a stage of other settings is named, not reused
+    other = dataclasses.replace(tiny, round_steps=128)
+    with pytest.raises(ScenarioError, match="total_env_steps: 64 in the run, 128 now"):
+        train_defence(0, str(out), progress=False, defence=other)

@@ -759,6 +759,7 @@ def train_defence(chain: int, out: str, scenario: Scenario | None = None, progre
             adv = adversary_dir(run_dir, defence.adversary_target, defence.k_target)
             if not os.path.exists(os.path.join(adv, "policy.msgpack")):
                 train_adversary(run_dir, defence.adversary_target, defence.k_target,
-                                defence.adversary_steps, progress=progress,
+                                defence.adversary_steps, overrides=defence.adversary_options,
+                                progress=progress,
                                 resume=os.path.exists(os.path.join(adv, "checkpoints",
                                                                    "latest.msgpack")))
