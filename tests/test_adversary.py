@@ -56,6 +56,7 @@ def test_rollout_rewards_the_attacked_avs_with_minus_the_team_reward(victim):
     assert float(jnp.max(jnp.abs(t.obs))) <= sc.obs_clip
 
 
+@pytest.mark.slow  # two victims' rollouts and an adversary run to compile; make test-all
 def test_an_adversary_trains_against_the_greedy_victim_when_asked(victim, capsys):
     # a victim that prefers SLOWER by a hair: sampled, it acts nearly uniformly; greedy, it
     # always slows down, so the attacked AV (slot 1) falls to the lowest target speed, 10 m/s

@@ -216,6 +216,7 @@ def test_an_adaptive_attack_needs_the_victim(sc):
                                                       attack_target="first-straight"))
 
 
+@pytest.mark.slow  # two evaluators to compile; make test-all
 def test_single_target_path_gives_the_full_paths_episodes(sc):
     """The cheaper adaptive attack on the attacked AV's rows alone changes nothing."""
     from camappo.algos.actor_critic import policy_fn

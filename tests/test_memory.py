@@ -51,6 +51,7 @@ def test_rollout_feeds_the_learner_its_last_frames():
     np.testing.assert_array_equal(restarted[:, :, 0], restarted[:, :, 2])
 
 
+@pytest.mark.slow  # its own evaluator to compile; make test-all
 def test_evaluator_gives_policy_and_victim_the_stack():
     from camappo.experiments import evaluate as ev
 
@@ -121,6 +122,7 @@ def test_obs_stack_settings_are_validated_and_name_the_variant():
     assert ppo.PPOConfig(obs_stack=4).window == 4
 
 
+@pytest.mark.slow  # its own update to compile; make test-all
 def test_smoothness_regulariser_perturbs_the_newest_frame_of_a_stack():
     """With memory SA-PPO's penalty perturbs the newest frame alone: a policy that reads only
     the older frame is untouched (penalty exactly 0), one that reads only the newest gets the

@@ -280,6 +280,7 @@ def test_rollout_values_each_truncation_once_as_at_every_decision():
     assert np.all(got[trunc == 0] == 0.0) and np.any(got[trunc > 0] != 0.0)
 
 
+@pytest.mark.slow  # two rollouts to compile; make test-all
 def test_collision_weight_changes_only_the_training_reward_of_collisions():
     from camappo.algos.actor_critic import make_network, make_rollout
 
@@ -504,6 +505,7 @@ def test_a_stored_policy_with_lane_features_reads_its_scenarios_lanes(tmp_path):
     assert (loaded.lane_features, loaded.lane_width) == (True, 3.0)
 
 
+@pytest.mark.slow  # two updates to compile; make test-all
 def test_lane_features_computed_once_per_rollout_give_the_same_update(monkeypatch):
     # The epochs read lane features computed once from the rollout's observations; computed in
     # every minibatch's forward pass instead (no precomputed ones: the network computes its

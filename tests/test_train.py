@@ -179,6 +179,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     assert cli.main(["render", out, "--out", str(tmp_path / "ep.avi")]) == 2
 
 
+@pytest.mark.slow  # its own MAACKTR run to compile; make test-all
 def test_maacktr_uses_the_same_run_directory_checkpoints_and_evaluation(tmp_path):
     from camappo.algos.acktr import ACKTRConfig
     from camappo.experiments.train import config_from_args
