@@ -140,7 +140,7 @@ PRESETS = {
     # The main job's (camappo run): the paper grid's committed policies (results/paper/trials),
     # evaluated afresh on fewer episodes, sampled actions; nothing is trained.
     "main": Preset("main", seeds=(0, 1, 2), episodes=200, policies=("sample",), mpc_plans=64,
-                   mpc_horizon=8, mpc_episodes=100),
+                   mpc_horizon=8, mpc_episodes=50),
     "quick": Preset("quick", seeds=(0,), episodes=20, ppo_steps=49_152, acktr_steps=49_152,
                     obs_sweep=(4, 8), sweep_steps=24_576, num_envs=32, num_steps=64,
                     mpc_plans=32, mpc_horizon=6),
