@@ -39,8 +39,12 @@ TEST_SCENARIOS: dict[str, int] = {"ideal": ATTACK_NONE, "attack-first": ATTACK_F
                                   "attack-all": ATTACK_ALL}
 # Attack kinds (camappo.sim.attack): drawn from a key alone, or adaptive (need the victim).
 # learned: a trained adversary (camappo.algos.adversary) chooses the action to push the victim to.
-ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic", "learned")
+# Persistent faults remember across decisions (correlated noise, a per-episode bias, missing
+# detections, stale observations): the environment carries their state.
+ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic", "learned",
+                                 "correlated", "bias", "missing", "stale")
 ADAPTIVE_ATTACKS: tuple[str, ...] = ("mad", "critic", "learned")
+PERSISTENT_ATTACKS: tuple[str, ...] = ("correlated", "bias", "missing", "stale")
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
@@ -157,6 +161,12 @@ class Scenario:
     attack_steps: int = static(3)  # projected-gradient steps of the adaptive attacks
     # ^ decision: 3 steps hurt about as much as 10 at a third of the gradient steps
     #   (docs/experiments.md)
+    attack_correlation: float = static(0.9)
+    # ^ correlated: AR(1) coefficient of the noise from one decision to the next, in [0, 1]
+    #   (0: Eq. 13 exactly; 1: a bias drawn once per episode, the kind ``bias``)
+    attack_drop: float = static(0.3)  # missing: share of decisions a detection is missing, [0, 1)
+    attack_drop_run: float = static(5.0)  # missing: mean run of a missing detection, decisions >= 1
+    attack_delay: int = static(3)  # stale: decisions the attacked AVs' observation lags, >= 1
     attack_k: float = 0.0  # dynamic: noise intensity K >= 0
     attack_target: int | str = ATTACK_NONE  # dynamic: index into ATTACK_TARGETS (or its name)
 
@@ -349,9 +359,16 @@ def _validate(sc: Scenario) -> None:
 
     if sc.attack_kind not in ATTACK_KINDS:
         _fail("attack_kind", sc.attack_kind, f"allowed: {', '.join(ATTACK_KINDS)}")
-    if not isinstance(sc.attack_steps, int) or isinstance(sc.attack_steps, bool) or \
-            sc.attack_steps < 1:
-        _fail("attack_steps", sc.attack_steps, "must be an integer >= 1")
+    for name in ("attack_steps", "attack_delay"):
+        value = getattr(sc, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            _fail(name, value, "must be an integer >= 1")
+    if not (_is_number(sc.attack_correlation) and 0.0 <= sc.attack_correlation <= 1.0):
+        _fail("attack_correlation", sc.attack_correlation, "must be a number in [0, 1]")
+    if not (_is_number(sc.attack_drop) and 0.0 <= sc.attack_drop < 1.0):
+        _fail("attack_drop", sc.attack_drop, "must be a number in [0, 1)")
+    if not (_is_number(sc.attack_drop_run) and sc.attack_drop_run >= 1.0):
+        _fail("attack_drop_run", sc.attack_drop_run, "must be a number of decisions >= 1")
     if _is_number(sc.attack_k) and not (math.isfinite(sc.attack_k) and sc.attack_k >= 0):
         _fail("attack_k", sc.attack_k, "noise intensity K must be a finite number >= 0")
     if isinstance(sc.attack_target, int) and not isinstance(sc.attack_target, bool):

@@ -130,7 +130,7 @@ def test_jit_vmap_step_shapes(sc, batch):
 def test_observation_rows(sc):
     avs = [(100.0, 0, 25.0), (110.0, 1, 20.0)]
     state = merge.state_from_vehicles(sc, avs, hdvs=[(130.0, 0, 22.0), (400.0, 0, 20.0)])
-    obs = np.asarray(merge.observe(jax.random.key(0), state, sc))
+    obs = np.asarray(merge.observe(jax.random.key(0), state, sc)[0])
     ego, first = obs[0, 0], obs[0, 1]
     assert ego.tolist() == pytest.approx([1.0, 100 / 200, 0.0, 25 / 80, 0.0])
     # nearest first: AV 1 (dx 10, dy 4), then the HDV at 130; the HDV at 400 is out of range

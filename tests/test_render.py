@@ -16,7 +16,7 @@ def test_ghosts_sit_on_the_vehicles_without_noise_and_move_with_it():
     ghosts = believed_positions(sc, obs[0])
     assert ghosts.shape == (idx.size, 2) and idx.size > 0
     assert np.allclose(ghosts, np.stack([tr.x[idx], tr.y[idx]], 1), atol=1e-3)
-    noisy = merge.observe(jax.random.key(3), state, sc.replace(attack_k=5.0))
+    noisy, _ = merge.observe(jax.random.key(3), state, sc.replace(attack_k=5.0))
     moved = believed_positions(sc, noisy[0])
     # sigma_x = 10 m at K = 5: the ghosts are tens of metres off (ego and rows both perturbed)
     assert np.abs(moved[:, 0] - ghosts[:, 0]).mean() > 5.0

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from camappo.scenario import N_ACTIONS, Scenario, ScenarioError
+from camappo.scenario import N_ACTIONS, PERSISTENT_ATTACKS, Scenario, ScenarioError
 from camappo.sim import attack, control, observation, reward, road
 from camappo.sim.spawn import spawn
 from camappo.sim.traffic import Traffic, frame
@@ -36,6 +36,7 @@ class EnvState:
     attacked: jnp.ndarray  # [A] bool, AVs whose observation is perturbed this episode
     spawn_lane: jnp.ndarray  # [A] int32, lane each AV spawned on (0 first straight, 1 second)
     t: jnp.ndarray  # int32, decisions taken in this episode
+    fault: attack.Fault  # what a persistent observation fault remembers (attack.persist)
 
 
 def is_av_mask(sc: Scenario) -> np.ndarray:
@@ -60,7 +61,8 @@ def make_state(params: Scenario, key, traffic: Traffic, speed_index=None, spawn_
         spawn_lane = traffic.lane[:n_av]
     attacked = attack.attacked_avs(key, params.attack_target, traffic.present[:n_av])
     return EnvState(traffic, jnp.asarray(speed_index, jnp.int32), attacked,
-                    jnp.asarray(spawn_lane, jnp.int32), jnp.zeros((), jnp.int32))
+                    jnp.asarray(spawn_lane, jnp.int32), jnp.zeros((), jnp.int32),
+                    attack.init_fault(params, jax.random.fold_in(key, 3)))
 
 
 def initial_traffic(params: Scenario, sp) -> Traffic:
@@ -147,7 +149,8 @@ def state_from_initial(params: Scenario, initial: dict[str, Any], key,
 
 
 def observe(key, state: EnvState, params: Scenario):
-    """The policy observation [A, N, 5] of ``state`` (attack applied as configured)."""
+    """(policy observation [A, N, 5], state) of ``state`` (attack applied as configured; the
+    state carries a persistent fault on)."""
     tr = state.traffic
     seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
     return observation_of(key, state, seen, params)
@@ -162,8 +165,7 @@ def reset_state(key, params: Scenario) -> EnvState:
 def reset(key, params: Scenario):
     """Draw an episode's initial state. Returns (obs [A, N, 5], state)."""
     k_state, k_obs = jax.random.split(key)
-    state = reset_state(k_state, params)
-    return observe(k_obs, state, params), state
+    return observe(k_obs, reset_state(k_state, params), params)
 
 
 def transition(key, state: EnvState, actions, params: Scenario):
@@ -188,12 +190,25 @@ def physical_rows(state: EnvState, seen, params: Scenario):
 
 
 def observation_of(key, state: EnvState, seen, params: Scenario):
-    """The policy observation [A, N, 5] of ``state`` given who each AV sees. A drawn attack
-    (gaussian, uniform) is applied here; an adaptive one (mad, critic) is not: it needs the
-    victim, and the episode runner that knows the victim applies it (``attack.adaptive``)."""
+    """(policy observation [A, N, 5], state) of ``state`` given who each AV sees. A drawn
+    attack (gaussian, uniform, a persistent fault, whose state the returned state carries on)
+    is applied here; an adaptive one (mad, critic, learned) is not: it needs the victim, and
+    the episode runner that knows the victim applies it (``attack.adaptive``)."""
+    tr = state.traffic
+    if seen is None:
+        seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
     rows = physical_rows(state, seen, params)
-    rows = attack.perturb(params, key, rows, state.attacked, params.attack_k, params.attack_target)
-    return observation.normalise(params, rows)
+    if params.attack_kind in PERSISTENT_ATTACKS:
+        n_av = params.max_avs
+        ego = jnp.where(tr.present[:n_av], jnp.arange(n_av), -1)[:, None]
+        ids = jnp.concatenate([ego, seen.index], axis=1)
+        rows, fault = attack.persist(params, key, rows, ids, state.fault, state.attacked,
+                                     params.attack_k, params.attack_target, state.t == 0)
+        state = state.replace(fault=fault)
+    else:
+        rows = attack.perturb(params, key, rows, state.attacked, params.attack_k,
+                              params.attack_target)
+    return observation.normalise(params, rows), state
 
 
 def step(key, state: EnvState, actions, params: Scenario):
@@ -208,7 +223,8 @@ def step(key, state: EnvState, actions, params: Scenario):
     ``terminated``, ``truncated``, ``success`` (the horizon reached without an AV collision).
     """
     state, reward_, done, info, seen = _transition(state, actions, params)
-    return observation_of(key, state, seen, params), state, reward_, done, info
+    obs, state = observation_of(key, state, seen, params)
+    return obs, state, reward_, done, info
 
 
 def _transition(state: EnvState, actions, params: Scenario):

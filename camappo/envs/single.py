@@ -22,7 +22,7 @@ import numpy as np
 
 from camappo.envs import merge
 from camappo.envs.reference import ReferenceSim, check_backend
-from camappo.scenario import ADAPTIVE_ATTACKS, Scenario, ScenarioError
+from camappo.scenario import ADAPTIVE_ATTACKS, ATTACK_KINDS, Scenario, ScenarioError
 from camappo.sim.traffic import Traffic
 
 
@@ -33,12 +33,14 @@ def _np(tree):
 @jax.jit
 def _score_and_observe(key, state, lane_change, params):
     state, reward, done, info, seen = merge.score(state, lane_change, params)
-    return merge.observation_of(key, state, seen, params), reward, info
+    obs, state = merge.observation_of(key, state, seen, params)
+    return obs, reward, info, state.fault
 
 
 @jax.jit
 def _observe(key, state, params):
-    return merge.observe(key, state, params), merge.action_mask(state, params)
+    obs, state = merge.observe(key, state, params)
+    return obs, merge.action_mask(state, params), state.fault
 
 
 class _Core:
@@ -64,7 +66,7 @@ class _Core:
         return initial
 
     def _reset_info(self, state) -> dict[str, Any]:
-        obs, mask = _observe(self._next_key(), state, self.params)
+        obs, mask, self._fault = _observe(self._next_key(), state, self.params)
         n_av = self.params.max_avs
         info = {
             "action_mask": np.asarray(mask),
@@ -92,7 +94,9 @@ class FastCore(_Core):
     def reset(self, seed=None, initial=None):
         initial = self._start(seed, initial)
         self.state = merge.state_from_initial(self.params, initial, self._next_key())
-        return self._reset_info(self.state)
+        out = self._reset_info(self.state)
+        self.state = self.state.replace(fault=self._fault)
+        return out
 
     def step(self, actions):
         if self.state is None:
@@ -121,6 +125,7 @@ class ReferenceCore(_Core):
         self.sim = ReferenceSim(params)
         self._attacked = None
         self._spawn_lane = None
+        self._fault = None
 
     def _state(self) -> merge.EnvState:
         a = self.sim.arrays()
@@ -131,13 +136,14 @@ class ReferenceCore(_Core):
             crashed=a["crashed"], present=a["present"], timer=np.zeros(n_v, np.float32),
         )
         return merge.EnvState(tr, self.sim.speed_index(), self._attacked, self._spawn_lane,
-                              np.int32(self.sim.t))
+                              np.int32(self.sim.t), self._fault)
 
     def reset(self, seed=None, initial=None):
         initial = self._start(seed, initial)
         state = merge.state_from_initial(self.params, initial, self._next_key())
         self._attacked = np.asarray(state.attacked)
         self._spawn_lane = np.asarray(state.spawn_lane)
+        self._fault = state.fault
         self.sim.reset(initial)
         return self._reset_info(self._state())
 
@@ -147,7 +153,7 @@ class ReferenceCore(_Core):
         actions = self._check(actions)
         lane_change = self.sim.step(actions)  # False for absent slots
         self.t += 1
-        obs, reward, info = _score_and_observe(
+        obs, reward, info, self._fault = _score_and_observe(
             self._next_key(), self._state(), jnp.asarray(lane_change), self.params
         )
         info = _np(info)
@@ -167,7 +173,8 @@ def resolve(scenario: Scenario | None, overrides: dict[str, Any], render_mode=No
     if out.attack_kind in ADAPTIVE_ATTACKS:  # the environment cannot know the victim policy
         raise ScenarioError(f"attack_kind={out.attack_kind!r} is invalid for an environment: "
                             "adaptive attacks are applied by the evaluation (camappo evaluate "
-                            "--attack); allowed here: gaussian, uniform")
+                            "--attack); allowed here: the drawn kinds, "
+                            f"{', '.join(a for a in ATTACK_KINDS if a not in ADAPTIVE_ATTACKS)}")
     return out
 
 

@@ -60,7 +60,7 @@ def step(key, state: AutoResetState, actions, params: Scenario, rows: bool = Fal
     if rows:
         obs_step = merge.physical_rows(env_step, seen, params)
     else:
-        obs_step = merge.observation_of(k_step, env_step, seen, params)
+        obs_step, env_step = merge.observation_of(k_step, env_step, seen, params)
     env_reset = merge.reset_state(k_reset, params)
 
     def pick(fresh, cont):
@@ -69,8 +69,12 @@ def step(key, state: AutoResetState, actions, params: Scenario, rows: bool = Fal
     # Select the state first and observe only what is kept (selecting observations would make
     # XLA fuse, and repeat, the whole reset into every observation entry).
     env_state = jax.tree_util.tree_map(pick, env_reset, env_step)
-    fresh = (merge.physical_rows(env_state, None, params) if rows
-             else merge.observe(k_obs, env_state, params))
+    if rows:
+        fresh = merge.physical_rows(env_state, None, params)
+    else:  # a continuing episode keeps its fault state as its own observation left it
+        fresh, observed = merge.observation_of(k_obs, env_state, None, params)
+        env_state = env_state.replace(fault=jax.tree_util.tree_map(pick, observed.fault,
+                                                                   env_step.fault))
     obs = pick(fresh, obs_step)
 
     s = state.stats

@@ -102,7 +102,7 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
 
         def observe(k_env, state2, seen):
             if adaptive:
-                return merge.physical_rows(state2, seen, scenario)
+                return merge.physical_rows(state2, seen, scenario), state2
             return merge.observation_of(k_env, state2, seen, scenario)  # as merge.step does
 
         def policy_input(k, rows, state, mask, history, fresh):
@@ -142,7 +142,7 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             else:
                 actions = act(net_params, k_act, history, mask)
             state2, _, done, info, seen = merge.transition(k_env, state, actions, scenario)
-            obs2 = observe(k_env, state2, seen)
+            obs2, state2 = observe(k_env, state2, seen)
             live = alive.astype(jnp.float32)
             ret = ret + live * info["mean_reward"]
             speed = speed + live * info["mean_speed"]

@@ -15,10 +15,25 @@ AVs' observations and all rewards use the true state. ``Scenario.attack_kind`` n
   adversary policy chooses per AV and decision (``camappo.algos.adversary``; PA-AD's split of
   a learned "director" and a gradient "actor", Sun et al. 2022).
 
+Persistent faults remember across decisions; the environment carries their ``Fault`` state:
+
+- ``correlated``: AR(1) noise, u_t = rho u_(t-1) + sqrt(1 - rho^2) z_t with z_t ~ N(0, 1) and
+  the perturbation K sigma u_t, one u per observer and observed vehicle; its marginal at every
+  decision is Eq. 13's K N(0, sigma^2), and rho = 0 (``attack_correlation``) is Eq. 13 exactly;
+- ``bias``: the same with rho = 1, an offset drawn once per episode;
+- ``missing``: a detection of another vehicle is absent (its row zeroed, presence included), a
+  two-state Markov chain per observer and vehicle with stationary share ``attack_drop`` and mean
+  run ``attack_drop_run`` decisions (occlusion);
+- ``stale``: the attacked AV receives its observation of ``attack_delay`` decisions ago
+  (latency, a dropped link).
+
+K > 0 switches missing and stale detections on; their size is set by their own fields.
+
 sigma = (10 m, 1 m, 2 m/s, 0.2 m/s) for every kind, so K keeps its meaning across attacks. The
-first two are drawn from the key alone (``perturb``, applied by the environment); the others
-need the victim network (``adaptive``, applied by the evaluation, which knows the victim); with an
-adaptive kind the environment itself leaves the observation clean.
+drawn kinds (gaussian, uniform and the persistent ones) come from the key alone (``perturb``,
+``persist``, applied by the environment); the others need the victim network (``adaptive``,
+applied by the evaluation, which knows the victim); with an adaptive kind the environment
+itself leaves the observation clean.
 """
 
 from __future__ import annotations
@@ -27,10 +42,11 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_ALL, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE,
-    ATTACK_RANDOM, ATTACK_SECOND, Scenario,
+    ATTACK_RANDOM, ATTACK_SECOND, PERSISTENT_ATTACKS, Scenario,
 )
 from camappo.sim.observation import normalise
 
@@ -102,16 +118,81 @@ def apply(obs, delta):
     return obs.at[..., 1:5].add(delta)
 
 
+@struct.dataclass
+class Fault:
+    """What a persistent fault remembers between decisions (empty arrays for other kinds)."""
+
+    noise: jnp.ndarray  # [A, V, 4] unit-normal u per observer and observed vehicle
+    missing: jnp.ndarray  # [A, V] bool: the observer misses that vehicle now
+    history: jnp.ndarray  # [d, A, N, 5] the observer's last d clean rows, oldest first
+
+
+def init_fault(sc: Scenario, key) -> Fault:
+    """The fault state at an episode's start: u from the stationary N(0, 1), missing from the
+    stationary share; the history is filled by the episode's first observation."""
+    kind, n_av, n_v = sc.attack_kind, sc.max_avs, sc.max_vehicles
+    empty = jnp.zeros((0,), jnp.float32)
+    noise = jax.random.normal(key, (n_av, n_v, 4)) if kind in ("correlated", "bias") else empty
+    missing = (jax.random.bernoulli(jax.random.fold_in(key, 1), sc.attack_drop, (n_av, n_v))
+               if kind == "missing" else jnp.zeros((0,), bool))
+    history = (jnp.zeros((sc.attack_delay,) + (n_av,) + sc.obs_shape, jnp.float32)
+               if kind == "stale" else empty)
+    return Fault(noise, missing, history)
+
+
+def persist(sc: Scenario, key, obs, ids, fault: Fault, attacked, k, target, fresh):
+    """The observation [A, N, 5] (physical units) under the scenario's persistent fault, and
+    the fault's next state.
+
+    ``ids`` [A, N]: the vehicle slot of each row (row 0 the observer itself; -1 none);
+    ``fresh``: the episode's first observation. Skipped, state kept, while nobody can be
+    attacked (target none or K = 0)."""
+    kind = sc.attack_kind
+    n_av, n_v = obs.shape[0], fault.noise.shape[1] if fault.noise.ndim == 3 else 0
+    observer = jnp.arange(n_av)[:, None]
+    seen = ids >= 0
+
+    def correlated(o, f):
+        rho = 1.0 if kind == "bias" else float(sc.attack_correlation)
+        z = jax.random.normal(key, o.shape[:-1] + (4,), o.dtype)  # noise()'s draw
+        prev = f.noise[observer, jnp.clip(ids, 0)]
+        # rho 0 draws afresh, Eq. 13's very operations (no 0 * u + 1 * z, which XLA may round
+        # differently once fused)
+        u = z if rho == 0.0 else jnp.where(seen[..., None],
+                                           rho * prev + (1.0 - rho * rho) ** 0.5 * z, z)
+        delta = jnp.where(rows(sc, o, attacked)[..., None], u * box(sc, k, o.dtype), 0.0)
+        slot = jnp.where(seen, ids, n_v)  # rows of nobody write nowhere
+        return apply(o, delta), f.replace(noise=f.noise.at[observer, slot].set(u, mode="drop"))
+
+    def missing(o, f):
+        leave = 1.0 / sc.attack_drop_run
+        enter = sc.attack_drop * leave / (1.0 - sc.attack_drop)
+        draw = jax.random.uniform(key, f.missing.shape)
+        gone = jnp.where(f.missing, draw >= leave, draw < enter)
+        drop = gone[observer, jnp.clip(ids, 0)] & seen & attacked[:, None]
+        drop = drop.at[:, 0].set(False)  # an AV always knows its own state
+        return jnp.where(drop[..., None], 0.0, o), f.replace(missing=gone)
+
+    def stale(o, f):
+        hist = jnp.where(fresh, jnp.broadcast_to(o, f.history.shape), f.history)
+        out = jnp.where(attacked[:, None, None], hist[0], o)
+        return out, f.replace(history=jnp.concatenate([hist[1:], o[None]]))
+
+    fn = {"correlated": correlated, "bias": correlated, "missing": missing, "stale": stale}[kind]
+    active = (target != ATTACK_NONE) & (k > 0)
+    return jax.lax.cond(active, fn, lambda o, f: (o, f), obs, fault)
+
+
 def perturb(sc: Scenario, key, obs, attacked, k, target=None):
     """The observation under the scenario's drawn attack (gaussian: Eq. 13, or uniform).
 
-    Adaptive kinds (mad, critic) return ``obs`` unchanged: they are applied by ``adaptive``
-    where the victim is known. When ``target`` (the scenario's attack_target) is given, the
+    Adaptive kinds (mad, critic, learned) return ``obs`` unchanged: they are applied by
+    ``adaptive`` where the victim is known; so do the persistent ones (``persist``). When ``target`` (the scenario's attack_target) is given, the
     random draw is skipped with a real branch while nobody can be attacked (target none or
     K = 0): under vmap with shared scenario parameters the condition is not batched, so the
     ideal scenario pays nothing.
     """
-    if sc.attack_kind in ADAPTIVE_ATTACKS:
+    if sc.attack_kind in ADAPTIVE_ATTACKS or sc.attack_kind in PERSISTENT_ATTACKS:
         return obs
     draw = uniform_noise if sc.attack_kind == "uniform" else noise
     if target is None:

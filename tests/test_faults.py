@@ -1,0 +1,167 @@
+"""Persistent observation faults (camappo.sim.attack.persist): correlated noise, a bias, missing
+detections and stale observations, against Eq. 13 and hand-built cases."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from camappo.envs import merge, wrappers
+from camappo.envs.single import make_core
+from camappo.scenario import ATTACK_ALL, ATTACK_FIRST, ATTACK_SECOND, Scenario, ScenarioError
+from camappo.sim import attack
+
+A, N = 2, 4  # two observers, four rows each (the observer, three others)
+
+
+def _rows(value=0.0):
+    """[A, N, 5] rows, all present, features ``value``."""
+    return jnp.zeros((A, N, 5)).at[..., 0].set(1.0).at[..., 1:].set(value)
+
+
+def _ids(*others):
+    """[A, N]: row 0 the observer itself, then the vehicle slots ``others`` (per observer)."""
+    return jnp.array([[a] + list(o) for a, o in enumerate(others)], jnp.int32)
+
+
+def _small(sc):
+    """``sc`` with A AV slots and rows of N vehicles, as the hand-built rows."""
+    return sc.replace(av_count=(A, A), hdv_count=(4, 4), obs_vehicles=N)
+
+
+def _run(sc, obs_seq, ids_seq, attacked, key=0, k=5.0, target=ATTACK_ALL):
+    """The perturbed rows of a sequence of decisions, the fault state carried between them."""
+    sc = _small(sc)
+    fault = attack.init_fault(sc, jax.random.key(key + 1000))
+    out = []
+    for t, (obs, ids) in enumerate(zip(obs_seq, ids_seq)):
+        o, fault = attack.persist(sc, jax.random.key(key * 1000 + t), obs, ids, fault,
+                                  jnp.asarray(attacked), k, target, t == 0)
+        out.append(np.asarray(o))
+    return np.stack(out)
+
+
+def test_correlated_noise_at_correlation_zero_is_eq13_bit_for_bit():
+    # the same episodes, keys and actions: every observation of every AV is the same bits
+    base = Scenario().replace(attack_k=5.0, attack_target=ATTACK_FIRST)
+    corr = base.replace(attack_kind="correlated", attack_correlation=0.0)
+
+    def episode(sc):
+        def body(carry, key):
+            obs, state = carry
+            obs, state, _, _, _ = wrappers.step(key, state, jnp.ones(sc.max_avs, jnp.int32), sc)
+            return (obs, state), obs
+
+        first = wrappers.reset(jax.random.key(4), sc)
+        return jax.lax.scan(body, first, jax.random.split(jax.random.key(5), 30))[1]
+
+    gauss, zero = jax.jit(episode, static_argnums=0)(base), jax.jit(episode, static_argnums=0)(corr)
+    assert np.array_equal(np.asarray(gauss), np.asarray(zero))
+    assert not np.array_equal(np.asarray(gauss)[:, 0], np.asarray(gauss)[:, 1])  # it attacks
+
+
+@pytest.mark.parametrize("rho", [0.5, 0.9])
+def test_correlated_noise_keeps_eq13s_marginal_and_its_lag_correlation(rho):
+    sc = _small(Scenario().replace(attack_kind="correlated", attack_correlation=rho))
+    obs, ids = _rows(), _ids([2, 3, 4], [0, 3, 5])
+
+    def episode(key):
+        fault = attack.init_fault(sc, jax.random.fold_in(key, 99))
+        out = []
+        for t in range(4):
+            o, fault = attack.persist(sc, jax.random.fold_in(key, t), obs, ids, fault,
+                                      jnp.array([True, False]), 5.0, ATTACK_FIRST, t == 0)
+            out.append(o)
+        return jnp.stack(out)
+
+    d = np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(0), 4000)))
+    u = d[:, :, 0, :, 1:] / (5.0 * np.array(sc.attack_sigma))  # [E, T, N, 4] in sigma units
+    assert np.allclose(u.std(axis=(0, 2)), 1.0, atol=0.04)  # K N(0, sigma^2) at every decision
+    lag = np.mean(u[:, 1:] * u[:, :-1]) / np.mean(u[:, 1:] ** 2)
+    assert abs(lag - rho) < 0.03
+    assert (d[:, :, 1] == np.asarray(obs[1])).all() and (d[..., 0] == 1).all()  # AV 1 clean
+
+
+def test_a_bias_follows_its_vehicle_from_row_to_row_for_the_whole_episode():
+    sc = Scenario().replace(attack_kind="bias")
+    # AV 0 sees vehicles 2, 3, 4, then the same ones in another order, then 4 alone
+    ids = [_ids([2, 3, 4], [0, 3, 5]), _ids([4, 2, 3], [0, 3, 5]), _ids([4, -1, -1], [0, 3, 5])]
+    obs = [_rows(), _rows(), _rows().at[0, 2:, 0].set(0.0)]
+    d = _run(sc, obs, ids, [True, False])[..., 1:]  # [T, A, N, 4]
+    assert np.array_equal(d[1, 0, 1], d[0, 0, 3]) and np.array_equal(d[1, 0, 2], d[0, 0, 1])
+    assert np.array_equal(d[2, 0, 1], d[0, 0, 3])  # vehicle 4's offset, wherever it is seen
+    assert np.array_equal(d[2, 0, 0], d[0, 0, 0])  # the observer's own offset stays too
+    assert (d[2, 0, 2:] == 0).all()  # rows of nobody stay zero
+    assert (np.abs(d[0, 0]) > 0).all() and (d[:, 1] == 0).all()
+
+
+def test_missing_detections_keep_their_share_and_run_length_and_spare_the_ego_row():
+    share, run = 0.3, 4.0
+    sc = _small(Scenario().replace(attack_kind="missing", attack_drop=share,
+                                   attack_drop_run=run))
+    obs, ids = _rows(7.0), _ids([2, 3, 4], [0, 3, 5])
+
+    def episode(key):
+        def body(fault, t):
+            o, fault = attack.persist(sc, jax.random.fold_in(key, t), obs, ids, fault,
+                                      jnp.array([True, False]), 5.0, ATTACK_FIRST, t == 0)
+            return fault, o
+
+        return jax.lax.scan(body, attack.init_fault(sc, jax.random.fold_in(key, 99)),
+                            jnp.arange(200))[1]
+
+    o = np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(1), 200)))
+    gone = o[:, :, 0, 1:, 0] == 0  # [E, T, 3] AV 0's other rows
+    assert abs(gone.mean() - share) < 0.02
+    starts = (gone[:, 1:] & ~gone[:, :-1]).sum()
+    assert abs(gone[:, 1:].sum() / starts - run) < 0.25  # mean run ~ attack_drop_run decisions
+    assert (o[:, :, 0, 1:][gone] == 0).all() and (o[:, :, 0, 1:][~gone] == obs[0, 1]).all()
+    assert (o[:, :, 0, 0] == obs[0, 0]).all() and (o[:, :, 1] == obs[1]).all()
+
+
+def test_stale_observations_lag_by_the_delay_from_the_first_observation_on():
+    sc = Scenario().replace(attack_kind="stale", attack_delay=2)
+    ids = [_ids([2, 3, 4], [0, 3, 5])] * 5
+    seq = [_rows(float(t)) for t in range(5)]
+    out = _run(sc, seq, ids, [False, True])[..., 1]  # x of every row: the decision it came from
+    assert out[:, 1, 0].tolist() == [0.0, 0.0, 0.0, 1.0, 2.0]  # AV 1: t - 2, the first at first
+    assert out[:, 0, 0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]  # AV 0: now
+    # nobody attacked (K = 0): the rows as they are, the state untouched
+    assert _run(sc, seq, ids, [False, True], k=0.0)[:, 1, 0, 1].tolist() == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("kind", ["correlated", "bias", "missing", "stale"])
+def test_every_fault_changes_only_the_attacked_avs_input_in_the_environment(kind, jstep):
+    sc = Scenario().replace(attack_kind=kind, attack_k=5.0, attack_target=ATTACK_SECOND)
+    clean = sc.replace(attack_k=0.0)
+    actions = jnp.ones(sc.max_avs, jnp.int32)
+    seen = []
+    for s in (clean, sc):
+        obs, state = merge.reset(jax.random.key(3), s)
+        frames = [np.asarray(obs)]
+        for t in range(6):
+            obs, state, _, _, _ = jstep(jax.random.key(10 + t), state, actions, s)
+            frames.append(np.asarray(obs))
+        seen.append(np.stack(frames))
+    a, b = seen
+    assert not np.array_equal(a[:, 1], b[:, 1])
+    assert np.array_equal(np.delete(a, 1, axis=1), np.delete(b, 1, axis=1))
+
+
+def test_the_highway_env_backend_carries_a_stale_observation_as_the_fast_one():
+    sc = Scenario().replace(attack_kind="stale", attack_delay=3, attack_k=5.0,
+                            attack_target=ATTACK_FIRST)
+    for backend in ("jax", "highway-env"):
+        core = make_core(backend, sc)
+        first, _ = core.reset(seed=2)
+        obs = [core.step(np.ones(sc.max_avs, np.int32))[0] for _ in range(4)]
+        assert all(np.array_equal(o[0], first[0]) for o in obs[:3]), backend  # decisions 1-3
+        assert not np.array_equal(obs[3][0], first[0]) and not np.array_equal(obs[0][1], first[1])
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("attack_correlation", 1.5, r"\[0, 1\]"), ("attack_drop", 1.0, r"\[0, 1\)"),
+    ("attack_drop_run", 0.5, ">= 1"), ("attack_delay", 0, ">= 1"), ("attack_kind", "lag", "stale")])
+def test_fault_fields_are_checked(field, value, allowed):
+    with pytest.raises(ScenarioError, match=f"{field}.*{allowed}"):
+        Scenario().replace(**{field: value})
