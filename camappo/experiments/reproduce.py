@@ -43,7 +43,7 @@ import time
 import traceback
 from typing import Any
 
-from camappo.scenario import PAPER_TRAIN_ATTACK, Scenario, ScenarioError
+from camappo.scenario import PAPER_TRAIN_ATTACK, PERSISTENT_ATTACKS, Scenario, ScenarioError
 from camappo.util import atomic_write_text
 
 EXECUTORS = ("local", "ray")
@@ -107,6 +107,10 @@ class Preset:
     PPO-family learners train with; MAACKTR takes none. "paper": the paper's method."""
 
 
+# The attack suite of the robustness presets besides the paper's Gaussian noise: bounded,
+# adaptive, learned, and the faults that persist across decisions (camappo.sim.attack).
+SUITE = ("uniform", "mad", "critic", "learned") + PERSISTENT_ATTACKS
+
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
     # What results/ holds: the hardest level only, the PPO family on the recommended
@@ -125,16 +129,14 @@ PRESETS = {
                          k_targets=(3.0,), eval_ks=(3.0,), obs_sweep=(), mpc_plans=0),
     # The robustness table: the four learners at K_target 5 under every attack kind and target.
     "robustness": Preset("robustness", seeds=(0, 1, 2), k_targets=(5.0,), eval_ks=(5.0, 3.0, 1.0),
-                         policies=("sample",), obs_sweep=(), mpc_plans=0,
-                         attacks=("uniform", "mad", "critic", "learned"),
+                         policies=("sample",), obs_sweep=(), mpc_plans=0, attacks=SUITE,
                          attack_targets=("attack-first", "attack-second", "attack-random",
                                          "attack-all")),
     # The defence (camappo.configs.DEFENCE), every round of it, under the robustness table's
     # attacks at K = 5 with sampled and greedy actions; its learned adversaries (1M steps, one
     # per seed and action choice) attack the second straight, the defence's weakest target.
     "defence": Preset("defence", seeds=(0, 1, 2), algos=("defence",), k_targets=(5.0,),
-                      eval_ks=(5.0,), obs_sweep=(), mpc_plans=0,
-                      attacks=("uniform", "mad", "critic", "learned"),
+                      eval_ks=(5.0,), obs_sweep=(), mpc_plans=0, attacks=SUITE,
                       attack_targets=("attack-first", "attack-second", "attack-all"),
                       learned_targets=("attack-second",), adversary_steps=1_000_000),
     # The main job's (camappo run): the paper grid's committed policies (results/paper/trials),
