@@ -95,28 +95,43 @@ def test_a_bias_follows_its_vehicle_from_row_to_row_for_the_whole_episode():
     assert (np.abs(d[0, 0]) > 0).all() and (d[:, 1] == 0).all()
 
 
-def test_missing_detections_keep_their_share_and_run_length_and_spare_the_ego_row():
+def test_missing_detections_keep_their_share_and_run_length_for_the_attacked_avs_only():
     share, run = 0.3, 4.0
     sc = _small(Scenario().replace(attack_kind="missing", attack_drop=share,
                                    attack_drop_run=run))
-    obs, ids = _rows(7.0), _ids([2, 3, 4], [0, 3, 5])
 
     def episode(key):
         def body(fault, t):
-            o, fault = attack.persist(sc, jax.random.fold_in(key, t), obs, ids, fault,
-                                      jnp.array([True, False]), 5.0, ATTACK_FIRST, t == 0)
-            return fault, o
+            gone, fault = attack.hidden(sc, jax.random.fold_in(key, t), fault,
+                                        jnp.array([True, False]), 5.0, ATTACK_FIRST)
+            return fault, gone
 
         return jax.lax.scan(body, attack.init_fault(sc, jax.random.fold_in(key, 99)),
                             jnp.arange(200))[1]
 
-    o = np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(1), 200)))
-    gone = o[:, :, 0, 1:, 0] == 0  # [E, T, 3] AV 0's other rows
-    assert abs(gone.mean() - share) < 0.02
-    starts = (gone[:, 1:] & ~gone[:, :-1]).sum()
-    assert abs(gone[:, 1:].sum() / starts - run) < 0.25  # mean run ~ attack_drop_run decisions
-    assert (o[:, :, 0, 1:][gone] == 0).all() and (o[:, :, 0, 1:][~gone] == obs[0, 1]).all()
-    assert (o[:, :, 0, 0] == obs[0, 0]).all() and (o[:, :, 1] == obs[1]).all()
+    gone = np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(1), 200)))
+    mine = gone[:, :, 0]  # [E, T, V] what AV 0 misses
+    assert abs(mine.mean() - share) < 0.02
+    starts = (mine[:, 1:] & ~mine[:, :-1]).sum()
+    assert abs(mine[:, 1:].sum() / starts - run) < 0.25  # mean run ~ attack_drop_run decisions
+    assert not gone[:, :, 1].any()  # AV 1 is not attacked
+
+
+def test_a_missing_vehicle_leaves_the_object_list_and_the_next_nearest_takes_its_row():
+    sc = Scenario().replace(attack_kind="missing", attack_k=5.0, attack_target=ATTACK_FIRST,
+                            av_count=(1, 1), hdv_count=(3, 3), obs_vehicles=3)
+    state = merge.state_from_vehicles(sc, [(100.0, 0, 20.0)],
+                                      hdvs=[(120.0, 0, 20.0), (140.0, 0, 20.0), (170.0, 0, 20.0)])
+    clean, _ = merge.observe(jax.random.key(0), state, sc.replace(attack_k=0.0))
+    # the HDV 20 m ahead (slot 1) is missed: the HDVs 40 m and 70 m ahead fill the two rows
+    state = state.replace(fault=state.fault.replace(missing=jnp.array([[False, True, False, False]])))
+    sc = sc.replace(attack_drop_run=1e9)  # it stays missed
+    obs, after = merge.observe(jax.random.key(0), state, sc)
+    x = np.asarray(obs[0, 1:, 1]) * sc.obs_range[0]
+    assert np.allclose(np.asarray(clean[0, 1:, 1]) * sc.obs_range[0], [20.0, 40.0], atol=1e-3)
+    assert np.allclose(x, [40.0, 70.0], atol=1e-3) and (np.asarray(obs[0, :, 0]) == 1).all()
+    assert np.array_equal(obs[0, 0], clean[0, 0])  # its own row is its own
+    assert bool(after.fault.missing[0, 1])
 
 
 def test_stale_observations_lag_by_the_delay_from_the_first_observation_on():

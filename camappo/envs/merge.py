@@ -195,6 +195,13 @@ def observation_of(key, state: EnvState, seen, params: Scenario):
     is applied here; an adaptive one (mad, critic, learned) is not: it needs the victim, and
     the episode runner that knows the victim applies it (``attack.adaptive``)."""
     tr = state.traffic
+    if params.attack_kind == "missing":  # the attacked AVs' object lists lack some vehicles
+        gone, fault = attack.hidden(params, key, state.fault, state.attacked, params.attack_k,
+                                    params.attack_target)
+        seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs,
+                                            hidden=gone)
+        return observation.normalise(params, physical_rows(state, seen, params)), \
+            state.replace(fault=fault)
     if seen is None:
         seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
     rows = physical_rows(state, seen, params)

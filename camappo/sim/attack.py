@@ -21,9 +21,9 @@ Persistent faults remember across decisions; the environment carries their ``Fau
   the perturbation K sigma u_t, one u per observer and observed vehicle; its marginal at every
   decision is Eq. 13's K N(0, sigma^2), and rho = 0 (``attack_correlation``) is Eq. 13 exactly;
 - ``bias``: the same with rho = 1, an offset drawn once per episode;
-- ``missing``: a detection of another vehicle is absent (its row zeroed, presence included), a
-  two-state Markov chain per observer and vehicle with stationary share ``attack_drop`` and mean
-  run ``attack_drop_run`` decisions (occlusion);
+- ``missing``: another vehicle goes undetected (the next nearest fill the rows, as in an object
+  list that lacks it), a two-state Markov chain per observer and vehicle with stationary share
+  ``attack_drop`` and mean run ``attack_drop_run`` decisions (occlusion; ``hidden``);
 - ``stale``: the attacked AV receives its observation of ``attack_delay`` decisions ago
   (latency, a dropped link).
 
@@ -141,8 +141,8 @@ def init_fault(sc: Scenario, key) -> Fault:
 
 
 def persist(sc: Scenario, key, obs, ids, fault: Fault, attacked, k, target, fresh):
-    """The observation [A, N, 5] (physical units) under the scenario's persistent fault, and
-    the fault's next state.
+    """The observation [A, N, 5] (physical units) under the scenario's correlated noise, bias
+    or stale observations, and the fault's next state (missing detections: ``hidden``).
 
     ``ids`` [A, N]: the vehicle slot of each row (row 0 the observer itself; -1 none);
     ``fresh``: the episode's first observation. Skipped, state kept, while nobody can be
@@ -164,23 +164,29 @@ def persist(sc: Scenario, key, obs, ids, fault: Fault, attacked, k, target, fres
         slot = jnp.where(seen, ids, n_v)  # rows of nobody write nowhere
         return apply(o, delta), f.replace(noise=f.noise.at[observer, slot].set(u, mode="drop"))
 
-    def missing(o, f):
-        leave = 1.0 / sc.attack_drop_run
-        enter = sc.attack_drop * leave / (1.0 - sc.attack_drop)
-        draw = jax.random.uniform(key, f.missing.shape)
-        gone = jnp.where(f.missing, draw >= leave, draw < enter)
-        drop = gone[observer, jnp.clip(ids, 0)] & seen & attacked[:, None]
-        drop = drop.at[:, 0].set(False)  # an AV always knows its own state
-        return jnp.where(drop[..., None], 0.0, o), f.replace(missing=gone)
-
     def stale(o, f):
         hist = jnp.where(fresh, jnp.broadcast_to(o, f.history.shape), f.history)
         out = jnp.where(attacked[:, None, None], hist[0], o)
         return out, f.replace(history=jnp.concatenate([hist[1:], o[None]]))
 
-    fn = {"correlated": correlated, "bias": correlated, "missing": missing, "stale": stale}[kind]
+    fn = {"correlated": correlated, "bias": correlated, "stale": stale}.get(kind)
+    if fn is None:  # missing detections act on who is seen (``hidden``), not on the rows
+        return obs, fault
     active = (target != ATTACK_NONE) & (k > 0)
     return jax.lax.cond(active, fn, lambda o, f: (o, f), obs, fault)
+
+
+def hidden(sc: Scenario, key, fault: Fault, attacked, k, target):
+    """[A, V] bool, the vehicles each attacked AV misses this decision (kind ``missing``), and
+    the fault's next state: each (observer, vehicle) pair leaves the missing state with
+    probability 1 / attack_drop_run and enters it with the probability that keeps the share
+    missing at attack_drop. Nobody is hidden while nobody can be attacked (target none, K = 0)."""
+    leave = 1.0 / sc.attack_drop_run
+    enter = sc.attack_drop * leave / (1.0 - sc.attack_drop)
+    draw = jax.random.uniform(key, fault.missing.shape)
+    gone = jnp.where(fault.missing, draw >= leave, draw < enter)
+    active = (target != ATTACK_NONE) & (k > 0)
+    return gone & attacked[:, None] & active, fault.replace(missing=gone)
 
 
 def perturb(sc: Scenario, key, obs, attacked, k, target=None):

@@ -25,8 +25,10 @@ class Seen(NamedTuple):
     valid: jnp.ndarray  # [A, N-1] bool
 
 
-def nearest_vehicles(sc: Scenario, x, y, present, n_observers: int) -> Seen:
-    """The N-1 nearest present vehicles within range of each of the first ``n_observers``."""
+def nearest_vehicles(sc: Scenario, x, y, present, n_observers: int, hidden=None) -> Seen:
+    """The N-1 nearest present vehicles within range of each of the first ``n_observers``;
+    ``hidden`` [n_observers, V] (missing detections) takes vehicles out of an observer's
+    candidates, so the next nearest fill its rows, as in an object list that lacks them."""
     n_v = x.shape[0]
     k = sc.obs_vehicles - 1
     ox, oy = x[:n_observers], y[:n_observers]
@@ -36,6 +38,8 @@ def nearest_vehicles(sc: Scenario, x, y, present, n_observers: int) -> Seen:
         & (jnp.arange(n_v)[None, :] != jnp.arange(n_observers)[:, None])
         & (dist2 < sc.perception_distance**2)
     )
+    if hidden is not None:
+        visible = visible & ~hidden
     score = jnp.where(visible, -dist2, -jnp.inf)
     k_eff = min(k, n_v - 1)
     if k_eff > 0:
