@@ -139,6 +139,9 @@ class Scenario:
     # --- Observation (Section 3.2, highway-env KinematicObservation) -----------------------
     obs_vehicles: int = static(8)  # N rows: ego + N-1 nearest vehicles (Fig. 3 sweeps it)
     perception_distance: float = static(150.0)  # m
+    v2v_fusion: bool = static(False)
+    # ^ beyond the paper: cooperative perception over a trusted V2V channel; each AV's rows are
+    #   the mean of what every AV observes of those vehicles (observation.fuse)
     obs_range: tuple[float, float, float, float] = static((200.0, 12.0, 80.0, 80.0))
     # ^ x m, y m, vx m/s, vy m/s: feature / range maps highway-env's ranges onto [-1, 1]
     obs_clip: float = static(5.0)  # clip of normalised features (the ego's absolute x reaches ~4)
@@ -344,7 +347,7 @@ def _validate(sc: Scenario) -> None:
         _fail("initial_target_speed_index", sc.initial_target_speed_index,
               f"must be an integer in [0, {len(speeds) - 1}]")
 
-    for name in ("attack_absent_rows",):
+    for name in ("attack_absent_rows", "v2v_fusion"):
         if not isinstance(getattr(sc, name), bool):
             _fail(name, getattr(sc, name), "must be True or False")
     for name in ("obs_range", "attack_sigma"):

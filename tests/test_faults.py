@@ -35,7 +35,7 @@ def _run(sc, obs_seq, ids_seq, attacked, key=0, k=5.0, target=ATTACK_ALL):
     fault = attack.init_fault(sc, jax.random.key(key + 1000))
     out = []
     for t, (obs, ids) in enumerate(zip(obs_seq, ids_seq)):
-        o, fault = attack.persist(sc, jax.random.key(key * 1000 + t), obs, ids, fault,
+        o, fault, _ = attack.persist(sc, jax.random.key(key * 1000 + t), obs, ids, fault,
                                   jnp.asarray(attacked), k, target, t == 0)
         out.append(np.asarray(o))
     return np.stack(out)
@@ -69,7 +69,7 @@ def test_correlated_noise_keeps_eq13s_marginal_and_its_lag_correlation(rho):
         fault = attack.init_fault(sc, jax.random.fold_in(key, 99))
         out = []
         for t in range(4):
-            o, fault = attack.persist(sc, jax.random.fold_in(key, t), obs, ids, fault,
+            o, fault, _ = attack.persist(sc, jax.random.fold_in(key, t), obs, ids, fault,
                                       jnp.array([True, False]), 5.0, ATTACK_FIRST, t == 0)
             out.append(o)
         return jnp.stack(out)
@@ -180,3 +180,40 @@ def test_the_highway_env_backend_carries_a_stale_observation_as_the_fast_one():
 def test_fault_fields_are_checked(field, value, allowed):
     with pytest.raises(ScenarioError, match=f"{field}.*{allowed}"):
         Scenario().replace(**{field: value})
+
+
+# -- cooperative perception (Scenario.v2v_fusion) ----------------------------------------------
+from camappo.sim import observation  # noqa: E402
+
+
+def test_fusion_takes_the_median_of_every_avs_estimate_of_a_vehicle_by_hand():
+    # AV 0 sees itself at x 104 (true 100), AV 1 at +8 (true +10), the HDV at +26 (true +20);
+    # AV 1 sees itself at 110, AV 0 at -10 and the HDV at +10, all true
+    rows = np.zeros((2, 3, 5), np.float32)
+    rows[..., 0] = 1.0
+    rows[0, :, 1] = [104.0, 8.0, 26.0]
+    rows[1, :, 1] = [110.0, -10.0, 10.0]
+    ids = jnp.array([[0, 1, 2], [1, 0, 2]])
+    sc = Scenario().replace(obs_vehicles=3)
+    out = np.asarray(observation.fuse(sc, jnp.asarray(rows), ids, 3))
+    # fused absolute x (two observers: the median is the mean): AV 0 (104 + 100) / 2 = 102,
+    # AV 1 (110 + 112) / 2 = 111, the HDV (130 + 120) / 2 = 125
+    assert out[0, :, 1].tolist() == [102.0, 9.0, 23.0]
+    assert out[1, :, 1].tolist() == [111.0, -9.0, 14.0]
+    assert (out[..., 0] == 1).all() and (out[..., 2:] == 0).all()
+
+
+def test_fusion_leaves_clean_observations_as_they_are_and_shrinks_one_avs_noise():
+    base = Scenario().replace(attack_target=ATTACK_FIRST)
+    keys = jax.random.split(jax.random.key(0), 300)
+    reset = jax.jit(jax.vmap(merge.reset, in_axes=(0, None)), static_argnums=1)
+    clean, state = reset(keys, base)
+    fused, _ = reset(keys, base.replace(v2v_fusion=True))
+    np.testing.assert_allclose(np.asarray(fused), np.asarray(clean), atol=1e-5)
+    truth = np.asarray(clean)[:, 0, 1:, 1]  # AV 0's x of the others, normalised
+    errors = []
+    for fuse in (False, True):
+        noisy, _ = reset(keys, base.replace(attack_k=5.0, v2v_fusion=fuse))
+        both = np.asarray(noisy)[:, 0, 0, 0] > 0  # episodes where AV 0 is present
+        errors.append(np.abs(np.asarray(noisy)[:, 0, 1:, 1] - truth)[both].mean())
+    assert errors[1] < 0.6 * errors[0]  # the teammates' clean views pull AV 0's toward truth

@@ -195,27 +195,24 @@ def observation_of(key, state: EnvState, seen, params: Scenario):
     is applied here; an adaptive one (mad, critic, learned) is not: it needs the victim, and
     the episode runner that knows the victim applies it (``attack.adaptive``)."""
     tr = state.traffic
+    n_av, fault = params.max_avs, state.fault
+    gone = None
     if params.attack_kind == "missing":  # the attacked AVs' object lists lack some vehicles
-        gone, fault = attack.hidden(params, key, state.fault, state.attacked, params.attack_k,
+        gone, fault = attack.hidden(params, key, fault, state.attacked, params.attack_k,
                                     params.attack_target)
-        seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs,
-                                            hidden=gone)
-        return observation.normalise(params, physical_rows(state, seen, params)), \
-            state.replace(fault=fault)
-    if seen is None:
-        seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
+    if seen is None or gone is not None:
+        seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, n_av, hidden=gone)
     rows = physical_rows(state, seen, params)
-    if params.attack_kind in PERSISTENT_ATTACKS:
-        n_av = params.max_avs
-        ego = jnp.where(tr.present[:n_av], jnp.arange(n_av), -1)[:, None]
-        ids = jnp.concatenate([ego, seen.index], axis=1)
-        rows, fault = attack.persist(params, key, rows, ids, state.fault, state.attacked,
-                                     params.attack_k, params.attack_target, state.t == 0)
-        state = state.replace(fault=fault)
-    else:
+    ids = observation.row_ids(seen, tr.present[:n_av])
+    if params.attack_kind in ("correlated", "bias", "stale"):
+        rows, fault, ids = attack.persist(params, key, rows, ids, fault, state.attacked,
+                                          params.attack_k, params.attack_target, state.t == 0)
+    elif params.attack_kind not in PERSISTENT_ATTACKS:
         rows = attack.perturb(params, key, rows, state.attacked, params.attack_k,
                               params.attack_target)
-    return observation.normalise(params, rows), state
+    if params.v2v_fusion:
+        rows = observation.fuse(params, rows, ids, params.max_vehicles)
+    return observation.normalise(params, rows), state.replace(fault=fault)
 
 
 def step(key, state: EnvState, actions, params: Scenario):

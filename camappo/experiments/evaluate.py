@@ -91,6 +91,10 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             raise ScenarioError(f"attack_kind={scenario.attack_kind!r} needs the victim network: "
                                 "this policy has none (allowed here: "
                                 f"{', '.join(a for a in ATTACK_KINDS if a not in ADAPTIVE_ATTACKS)})")
+        if adaptive and scenario.v2v_fusion:
+            raise ScenarioError(f"v2v_fusion=True with attack_kind={scenario.attack_kind!r} is "
+                                "invalid: cooperative perception fuses the drawn attacks "
+                                f"only ({', '.join(a for a in ATTACK_KINDS if a not in ADAPTIVE_ATTACKS)})")
         if scenario.attack_kind == "learned" and director is None:
             raise ScenarioError("attack_kind='learned' needs a trained adversary (camappo "
                                 "attack RUN_DIR)")

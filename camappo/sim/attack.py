@@ -125,6 +125,7 @@ class Fault:
     noise: jnp.ndarray  # [A, V, 4] unit-normal u per observer and observed vehicle
     missing: jnp.ndarray  # [A, V] bool: the observer misses that vehicle now
     history: jnp.ndarray  # [d, A, N, 5] the observer's last d clean rows, oldest first
+    history_ids: jnp.ndarray  # [d, A, N] the vehicle slots of those rows
 
 
 def init_fault(sc: Scenario, key) -> Fault:
@@ -135,14 +136,18 @@ def init_fault(sc: Scenario, key) -> Fault:
     noise = jax.random.normal(key, (n_av, n_v, 4)) if kind in ("correlated", "bias") else empty
     missing = (jax.random.bernoulli(jax.random.fold_in(key, 1), sc.attack_drop, (n_av, n_v))
                if kind == "missing" else jnp.zeros((0,), bool))
-    history = (jnp.zeros((sc.attack_delay,) + (n_av,) + sc.obs_shape, jnp.float32)
-               if kind == "stale" else empty)
-    return Fault(noise, missing, history)
+    stale = kind == "stale"
+    history = (jnp.zeros((sc.attack_delay, n_av) + sc.obs_shape, jnp.float32) if stale
+               else empty)
+    history_ids = jnp.zeros((sc.attack_delay, n_av, sc.obs_vehicles) if stale else (0,),
+                            jnp.int32)
+    return Fault(noise, missing, history, history_ids)
 
 
 def persist(sc: Scenario, key, obs, ids, fault: Fault, attacked, k, target, fresh):
-    """The observation [A, N, 5] (physical units) under the scenario's correlated noise, bias
-    or stale observations, and the fault's next state (missing detections: ``hidden``).
+    """(observation [A, N, 5] in physical units, the fault's next state, the vehicle slots
+    [A, N] of its rows) under the scenario's correlated noise, bias or stale observations
+    (missing detections: ``hidden``).
 
     ``ids`` [A, N]: the vehicle slot of each row (row 0 the observer itself; -1 none);
     ``fresh``: the episode's first observation. Skipped, state kept, while nobody can be
@@ -162,18 +167,22 @@ def persist(sc: Scenario, key, obs, ids, fault: Fault, attacked, k, target, fres
                                            rho * prev + (1.0 - rho * rho) ** 0.5 * z, z)
         delta = jnp.where(rows(sc, o, attacked)[..., None], u * box(sc, k, o.dtype), 0.0)
         slot = jnp.where(seen, ids, n_v)  # rows of nobody write nowhere
-        return apply(o, delta), f.replace(noise=f.noise.at[observer, slot].set(u, mode="drop"))
+        return (apply(o, delta), f.replace(noise=f.noise.at[observer, slot].set(u, mode="drop")),
+                ids)
 
     def stale(o, f):
         hist = jnp.where(fresh, jnp.broadcast_to(o, f.history.shape), f.history)
+        hist_ids = jnp.where(fresh, jnp.broadcast_to(ids, f.history_ids.shape), f.history_ids)
         out = jnp.where(attacked[:, None, None], hist[0], o)
-        return out, f.replace(history=jnp.concatenate([hist[1:], o[None]]))
+        out_ids = jnp.where(attacked[:, None], hist_ids[0], ids)
+        return out, f.replace(history=jnp.concatenate([hist[1:], o[None]]),
+                              history_ids=jnp.concatenate([hist_ids[1:], ids[None]])), out_ids
 
     fn = {"correlated": correlated, "bias": correlated, "stale": stale}.get(kind)
     if fn is None:  # missing detections act on who is seen (``hidden``), not on the rows
-        return obs, fault
+        return obs, fault, ids
     active = (target != ATTACK_NONE) & (k > 0)
-    return jax.lax.cond(active, fn, lambda o, f: (o, f), obs, fault)
+    return jax.lax.cond(active, fn, lambda o, f: (o, f, ids), obs, fault)
 
 
 def hidden(sc: Scenario, key, fault: Fault, attacked, k, target):
