@@ -228,6 +228,13 @@ def build_parser() -> argparse.ArgumentParser:
     p_plan.add_argument("--seed", type=int, default=0, help="seed of the evaluation stream")
     p_plan.add_argument("--chunk", type=_positive_int, default=50,
                         help="episodes planned together per compiled call")
+    p_plan.add_argument("--observed", default=None, metavar="SCENARIO",
+                        help="the information ceiling: in this scenario (attack-first, "
+                             "attack-second, attack-random) the attacked AV plans on its "
+                             "observation under --set attack_kind=... and attack_k=...")
+    p_plan.add_argument("--window", type=_positive_int, default=1,
+                        help="with --observed: the attacked AV's estimator averages its last W "
+                             "observations (1: the observation as it is)")
     p_plan.add_argument("--json", metavar="PATH", help="also write the result as JSON")
     _add_scenario(p_plan)
 
@@ -330,7 +337,7 @@ def _plan(args) -> int:
     fields = {k: v for k, v in (("n_plans", args.plans), ("horizon", args.horizon)) if v}
     cfg = dataclasses.replace(MPCConfig(), **fields)
     result = run_planner(scenario_from_overrides(args.overrides), cfg, args.episodes, args.seed,
-                         args.chunk)
+                         args.chunk, observed=args.observed, window=args.window)
     print(format_report(result))
     if args.json:
         atomic_write_text(args.json, json.dumps(result, indent=2) + "\n")

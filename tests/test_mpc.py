@@ -64,3 +64,40 @@ def test_bad_planner_settings_name_the_field(field, value):
 def test_plan_command_rejects_bad_plan_count(capsys):
     assert main(["plan", "--plans", "2", "--episodes", "1"]) == 2
     assert "n_plans=2" in capsys.readouterr().err
+
+
+def test_the_belief_puts_what_an_av_sees_where_it_sees_it_and_drops_the_rest():
+    sc = Scenario(av_count=(2, 2), hdv_count=(2, 2), obs_vehicles=3)
+    state = merge.state_from_vehicles(sc, avs=[(100.0, 0, 20.0), (110.0, 1, 20.0)],
+                                      hdvs=[(130.0, 0, 22.0), (300.0, 1, 20.0)])
+    obs, _ = merge.observe(jax.random.key(0), state, sc)
+    # AV 0's rows: AV 1 and the HDV at 130 m; the HDV at 300 m is beyond its 3 rows' reach
+    moved = obs.at[0, 2, 1].add(10.0 / sc.obs_range[0])  # it sees that HDV 10 m further on
+    b = mpc.belief(state, moved[0], 0, sc).traffic
+    assert b.present.tolist() == [True, True, True, False]
+    assert jnp.allclose(b.x[:3], jnp.array([100.0, 110.0, 140.0]), atol=1e-3)
+    assert jnp.allclose(b.speed[:3], jnp.array([20.0, 20.0, 22.0]), atol=1e-3)
+    assert b.lane.tolist() == state.traffic.lane.tolist()  # lanes are taken as known
+
+
+def test_the_information_ceiling_refuses_what_it_cannot_model():
+    from camappo.experiments.plan import run_planner
+    from camappo.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match="observed='attack-all' is invalid"):
+        run_planner(Scenario(), CFG, 2, observed="attack-all")
+    with pytest.raises(ScenarioError, match="attack_kind='missing' is invalid"):
+        run_planner(Scenario().replace(attack_kind="missing"), CFG, 2, observed="attack-first")
+
+
+def test_the_estimator_carries_past_sightings_forward_by_their_velocity():
+    sc = Scenario(av_count=(1, 1), hdv_count=(1, 1))  # 5 decisions per second
+    state = merge.state_from_vehicles(sc, avs=[(100.0, 0, 20.0)], hdvs=[(150.0, 0, 10.0)])
+    track = jnp.zeros((3, sc.max_vehicles, 5))
+    # the HDV seen at 147 m, then 151 m (10 m/s: 2 m a decision), then at 155 m
+    for x in (147.0, 151.0, 155.0):
+        seen = state.replace(traffic=state.traffic._replace(x=state.traffic.x.at[1].set(x)))
+        est, track = mpc.estimate(track, seen, sc)
+    # now: (155 + (151 + 2) + (147 + 4)) / 3 = 153 m; the AV at 100 m each time, carried by 20 m/s
+    assert jnp.allclose(est.traffic.x, jnp.array([100.0 + (0 + 4 + 8) / 3, 153.0]), atol=1e-4)
+    assert jnp.allclose(est.traffic.speed, jnp.array([20.0, 10.0]), atol=1e-4)

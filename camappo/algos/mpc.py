@@ -12,7 +12,8 @@ slowing down (SLOWER).
 
 It acts on the simulator state, not on an observation, so the observation attacks of Eq. 13 do
 not reach it: its numbers under attack equal its ideal ones by construction. It knows the HDVs'
-model exactly (IDM and MOBIL are deterministic here), which no learner does.
+model exactly (IDM and MOBIL are deterministic here), which no learner does. The information
+ceiling (``observing_policy``) lets the attacked AV plan on what it observes instead.
 
 Random plans draw each AV's action per decision from ``action_probs`` over the available
 actions (a lane change that cannot be made acts as IDLE in the simulator).
@@ -27,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from camappo.envs import merge
+from camappo.sim import observation
 from camappo.scenario import IDLE, N_ACTIONS, SLOWER, Scenario, ScenarioError, require_ints
 
 CRASH_SCORE = -1e6  # below any reward sum: a plan that collides loses to every one that doesn't
@@ -119,5 +121,75 @@ def policy(cfg: MPCConfig, params: Scenario):
     return act, initial_carry(cfg, params)
 
 
+def belief(state: merge.EnvState, obs, av, params: Scenario) -> merge.EnvState:
+    """The world as AV ``av`` sees it, from its policy observation ``obs`` [N, 5] (normalised,
+    attacked): the vehicles of its rows at their perceived positions and velocities, itself
+    at its perceived state, every other vehicle absent. Which vehicle each row is, its lane
+    and the HDVs' driver model are taken as known (an optimistic belief: a ceiling). The rows'
+    vehicles are the clean observation's, as under the noise kinds (gaussian, uniform,
+    correlated, bias), which change the values of the rows, not who they show."""
+    tr = state.traffic
+    seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
+    ids = observation.row_ids(seen, tr.present[:params.max_avs])[av]  # [N]
+    rows = obs[:, 1:5] * observation.feature_scale(params, obs.dtype)[1:5]
+    absolute = jnp.where(jnp.arange(obs.shape[0])[:, None] == 0, rows[:1], rows[:1] + rows)
+    valid = (ids >= 0) & (obs[:, 0] > 0)
+    slot = jnp.where(valid, ids, tr.x.shape[0])
+
+    def put(field, values):
+        return field.at[slot].set(values.astype(field.dtype), mode="drop")
+
+    vx, vy = absolute[:, 2], absolute[:, 3]
+    known = jnp.zeros_like(tr.present).at[slot].set(True, mode="drop")
+    return state.replace(traffic=tr._replace(
+        x=put(tr.x, absolute[:, 0]), y=put(tr.y, absolute[:, 1]),
+        speed=put(tr.speed, jnp.hypot(vx, vy)), heading=put(tr.heading, jnp.arctan2(vy, vx)),
+        present=tr.present & known))
+
+
+def estimate(track, seen: merge.EnvState, params: Scenario):
+    """A constant-velocity estimator over the last W beliefs: ``track`` [W, V, 5] (valid, x, y,
+    vx, vy), newest first; each vehicle seen now is put at the mean of its past perceived
+    positions carried forward by their perceived velocities to now, at the mean of its
+    velocities. Returns (the estimated belief, the next track)."""
+    tr = seen.traffic
+    now = jnp.stack([tr.present.astype(tr.x.dtype), tr.x, tr.y, tr.speed * jnp.cos(tr.heading),
+                     tr.speed * jnp.sin(tr.heading)], -1)
+    track = jnp.concatenate([now[None], track[:-1]])
+    valid = track[..., 0]
+    age = jnp.arange(track.shape[0], dtype=tr.x.dtype)[:, None] / params.policy_frequency  # s
+    count = jnp.maximum(valid.sum(0), 1.0)
+
+    def mean(v):
+        return (valid * v).sum(0) / count
+
+    vx, vy = mean(track[..., 3]), mean(track[..., 4])
+    x, y = mean(track[..., 1] + track[..., 3] * age), mean(track[..., 2] + track[..., 4] * age)
+    return seen.replace(traffic=tr._replace(
+        x=jnp.where(tr.present, x, tr.x), y=jnp.where(tr.present, y, tr.y),
+        speed=jnp.where(tr.present, jnp.hypot(vx, vy), tr.speed),
+        heading=jnp.where(tr.present, jnp.arctan2(vy, vx), tr.heading))), track
+
+
+def observing_policy(cfg: MPCConfig, params: Scenario, window: int = 1):
+    """The information ceiling: the planner of :func:`policy` for every AV, except the attacked
+    one (the first, where several are), which acts by a plan on its :func:`belief`, or, with
+    ``window`` W > 1, on its :func:`estimate` over its last W beliefs."""
+
+    def act(_, key, obs, mask, state, carry):
+        true_carry, own_carry, track = carry
+        actions, true_carry, _ = plan(key, state, mask, true_carry, cfg, params)
+        av = jnp.argmax(state.attacked)
+        seen = belief(state, obs[av], av, params)
+        if window > 1:
+            seen, track = estimate(track, seen, params)
+        own, own_carry, _ = plan(jax.random.fold_in(key, 1), seen, mask, own_carry, cfg, params)
+        mine = state.attacked.any() & (jnp.arange(params.max_avs) == av)
+        return jnp.where(mine, own, actions), (true_carry, own_carry, track)
+
+    track = jnp.zeros((window, params.max_vehicles, 5), jnp.float32)
+    return act, (initial_carry(cfg, params), initial_carry(cfg, params), track)
+
+
 __all__ = ["MPCConfig", "plan", "plan_score", "random_plans", "policy", "initial_carry",
-           "CRASH_SCORE"]
+           "CRASH_SCORE", "belief", "estimate", "observing_policy"]

@@ -1,0 +1,87 @@
+"""Held-out evaluation of committed policies under the persistent faults (camappo.sim.attack):
+correlated noise, a bias, missing and stale detections, on one AV and on every AV, at K = 5.
+
+    python docs/probes/faults.py OUT [RUN ...] [--greedy] [--fusion]
+    python docs/probes/faults.py --join OUT OUT_A OUT_B   # one summary of several OUTs
+
+Each RUN (default: the recommended CA-MAPPO and MAPPO of results/trials and the paper's
+CA-MAPPO of results/paper/trials, 3 seeds each) is copied to OUT (its config and policy only)
+and evaluated there on 1,000 episodes per scenario, sampled (and greedy with ``--greedy``); OUT/summary.json has
+the rates per run and kind, and the mean ± t across seeds per learner. Evaluation keys are the
+evaluator's (seed 0), disjoint from training. ``--fusion`` evaluates with cooperative
+perception (``Scenario.v2v_fusion``); nothing is then kept in the run folders.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import sys
+
+import numpy as np
+
+from camappo import stats
+from camappo.experiments.evaluate import evaluate_run
+from camappo.scenario import PERSISTENT_ATTACKS
+
+SCENARIOS = ("attack-first", "attack-second", "attack-all")
+DEFAULT = sorted(glob.glob("results/trials/ca-mappo_k5_vs-either-straight_s*")
+                 + glob.glob("results/trials/mappo_s*")
+                 + glob.glob("results/paper/trials/ca-mappo_k5_s*"))
+
+
+def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False) -> None:
+    overrides = {"v2v_fusion": True} if fusion else None
+    rows = []
+    for run in runs:
+        name = os.path.relpath(run).replace(os.sep, "+")
+        dst = os.path.join(out, name)
+        os.makedirs(dst, exist_ok=True)
+        for f in ("config.json", "policy.msgpack"):
+            shutil.copy(os.path.join(run, f), dst)
+        for policy in policies:
+            base = evaluate_run(dst, 5.0, 1000, policy, scenarios=("ideal",) + SCENARIOS,
+                                overrides=overrides)
+            row = {"run": run, "policy": policy, "v2v_fusion": fusion,
+                   "gaussian": {s: base["results"][s]["success_rate"] for s in base["results"]}}
+            for kind in PERSISTENT_ATTACKS:
+                res = evaluate_run(dst, 5.0, 1000, policy, attack=kind, scenarios=SCENARIOS,
+                                   overrides=overrides)
+                row[kind] = {s: res["results"][s]["success_rate"] for s in SCENARIOS}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    write_summary(out, rows)
+
+
+def write_summary(out: str, rows: list[dict]) -> None:
+    """OUT/summary.json: the runs' rows and, per learner and action choice, mean ± t across
+    its seeds (rows of several OUT folders may be joined: ``--join OUT A B``)."""
+    learners = {}
+    for row in rows:
+        learner = row["run"].rstrip("/").rsplit("_s", 1)[0]
+        learners.setdefault((learner, row["policy"], row.get("v2v_fusion", False)),
+                            []).append(row)
+    means = []
+    for (learner, policy, fusion), group in sorted(learners.items()):
+        cell = {"learner": learner, "policy": policy, "v2v_fusion": fusion, "seeds": len(group)}
+        for kind in ("gaussian",) + PERSISTENT_ATTACKS:
+            for s in group[0][kind]:
+                v = np.array([g[kind][s] for g in group])
+                cell[f"{kind}/{s}"] = stats.fmt_across(v)
+        means.append(cell)
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "summary.json"), "w") as f:
+        json.dump({"runs": rows, "learners": means}, f, indent=1)
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "--join":
+        write_summary(sys.argv[2], [r for d in sys.argv[3:] for r in
+                                    json.load(open(os.path.join(d, "summary.json")))["runs"]])
+    else:
+        args = [a for a in sys.argv[2:] if a not in ("--greedy", "--fusion")]
+        main(sys.argv[1], args or DEFAULT,
+             ("sample", "greedy") if "--greedy" in sys.argv else ("sample",),
+             "--fusion" in sys.argv)
