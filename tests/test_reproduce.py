@@ -649,8 +649,8 @@ def test_summarize_takes_the_other_attack_kinds_kept_in_the_run(tmp_path):
 @pytest.mark.slow
 def test_the_paper_grid_is_what_the_default_method_trains_now(tmp_path):
     # results/paper was trained by an earlier commit; the options added since are off by
-    # default, so the paper's MAPPO (seed 0) must still make the grid's first update bit for
-    # bit (the learning-rate schedule's first step does not depend on the run's length). In a
+    # default, so the paper's MAPPO (seed 0) must still make the grid's first update (the
+    # learning-rate schedule's first step does not depend on the run's length). In a
     # child process without conftest's XLA flags: other optimisation levels round otherwise.
     code = (
         "import dataclasses, sys\n"
@@ -658,7 +658,7 @@ def test_the_paper_grid_is_what_the_default_method_trains_now(tmp_path):
         "from camappo.experiments.train import Run\n"
         "preset = rp.PRESETS['paper']\n"
         "trial = next(t for t in rp.grid(preset) if t.name == 'mappo_s0')\n"
-        "cfg = rp.train_config(trial, preset)\n"
+        "cfg = rp.train_config(trial, preset, sys.argv[1])\n"
         "steps = cfg.ppo.num_envs * cfg.ppo.num_steps\n"
         "cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_env_steps=steps))\n"
         "Run(cfg, sys.argv[1], rp.trial_scenario(trial), progress=False).train()\n")
@@ -670,9 +670,12 @@ def test_the_paper_grid_is_what_the_default_method_trains_now(tmp_path):
     root = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "trials")
     with open(os.path.join(root, "mappo_s0", "metrics.jsonl")) as f:
         then = json.loads(f.readline())
+    # the same update up to the last bits: another CPU model sums in another order (on the
+    # same machine the code of 8f53e11 and this one give the same bits, benchmarks/identity.py)
     timing = ("wall_s", "steps_per_s")
-    assert {k: v for k, v in now.items() if k not in timing} == \
-        {k: v for k, v in then.items() if k not in timing}
+    assert set(now) == set(then)
+    for k in set(now) - set(timing):
+        assert now[k] == (then[k] if then[k] is None else pytest.approx(then[k], rel=1e-5)), k
 
 
 def test_the_defence_is_its_definition_and_the_committed_runs_match_it():
