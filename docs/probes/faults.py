@@ -1,7 +1,7 @@
 """Held-out evaluation of committed policies under the persistent faults (camappo.sim.attack):
 correlated noise, a bias, missing and stale detections, on one AV and on every AV, at K = 5.
 
-    python docs/probes/faults.py OUT [RUN ...] [--greedy] [--fusion]
+    python docs/probes/faults.py OUT [RUN ...] [--greedy | --greedy-only] [--fusion]
     python docs/probes/faults.py --join OUT OUT_A OUT_B   # one summary of several OUTs
 
 Each RUN (default: the recommended CA-MAPPO and MAPPO of results/trials and the paper's
@@ -81,7 +81,8 @@ if __name__ == "__main__":
         write_summary(sys.argv[2], [r for d in sys.argv[3:] for r in
                                     json.load(open(os.path.join(d, "summary.json")))["runs"]])
     else:
-        args = [a for a in sys.argv[2:] if a not in ("--greedy", "--fusion")]
+        args = [a for a in sys.argv[2:] if a not in ("--greedy", "--greedy-only", "--fusion")]
         main(sys.argv[1], args or DEFAULT,
+             ("greedy",) if "--greedy-only" in sys.argv else
              ("sample", "greedy") if "--greedy" in sys.argv else ("sample",),
              "--fusion" in sys.argv)
