@@ -141,7 +141,7 @@ class Scenario:
     perception_distance: float = static(150.0)  # m
     v2v_fusion: bool = static(False)
     # ^ beyond the paper: cooperative perception over a trusted V2V channel; each AV's rows are
-    #   the mean of what every AV observes of those vehicles (observation.fuse)
+    #   the median of what the AVs observe of those vehicles (observation.fuse)
     obs_range: tuple[float, float, float, float] = static((200.0, 12.0, 80.0, 80.0))
     # ^ x m, y m, vx m/s, vy m/s: feature / range maps highway-env's ranges onto [-1, 1]
     obs_clip: float = static(5.0)  # clip of normalised features (the ego's absolute x reaches ~4)

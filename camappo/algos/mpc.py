@@ -131,8 +131,7 @@ def belief(state: merge.EnvState, obs, av, params: Scenario) -> merge.EnvState:
     tr = state.traffic
     seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, params.max_avs)
     ids = observation.row_ids(seen, tr.present[:params.max_avs])[av]  # [N]
-    rows = obs[:, 1:5] * observation.feature_scale(params, obs.dtype)[1:5]
-    absolute = jnp.where(jnp.arange(obs.shape[0])[:, None] == 0, rows[:1], rows[:1] + rows)
+    absolute = observation.absolute(obs * observation.feature_scale(params, obs.dtype))
     valid = (ids >= 0) & (obs[:, 0] > 0)
     slot = jnp.where(valid, ids, tr.x.shape[0])
 

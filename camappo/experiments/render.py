@@ -17,17 +17,16 @@ from camappo.algos.actor_critic import policy_fn
 from camappo.experiments import evaluate as ev
 from camappo.render import render_frame
 from camappo.scenario import Scenario, ScenarioError
+from camappo.sim import observation
 
 FORMATS = (".gif", ".mp4")
 
 
 def believed_positions(sc: Scenario, obs_row_block) -> np.ndarray:
     """[G, 2] (x, y) in metres of the vehicles an AV observes, from its normalised rows [N, 5]."""
-    rows = np.asarray(obs_row_block, float)
-    scale = np.asarray(sc.obs_range[:2], float)
-    ego = rows[0, 1:3] * scale
+    rows = np.asarray(obs_row_block, np.float32) * np.asarray(observation.feature_scale(sc))
     seen = rows[1:, 0] > 0.5
-    return ego[None, :] + rows[1:, 1:3][seen] * scale[None, :]
+    return np.asarray(observation.absolute(rows))[1:, :2][seen]
 
 
 _TRACERS: dict = {}

@@ -97,38 +97,31 @@ def row_ids(seen: Seen, present_av):
     return jnp.concatenate([ego, seen.index], axis=1)
 
 
+def absolute(rows):
+    """[..., N, 4] each row's x, y, vx, vy as absolute values (the ego's row 0 plus the relative
+    row; row 0 itself), from rows [..., N, 5] in physical units."""
+    ego = rows[..., :1, 1:5]
+    first = jnp.arange(rows.shape[-2])[:, None] == 0
+    return jnp.where(first, ego, ego + rows[..., 1:5])
+
+
 def fuse(sc: Scenario, rows, ids, n_vehicles: int):
     """Cooperative perception (``Scenario.v2v_fusion``): the rows [A, N, 5] (physical units,
-    as each AV perceives them, attacked or not) of vehicles slots ``ids`` [A, N] become what
-    the team perceives. Every AV's estimate of a vehicle's absolute state (its own row 0 plus
-    its relative row; an AV's own row 0 for itself) is fused over the AVs that observe it by
-    their median, each AV's sensor noise being independent and the channel trusted (the
-    median: one faulty sensor among three observers is outvoted); each AV's rows are then
-    the N-1 nearest of the vehicles anyone observes, within its perception distance, relative
-    to its fused own state. Without noise they are the AV's own rows."""
-    n_av, n_rows = ids.shape
-    valid = ids >= 0
-    ego = rows[:, 0, 1:5]
-    absolute = jnp.where(jnp.arange(n_rows)[None, :, None] == 0, ego[:, None, :],
-                         ego[:, None, :] + rows[:, :, 1:5])  # [A, N, 4]
+    as each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N] become what
+    the team perceives. Every AV's estimate of a vehicle's absolute state (``absolute``) is
+    fused over the AVs that observe it by their median, each AV's sensor noise being
+    independent and the channel trusted (one faulty sensor among three observers is
+    outvoted); each AV's rows are then its N-1 nearest among the vehicles anyone observes,
+    relative to its own fused state (``nearest_vehicles``, ``kinematic_rows``). Without noise
+    they are the AV's own rows."""
+    n_av = ids.shape[0]
     # each AV's estimate of each vehicle [A, V, 4], NaN where it has none (an AV sees a vehicle
     # in one row at most); rows of nobody write nowhere
-    slot = jnp.where(valid, ids, n_vehicles)
+    slot = jnp.where(ids >= 0, ids, n_vehicles)
     estimate = jnp.full((n_av, n_vehicles, 4), jnp.nan, rows.dtype).at[
-        jnp.arange(n_av)[:, None], slot].set(absolute, mode="drop")
-    known = jnp.any(valid[..., None] & (slot[..., None] == jnp.arange(n_vehicles)), axis=(0, 1))
-    fused = jnp.where(known[:, None], jnp.nanmedian(estimate, axis=0), 0.0)  # [V, 4]
-    me = jnp.where(valid[:, :1], fused[jnp.clip(ids[:, 0], 0)], ego)  # [A, 4]
-    d2 = jnp.sum((fused[None, :, :2] - me[:, None, :2]) ** 2, -1)  # [A, V]
-    candidate = (known[None, :] & (jnp.arange(n_vehicles)[None, :] != ids[:, :1])
-                 & (d2 < sc.perception_distance ** 2) & valid[:, :1])
-    k = n_rows - 1
-    top, index = jax.lax.top_k(jnp.where(candidate, -d2, -jnp.inf), min(k, n_vehicles))
-    if k > n_vehicles:
-        top = jnp.pad(top, ((0, 0), (0, k - n_vehicles)), constant_values=-jnp.inf)
-        index = jnp.pad(index, ((0, 0), (0, k - n_vehicles)))
-    seen = jnp.isfinite(top)
-    others = jnp.where(seen[..., None], fused[index] - me[:, None, :], 0.0)
-    body = jnp.concatenate([jnp.where(valid[:, :1], me, 0.0)[:, None, :], others], axis=1)
-    presence = jnp.concatenate([valid[:, :1], seen], axis=1).astype(rows.dtype)
-    return jnp.concatenate([presence[..., None], body], axis=-1)
+        jnp.arange(n_av)[:, None], slot].set(absolute(rows), mode="drop")
+    known = jnp.any(~jnp.isnan(estimate[..., 0]), axis=0)  # [V]: somebody observes it
+    fx, fy, fvx, fvy = jnp.moveaxis(
+        jnp.where(known[:, None], jnp.nanmedian(estimate, axis=0), 0.0), -1, 0)
+    return kinematic_rows(fx, fy, fvx, fvy, known,
+                          nearest_vehicles(sc, fx, fy, known, n_av))
