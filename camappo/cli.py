@@ -13,7 +13,8 @@
     camappo report DIR                       rebuild a reproduction's report
 
 Scenario fields can be changed on any command with ``--set FIELD=VALUE`` (repeatable), e.g.
-``--set av_count="(5, 5)" --set attack_target=first-straight --set attack_k=1.0``.
+``--set av_count="(5, 5)" --set attack_target=first-straight --set attack_k=1.0``, and the
+traffic chosen by name with ``--traffic NAME`` (sparse, paper, dense, congested, mixture).
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from camappo.configs import CONFIGS
 from camappo.experiments.rundir import WEIGHT_FILES
 from camappo.experiments.train import ADVERSARY_STEPS
 from camappo.scenario import (
-    ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAIN_ATTACK_TARGETS,
-    ScenarioError,
+    ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAFFIC_MODES,
+    TRAIN_ATTACK_TARGETS, ScenarioError,
 )
 from camappo.util import markdown_table
 
@@ -37,11 +38,20 @@ EVAL_TARGETS = {ATTACK_TARGETS[code]: name for name, code in TEST_SCENARIOS.item
                 if name != "ideal"}
 
 
+def _add_traffic(p: argparse.ArgumentParser) -> None:
+    # not argparse choices: the error names the field, the value and the allowed names
+    p.add_argument("--traffic", default=None, metavar="NAME",
+                   help="the traffic mode: " + ", ".join(
+                       f"{n} ({m.about})" for n, m in TRAFFIC_MODES.items())
+                   + ", mixture (one of them per episode); default: paper, or the run's")
+
+
 def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
         help="override a Scenario field (repeatable); values are Python literals",
     )
+    _add_traffic(p)
 
 
 def _positive_int(text: str) -> int:
@@ -158,10 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_render.add_argument("--policy", choices=["sample", "greedy"], default="sample")
     p_render.add_argument("--fps", type=_positive_int, default=5)
     p_render.add_argument("--out", default="episode.gif", help="output file (.gif or .mp4)")
+    _add_traffic(p_render)
 
     p_rep = sub.add_parser("reproduce", help="the paper's grid: train, evaluate, report")
     p_rep.add_argument("--preset", choices=["quick", "paper", "results", "curriculum",
-                                            "robustness", "defence", "main"],
+                                            "robustness", "defence", "main", "traffic"],
                        default="quick",
                        help="quick (minutes), paper (the whole study), results (what results/ "
                             "holds: MAPPO, MAACKTR, Ad-/CA-MAPPO at K_target 5, 3 seeds, K = 5, "
@@ -169,7 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "curriculum (Ad-/CA-MAPPO at K_target 3, tested at K = 3), "
                             "robustness (the four learners at K_target 5 under every attack "
                             "and target, K = 1, 3, 5), defence (the defence, all its rounds, "
-                            "3 seeds, under every attack at K = 5)")
+                            "3 seeds, under every attack at K = 5), main (camappo run's), "
+                            "traffic (the learners in every traffic mode, with identical and "
+                            "mixed drivers, and the traffic-mixture learner trained)")
     p_rep.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
     p_rep.add_argument("--executor", choices=["local", "ray"], default="local",
                        help="local (default, no server) or ray (Ray Tune; RAY_ADDRESS for a "
@@ -182,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep.add_argument("--jobs", type=_positive_int, default=1,
                        help="local executor: trials at a time, each pinned to its share of the "
                             "cores (2 finishes a grid sooner on 2 cores; default 1)")
+    p_rep.add_argument("--traffic", default=None, metavar="NAME",
+                       help="the traffic mode the grid trains and is evaluated in (default "
+                            "paper; not with --preset traffic)")
 
     p_report = sub.add_parser("report", help="REPORT.md, summary.json and figures of a reproduction")
     p_report.add_argument("out", help="a reproduction's folder")
@@ -255,7 +271,7 @@ def _simulate(args, episodes: int, seed: int, json_path: str | None) -> int:
     from camappo.experiments.simulate import SimulateConfig, format_report, simulate
     from camappo.util import atomic_write_text, scenario_from_overrides
 
-    params = scenario_from_overrides(args.overrides)
+    params = scenario_from_overrides(args.overrides, args.traffic)
     stats = simulate(params, SimulateConfig(episodes=episodes, seed=seed))
     print(format_report(stats))
     if json_path:
@@ -265,10 +281,11 @@ def _simulate(args, episodes: int, seed: int, json_path: str | None) -> int:
 
 
 def _train(args) -> int:
-    from camappo.experiments.train import NOISELESS, Run, config_from_args, train_defence
-    from camappo.util import scenario_from_overrides
+    from camappo.experiments.train import (
+        NOISELESS, Run, config_from_args, config_scenario, train_defence,
+    )
 
-    scenario = scenario_from_overrides(args.overrides)
+    scenario = config_scenario(args.config, args.overrides, args.traffic)
     if args.config == "defence":
         given = [flag for flag, value in (
             ("--algo", args.algo), ("--k-target", args.k_target), ("--victim", args.victim),
@@ -336,7 +353,7 @@ def _plan(args) -> int:
 
     fields = {k: v for k, v in (("n_plans", args.plans), ("horizon", args.horizon)) if v}
     cfg = dataclasses.replace(MPCConfig(), **fields)
-    result = run_planner(scenario_from_overrides(args.overrides), cfg, args.episodes, args.seed,
+    result = run_planner(scenario_from_overrides(args.overrides, args.traffic), cfg, args.episodes, args.seed,
                          args.chunk, observed=args.observed, window=args.window)
     print(format_report(result))
     if args.json:
@@ -353,21 +370,23 @@ def rate(r: dict, name: str) -> str:
 def _evaluate(args) -> int:
     from camappo.experiments.evaluate import evaluate_run
     from camappo.experiments.rundir import eval_path, load_policy
-    from camappo.util import atomic_write_text, parse_overrides
+    from camappo.util import atomic_write_text, parse_overrides, scenario_overrides
 
     for t in args.target or ():
         if t not in EVAL_TARGETS:
             raise ScenarioError(f"target={t!r} is invalid: allowed {', '.join(EVAL_TARGETS)}")
     scenarios = ("ideal",) + tuple(EVAL_TARGETS[t] for t in (
         args.target or ("first-straight", "second-straight")))
-    overrides = parse_overrides(args.overrides)
+    overrides = scenario_overrides(args.overrides, args.traffic)
     # clear errors for a missing or corrupt run (or weights it lacks) before any work
     load_policy(args.run_dir, args.weights)
     how = ("greedy (argmax of the masked logits)" if args.policy == "greedy"
            else "sampled from the masked logits")
     which = "" if args.weights == "kept" else f" ({WEIGHT_FILES[args.weights]})"
+    shown = parse_overrides(args.overrides)  # a mode's fields go by its name
     head = (f"policy{which}: {how}; attack {args.attack}, K = {args.k:g}; "
-            + "".join(f"{k}={v!r}; " for k, v in overrides.items()))
+            + (f"traffic {args.traffic}; " if args.traffic else "")
+            + "".join(f"{k}={v!r}; " for k, v in shown.items()))
     if args.backend == "highway-env":
         return _evaluate_backends(args, scenarios, overrides, head)
     episodes = args.episodes or 1000
@@ -427,7 +446,7 @@ def _render(args) -> int:
     from camappo.experiments.render import render_run
 
     info = render_run(args.run_dir, args.out, args.scenario, args.k, args.seed,
-                      args.policy == "greedy", args.fps)
+                      args.policy == "greedy", args.fps, traffic=args.traffic)
     print(f"wrote {info['out']}: {info['frames']} frames of {info['size'][0]}x{info['size'][1]}, "
           f"episode ended: {info['outcome']}")
     return 0
@@ -439,7 +458,8 @@ def _reproduce(args) -> int:
     out = args.out or f"runs/{args.preset}"
     result = reproduce(args.preset, out, args.executor,
                        cpus_per_trial=getattr(args, "cpus_per_trial", None),
-                       jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None))
+                       jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None),
+                       traffic=getattr(args, "traffic", None))
     print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/REPORT.md")
     return 1 if result["failures"] else 0
 
@@ -470,7 +490,7 @@ def _fidelity(args) -> int:
     from camappo.experiments import fidelity
     from camappo.util import atomic_write_text, scenario_from_overrides
 
-    params = scenario_from_overrides(args.overrides)
+    params = scenario_from_overrides(args.overrides, args.traffic)
     print("deterministic check: same initial state, scripted AV actions, up to 100 decisions")
     det = fidelity.deterministic(params)
     print(fidelity.format_deterministic(det))
@@ -527,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
             from camappo.experiments import bench
             from camappo.util import scenario_from_overrides
 
-            params = scenario_from_overrides(args.overrides)
+            params = scenario_from_overrides(args.overrides, args.traffic)
             cfg = bench.BenchConfig(batches=tuple(args.batch), steps=args.steps,
                                     repeats=args.repeats, modes=tuple(args.mode),
                                     devices=tuple(devices))

@@ -1,4 +1,4 @@
-"""The three named configurations of camappo, each defined here and nowhere else (plain data:
+"""The named configurations of camappo, each defined here and nowhere else (plain data:
 the command line lists them without importing JAX programs).
 
 - ``recommended``: what to train for a policy that drives well and holds under the paper's
@@ -9,6 +9,8 @@ the command line lists them without importing JAX programs).
   learner of ``results/`` (its MAPPO and Ad-MAPPO rows take the same options).
 - ``paper``: the paper's method, CA-MAPPO (Algorithm 1, K_target 5, trained against the attack
   on the first-straight AV) with this project's defaults; the learners of ``results/paper``.
+- ``traffic-mixture``: the recommended configuration trained in every traffic mode (each
+  episode's drawn) with mixed drivers: the learner of ``results/traffic`` that generalises.
 - ``defence``: the policy that holds against adaptive attacks: Ad-MAPPO with 4 frames of memory
   trained under the paper's noise on every AV or none, then hardened in seven ATLA rounds
   (``DEFENCE``), the later ones against a population of the earlier rounds' learned
@@ -43,6 +45,10 @@ class Config:
     """TrainConfig FIELD=VALUE overrides of the run: checkpoint selection."""
     about: str = ""
     """What it is for, one line (``camappo train --help``)."""
+    scenario: tuple[str, ...] = ()
+    """Scenario FIELD=VALUE overrides of the training (the paper's scenario: none)."""
+    traffic: str = "paper"
+    """The traffic mode it trains in (``camappo.scenario.TRAFFIC_NAMES``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +105,12 @@ CONFIGS: dict[str, Config] = {
         "ca-mappo", 5.0, "either-straight", 3_800_000, _RECOMMENDED_OPTIONS,
         run=("select_every=20", "select_min_speed=22", "select_score=worst"),
         about="CA-MAPPO on the best-measured options: drives well, holds under the paper's noise"),
+    # The recommended learner trained on every traffic mode (one per episode) with mixed drivers
+    "traffic-mixture": Config(
+        "ca-mappo", 5.0, "either-straight", 3_800_000, _RECOMMENDED_OPTIONS,
+        run=("select_every=20", "select_min_speed=22", "select_score=worst"),
+        about="the recommended CA-MAPPO trained on a mixture of traffic modes and drivers",
+        scenario=("hdv_drivers=mixed",), traffic="mixture"),
     "paper": Config("ca-mappo", 5.0, "first-straight", 3_200_000,
                     about="the paper's method (CA-MAPPO, K_target 5) with the defaults"),
     "defence": Config("ad-mappo", 5.0, "all-or-none", 3_200_000, ("obs_stack=4",),

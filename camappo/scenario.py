@@ -57,6 +57,80 @@ LANE_MAIN_0, LANE_MAIN_1, LANE_RAMP = 0, 1, 2
 N_LANES = 3
 LANE_NAMES: tuple[str, ...] = ("first-straight", "second-straight", "ramp")
 
+# Traffic modes: named densities, each the HDV count and the spawn slots that fit it (the AVs stay
+# the paper's 4-6). "paper" is the default; "mixture" draws one of the others per episode.
+@dataclasses.dataclass(frozen=True)
+class TrafficMode:
+    hdv_count: tuple[int, int]  # HDVs per episode, uniform in [lo, hi]
+    main_spawn_slots: tuple[float, ...]  # m, x of the slots on each main lane
+    ramp_spawn_slots: tuple[float, ...]  # m, x of the slots on the ramp
+    about: str
+
+
+def _slots(first: float, gap: float, n: int) -> tuple[float, ...]:
+    return tuple(float(first + gap * i) for i in range(n))
+
+
+PAPER_MAIN_SLOTS = _slots(10.0, 40.0, 6)  # m: MARL_CAVs' slots
+PAPER_RAMP_SLOTS = _slots(5.0, 40.0, 6)  # m
+TRAFFIC_MODES: dict[str, TrafficMode] = {
+    "sparse": TrafficMode((1, 3), PAPER_MAIN_SLOTS, PAPER_RAMP_SLOTS,
+                          "1-3 HDVs on the paper's slots"),
+    "paper": TrafficMode((4, 6), PAPER_MAIN_SLOTS, PAPER_RAMP_SLOTS,
+                         "the paper's 4-6 HDVs (Table 1, MARL_CAVs' slots)"),
+    # 3 HDVs a lane at most beside one AV a main lane and 4 ramp AVs: 7 slots, 32 m apart
+    "dense": TrafficMode((7, 9), _slots(10.0, 32.0, 7), _slots(5.0, 32.0, 7),
+                         "7-9 HDVs, 7 slots a lane 32 m apart"),
+    # 4 HDVs a lane: 8 slots, 28 m apart (a 1.1 s headway at the spawn speed)
+    "congested": TrafficMode((10, 12), _slots(10.0, 28.0, 8), _slots(5.0, 28.0, 8),
+                             "10-12 HDVs, 8 slots a lane 28 m apart"),
+}
+TRAFFIC_MIXTURE = "mixture"  # beyond the paper: each episode in one of TRAFFIC_MODES, uniformly
+TRAFFIC_NAMES: tuple[str, ...] = tuple(TRAFFIC_MODES) + (TRAFFIC_MIXTURE,)
+DEFAULT_TRAFFIC = "paper"
+
+
+@dataclasses.dataclass(frozen=True)
+class DriverType:
+    """One kind of human driver: each HDV of the kind draws its parameters uniformly in these
+    ranges (lo == hi: a constant)."""
+
+    share: float  # of the HDVs
+    desired_speed: tuple[float, float]  # m/s, IDM's v0 (the lane limit still clips it)
+    time_wanted: tuple[float, float]  # s, IDM's desired time gap T
+    politeness: tuple[float, float]  # MOBIL's politeness p
+
+
+# HDV driver populations. "identical": every HDV has the Scenario's IDM / MOBIL constants and its
+# spawn speed as v0 (the paper's). "mixed" (beyond the paper): cautious, normal and aggressive.
+DRIVER_POPULATIONS: dict[str, dict[str, DriverType]] = {
+    "identical": {},
+    "mixed": {
+        "cautious": DriverType(0.3, (14.0, 18.0), (1.8, 2.5), (0.3, 0.6)),
+        "normal": DriverType(0.4, (18.0, 20.0), (1.2, 1.8), (0.0, 0.2)),
+        "aggressive": DriverType(0.3, (20.0, 20.0), (0.6, 1.0), (0.0, 0.0)),
+    },
+}
+
+
+def traffic_overrides(name: str) -> dict[str, Any]:
+    """The Scenario fields of the traffic mode ``name`` (``--traffic NAME``), for
+    ``Scenario.with_overrides``; an unknown name raises ScenarioError naming the allowed ones.
+    "mixture" spans every mode: the most HDVs of any and the longest slot rows (spawn draws
+    each episode's mode and uses its own slots)."""
+    if name not in TRAFFIC_NAMES:
+        raise ScenarioError(f"traffic={name!r} is invalid: allowed: {', '.join(TRAFFIC_NAMES)}")
+    if name == TRAFFIC_MIXTURE:
+        modes = TRAFFIC_MODES.values()
+        mode = max(modes, key=lambda m: len(m.main_spawn_slots))
+        hdv = (min(m.hdv_count[0] for m in modes), max(m.hdv_count[1] for m in modes))
+    else:
+        mode = TRAFFIC_MODES[name]
+        hdv = mode.hdv_count
+    return {"traffic": name, "hdv_count": hdv, "main_spawn_slots": mode.main_spawn_slots,
+            "ramp_spawn_slots": mode.ramp_spawn_slots}
+
+
 # Observation features (Section 3.2).
 FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy")
 
@@ -103,8 +177,11 @@ class Scenario:
     vehicle_width: float = static(2.0)  # m
     av_count: tuple[int, int] = static((4, 6))  # AVs per episode, uniform in [lo, hi]
     hdv_count: tuple[int, int] = static((4, 6))  # HDVs per episode, uniform in [lo, hi]
-    main_spawn_slots: tuple[float, ...] = static((10.0, 50.0, 90.0, 130.0, 170.0, 210.0))  # m
-    ramp_spawn_slots: tuple[float, ...] = static((5.0, 45.0, 85.0, 125.0, 165.0, 205.0))  # m
+    main_spawn_slots: tuple[float, ...] = static(PAPER_MAIN_SLOTS)  # m
+    ramp_spawn_slots: tuple[float, ...] = static(PAPER_RAMP_SLOTS)  # m
+    traffic: str = static(DEFAULT_TRAFFIC)
+    # ^ the traffic mode's name (TRAFFIC_NAMES): set with the fields above by traffic_overrides;
+    #   "mixture" makes spawn draw each episode's mode (its HDV count and slots)
     spawn_position_noise: float = static(1.5)  # m, x noise U[-a, a]
     spawn_speed: tuple[float, float] = static((25.0, 27.0))  # m/s, U[lo, hi]
 
@@ -135,6 +212,9 @@ class Scenario:
     mobil_min_acc_gain: float = static(0.1)  # m/s^2 (decision: MARL_CAVs; highway-env 1.12: 0.2)
     mobil_max_braking: float = static(9.0)  # m/s^2 (decision: MARL_CAVs; highway-env 1.12: 2.0)
     mobil_delay: float = static(1.0)  # s between lane-change decisions (LANE_CHANGE_DELAY)
+    hdv_drivers: str = static("identical")
+    # ^ DRIVER_POPULATIONS: "identical" (the constants above for every HDV) or "mixed" (beyond
+    #   the paper: each HDV's v0, time gap and politeness drawn per episode from its kind)
 
     # --- Observation (Section 3.2, highway-env KinematicObservation) -----------------------
     obs_vehicles: int = static(8)  # N rows: ego + N-1 nearest vehicles (Fig. 3 sweeps it)
@@ -233,13 +313,17 @@ class Scenario:
         return (self.obs_vehicles, len(self.features))
 
     def with_overrides(self, **overrides: Any) -> "Scenario":
-        """A copy with some fields changed; unknown field names raise ScenarioError."""
+        """A copy with some fields changed; unknown field names raise ScenarioError.
+        ``traffic=NAME`` brings the mode's fields (``traffic_overrides``), which the other
+        overrides may change."""
         names = {f.name for f in dataclasses.fields(self)}
         for key in overrides:
             if key not in names:
                 raise ScenarioError(
                     f"unknown scenario field {key!r}; known fields: {', '.join(sorted(names))}"
                 )
+        if "traffic" in overrides:
+            overrides = {**traffic_overrides(overrides["traffic"]), **overrides}
         return self.replace(**overrides)
 
 
@@ -313,21 +397,20 @@ def _validate(sc: Scenario) -> None:
     if sc.ramp_spawn_slots[-1] + sc.spawn_position_noise > sc.merge_end - sc.vehicle_length:
         _fail("ramp_spawn_slots", sc.ramp_spawn_slots, "must lie before the merge-lane end")
 
-    # Spawn rule: AV 0 on lane 0, AV 1 on lane 1, other AVs on the ramp; HDVs are spread over the
-    # three lanes in turn, so each lane receives at most ceil(hdv_hi / 3) of them.
-    per_lane_hdv = -(-hdv_hi // N_LANES)
-    n_main, n_ramp = len(sc.main_spawn_slots), len(sc.ramp_spawn_slots)
-    if max(av_hi - 2, 0) + per_lane_hdv > n_ramp:
-        raise ScenarioError(
-            f"av_count={sc.av_count} with hdv_count={sc.hdv_count} is invalid: "
-            f"{max(av_hi - 2, 0)} ramp AVs plus up to {per_lane_hdv} ramp HDVs exceed the "
-            f"{n_ramp} ramp spawn slots"
-        )
-    if 1 + per_lane_hdv > n_main:
-        _fail(
-            "hdv_count", sc.hdv_count,
-            f"up to {per_lane_hdv} HDVs per main lane plus one AV exceed the {n_main} slots",
-        )
+    if sc.traffic not in TRAFFIC_NAMES:
+        _fail("traffic", sc.traffic, f"allowed: {', '.join(TRAFFIC_NAMES)}")
+    if sc.hdv_drivers not in DRIVER_POPULATIONS:
+        _fail("hdv_drivers", sc.hdv_drivers, f"allowed: {', '.join(DRIVER_POPULATIONS)}")
+    _check_spawn(sc.av_count, sc.hdv_count, len(sc.main_spawn_slots), len(sc.ramp_spawn_slots))
+    if sc.traffic == TRAFFIC_MIXTURE:  # every mode's layout is drawn: each must fit
+        for name, mode in TRAFFIC_MODES.items():
+            if mode.hdv_count[1] > hdv_hi or len(mode.main_spawn_slots) > len(
+                    sc.main_spawn_slots) or len(mode.ramp_spawn_slots) > len(sc.ramp_spawn_slots):
+                _fail("traffic", sc.traffic, f"the {name} mode needs hdv_count up to "
+                      f"{mode.hdv_count[1]} and {len(mode.main_spawn_slots)} slots a lane: set "
+                      "the mixture with traffic_overrides('mixture')")
+            _check_spawn(sc.av_count, mode.hdv_count, len(mode.main_spawn_slots),
+                         len(mode.ramp_spawn_slots))
 
     if not isinstance(sc.main_lane_y, tuple) or len(sc.main_lane_y) != 2:
         _fail("main_lane_y", sc.main_lane_y, "must be a pair (y of lane 0, y of lane 1)")
@@ -378,6 +461,24 @@ def _validate(sc: Scenario) -> None:
         if not 0 <= sc.attack_target < len(ATTACK_TARGETS):
             _fail("attack_target", sc.attack_target,
                   f"allowed: {', '.join(ATTACK_TARGETS)} (or 0..{len(ATTACK_TARGETS) - 1})")
+
+
+def _check_spawn(av_count, hdv_count, n_main: int, n_ramp: int) -> None:
+    """Spawn rule: AV 0 on lane 0, AV 1 on lane 1, other AVs on the ramp; HDVs are spread over
+    the three lanes in turn, so each lane receives at most ceil(hdv_hi / 3) of them."""
+    av_hi, hdv_hi = av_count[1], hdv_count[1]
+    per_lane_hdv = -(-hdv_hi // N_LANES)
+    if max(av_hi - 2, 0) + per_lane_hdv > n_ramp:
+        raise ScenarioError(
+            f"av_count={av_count} with hdv_count={hdv_count} is invalid: "
+            f"{max(av_hi - 2, 0)} ramp AVs plus up to {per_lane_hdv} ramp HDVs exceed the "
+            f"{n_ramp} ramp spawn slots"
+        )
+    if 1 + per_lane_hdv > n_main:
+        _fail(
+            "hdv_count", hdv_count,
+            f"up to {per_lane_hdv} HDVs per main lane plus one AV exceed the {n_main} slots",
+        )
 
 
 DEFAULT = Scenario()

@@ -54,8 +54,16 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def scenario_from_overrides(items: list[str] | None) -> Scenario:
-    return Scenario().with_overrides(**parse_overrides(items))
+def scenario_overrides(items: list[str] | None, traffic: str | None = None) -> dict[str, Any]:
+    """The Scenario fields of ``--traffic NAME`` (if given), then of ``--set`` ``items`` (which
+    win: a mode with one field changed)."""
+    from camappo.scenario import traffic_overrides
+
+    return {**(traffic_overrides(traffic) if traffic else {}), **parse_overrides(items)}
+
+
+def scenario_from_overrides(items: list[str] | None, traffic: str | None = None) -> Scenario:
+    return Scenario().with_overrides(**scenario_overrides(items, traffic))
 
 
 def markdown_table(header, rows) -> list[str]:

@@ -70,13 +70,13 @@ def initial_traffic(params: Scenario, sp) -> Traffic:
     speed = their initial speed (IDM clips it to the lane limit), MOBIL timers as highway-env."""
     is_av = is_av_mask(params)
     av_target = params.target_speeds[params.initial_target_speed_index]
-    target_speed = jnp.where(is_av, av_target, sp.speed)
+    target_speed = jnp.where(is_av, av_target, sp.desired_speed)
     # highway-env: timer = (sum(position) * pi) % LANE_CHANGE_DELAY.
     timer = jnp.mod((sp.x + sp.y) * np.pi, params.mobil_delay)
     return Traffic(
         x=sp.x, y=sp.y, heading=sp.heading, speed=sp.speed, lane=sp.lane, target_lane=sp.lane,
         target_speed=target_speed.astype(jnp.float32), crashed=jnp.zeros_like(sp.present),
-        present=sp.present, timer=timer,
+        present=sp.present, timer=timer, time_wanted=sp.time_wanted, politeness=sp.politeness,
     )
 
 
@@ -122,10 +122,15 @@ def vehicles_to_initial(params: Scenario, avs, hdvs=()) -> dict[str, np.ndarray]
 
 def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
     """A spawn drawn by the shared rule, as NumPy arrays over the vehicle slots (AVs first):
-    ``x, y, heading, speed, lane, present``. Both backends start from such a dict."""
+    ``x, y, heading, speed, lane, present`` and the drivers' ``desired_speed, time_wanted,
+    politeness``. Both backends start from such a dict."""
     sp = jax.device_get(spawn(key, params))
-    return {name: np.array(getattr(sp, name)) for name in
-            ("x", "y", "heading", "speed", "lane", "present")}
+    return {name: np.array(getattr(sp, name)) for name in INITIAL_FIELDS + DRIVER_FIELDS}
+
+
+INITIAL_FIELDS = ("x", "y", "heading", "speed", "lane", "present")
+DRIVER_FIELDS = ("desired_speed", "time_wanted", "politeness")
+"""Optional in an initial-condition dict: absent, the drivers are identical (the paper's)."""
 
 
 def state_from_initial(params: Scenario, initial: dict[str, Any], key,
@@ -133,7 +138,7 @@ def state_from_initial(params: Scenario, initial: dict[str, Any], key,
     """The fast backend's EnvState for an initial-condition dict (see initial_conditions)."""
     from camappo.sim.spawn import Spawn
 
-    arrays = {k: jnp.asarray(initial[k]) for k in ("x", "y", "heading", "speed", "lane", "present")}
+    arrays = {k: jnp.asarray(initial[k]) for k in INITIAL_FIELDS}
     n_v = params.max_vehicles
     for name, value in arrays.items():
         if value.shape != (n_v,):
@@ -141,10 +146,16 @@ def state_from_initial(params: Scenario, initial: dict[str, Any], key,
                 f"initial[{name!r}] has shape {value.shape}; expected ({n_v},), one per vehicle slot"
             )
     present = arrays["present"].astype(bool)
+    speed = arrays["speed"].astype(jnp.float32)
+    drivers = [jnp.asarray(initial[k], jnp.float32) if k in initial else None
+               for k in DRIVER_FIELDS]
+    if any(d is None for d in drivers):
+        drivers = [speed, jnp.full((n_v,), params.idm_time_wanted, jnp.float32),
+                   jnp.full((n_v,), params.mobil_politeness, jnp.float32)]
     sp = Spawn(arrays["x"].astype(jnp.float32), arrays["y"].astype(jnp.float32),
-               arrays["heading"].astype(jnp.float32), arrays["speed"].astype(jnp.float32),
+               arrays["heading"].astype(jnp.float32), speed,
                arrays["lane"].astype(jnp.int32), present,
-               jnp.sum(present[: params.max_avs]), jnp.sum(present[params.max_avs:]))
+               jnp.sum(present[: params.max_avs]), jnp.sum(present[params.max_avs:]), *drivers)
     return make_state(params, key, initial_traffic(params, sp), speed_index=speed_index)
 
 

@@ -12,7 +12,8 @@ Road layout (chosen so that highway-env's lane-change rules give the scenario's)
 - road ("j", "k"): the ramp straight, and road ("k", "a"): highway-env's ``SineLane``, both
   forbidden; following the road from the sine lane leads onto the merge lane (the closest lane
   of road ("a", "b") at its end).
-- IDM/MOBIL constants and the lane speed limit are set from the Scenario.
+- IDM/MOBIL constants and the lane speed limit are set from the Scenario; drivers of their own
+  (``hdv_drivers``) get their v0, time gap and politeness on the instance.
 - highway-env searches neighbours lane segment by lane segment; the ramp is three segments here,
   so :class:`RampRoad` searches the three together (by x), as the fast backend's single ramp lane
   does. That is the only highway-env method this module changes.
@@ -193,9 +194,15 @@ class ReferenceSim:
                        target_lane_index=lane_index,
                        target_speed=sc.target_speeds[sc.initial_target_speed_index],
                        target_speeds=np.asarray(sc.target_speeds))
-            else:
+            elif sc.hdv_drivers == "identical" or "desired_speed" not in initial:
                 v = HDV(self.road, [x, y], heading=heading, speed=speed,
                         target_lane_index=lane_index)
+            else:  # drivers of their own: highway-env reads these constants from the instance
+                v = HDV(self.road, [x, y], heading=heading, speed=speed,
+                        target_lane_index=lane_index,
+                        target_speed=float(initial["desired_speed"][i]))
+                v.TIME_WANTED = float(initial["time_wanted"][i])
+                v.POLITENESS = float(initial["politeness"][i])
             self.road.vehicles.append(v)
             self.slots[i] = v
         self.t = 0

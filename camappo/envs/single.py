@@ -134,6 +134,7 @@ class ReferenceCore(_Core):
             x=a["x"], y=a["y"], heading=a["heading"], speed=a["speed"], lane=a["lane"],
             target_lane=a["target_lane"], target_speed=np.zeros(n_v, np.float32),
             crashed=a["crashed"], present=a["present"], timer=np.zeros(n_v, np.float32),
+            time_wanted=np.zeros(n_v, np.float32), politeness=np.zeros(n_v, np.float32),
         )
         return merge.EnvState(tr, self.sim.speed_index(), self._attacked, self._spawn_lane,
                               np.int32(self.sim.t), self._fault)

@@ -16,7 +16,7 @@ import numpy as np
 from camappo.algos.actor_critic import policy_fn
 from camappo.experiments import evaluate as ev
 from camappo.render import render_frame
-from camappo.scenario import Scenario, ScenarioError
+from camappo.scenario import Scenario, ScenarioError, traffic_overrides
 from camappo.sim import observation
 
 FORMATS = (".gif", ".mp4")
@@ -71,8 +71,9 @@ def record_episode(net, params, sc: Scenario, key, greedy: bool = False):
 
 
 def render_run(run_dir: str, out: str, scenario: str = "ideal", k: float = 1.0, seed: int = 0,
-               greedy: bool = False, fps: int = 5) -> dict:
-    """Write the GIF (or MP4, with imageio-ffmpeg installed) of one evaluation episode."""
+               greedy: bool = False, fps: int = 5, traffic: str | None = None) -> dict:
+    """Write the GIF (or MP4, with imageio-ffmpeg installed) of one evaluation episode (in the
+    run's traffic, or the mode ``traffic``)."""
     import imageio.v2 as imageio
 
     from camappo.experiments.rundir import load_policy
@@ -91,8 +92,9 @@ def render_run(run_dir: str, out: str, scenario: str = "ideal", k: float = 1.0, 
         raise ScenarioError(f"out={out!r} is invalid: it is a folder; allowed a file path "
                             f"ending in {' or '.join(FORMATS)}")
     ev.eval_scenario(Scenario(), scenario, k)  # bad input fails before the run is loaded
+    modes = traffic_overrides(traffic) if traffic else {}
     net, params, conf = load_policy(run_dir)
-    sc = ev.eval_scenario(ev.scenario_of(conf), scenario, k)
+    sc = ev.eval_scenario(ev.scenario_of(conf).with_overrides(**modes), scenario, k)
     frames, outcome = record_episode(net, params, sc, jax.random.fold_in(ev.eval_key(seed), 99),
                                      greedy)
     os.makedirs(parent, exist_ok=True)

@@ -105,6 +105,9 @@ class Preset:
     config: str = "paper"
     """The named configuration (``camappo.configs``) whose method and run options the
     PPO-family learners train with; MAACKTR takes none. "paper": the paper's method."""
+    traffic: str = "paper"
+    """The traffic mode every trial trains and is evaluated in, and the planner row's
+    (``camappo.scenario.TRAFFIC_NAMES``; ``--traffic``)."""
 
 
 # The attack suite of the robustness presets besides the paper's Gaussian noise: bounded,
@@ -211,9 +214,11 @@ def _rollout_overrides(preset: Preset) -> list[str]:
             if getattr(preset, name)]
 
 
-def trial_scenario(trial: Trial):
-    """The scenario a trial trains in (the default, with the sweep's N)."""
-    return Scenario().with_overrides(obs_vehicles=trial.obs_vehicles)
+def trial_scenario(trial: Trial, preset: Preset | None = None):
+    """The scenario a trial trains in (the default, or the preset's traffic mode, with the
+    sweep's N)."""
+    traffic = preset.traffic if preset is not None else "paper"
+    return Scenario().with_overrides(traffic=traffic, obs_vehicles=trial.obs_vehicles)
 
 
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
@@ -227,10 +232,10 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     t0 = time.perf_counter()
     if not finished and not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
         if trial.algo == "defence":
-            train_defence(trial.seed, run_dir, trial_scenario(trial), progress)
+            train_defence(trial.seed, run_dir, trial_scenario(trial, preset), progress)
         else:
             resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
-            Run(train_config(trial, preset, run_dir), run_dir, trial_scenario(trial),
+            Run(train_config(trial, preset, run_dir), run_dir, trial_scenario(trial, preset),
                 resume=resume, progress=progress).train()
     for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
         for policy in preset.policies:
@@ -506,23 +511,44 @@ def planner_row(out: str, preset: Preset, progress: bool = True) -> None:
         with open(path) as f:
             kept = json.load(f)
         if kept.get("planner") == json.loads(json.dumps(dataclasses.asdict(cfg))) and \
-                kept.get("episodes") == episodes:
+                kept.get("episodes") == episodes and kept.get("traffic", "paper") == preset.traffic:
             return
     if progress:
         print(f"planner row: {cfg.n_plans} plans x {cfg.horizon} decisions, "
               f"{episodes} episodes", flush=True)
-    result = run_planner(Scenario(), cfg, episodes, seed=0, progress=progress)
+    result = run_planner(Scenario().with_overrides(traffic=preset.traffic), cfg, episodes, seed=0,
+                         progress=progress)
+    result["traffic"] = preset.traffic
     atomic_write_text(path, json.dumps(result, indent=2) + "\n")
 
 
 def reproduce(preset_name: str, out: str, executor: str = "local",
               progress: bool = True, cpus_per_trial: int | None = None,
-              jobs: int = 1, eval_ks: tuple[float, ...] | None = None) -> dict[str, Any]:
+              jobs: int = 1, eval_ks: tuple[float, ...] | None = None,
+              traffic: str | None = None) -> dict[str, Any]:
     """Run (or resume) the preset's grid into ``out`` and write its report; ``jobs`` trials at a
     time with the local executor, each pinned to its share of the cores; ``eval_ks`` replaces
-    the preset's evaluation K (preset.json records what ran)."""
+    the preset's evaluation K, ``traffic`` its traffic mode (preset.json records what ran).
+    The ``traffic`` preset is the study of ``camappo.experiments.traffic``."""
+    if preset_name == "traffic":  # not a grid: the committed learners in every traffic mode
+        if traffic is not None or eval_ks is not None or jobs != 1 or executor != "local":
+            raise ScenarioError("preset='traffic' takes only --out: it evaluates every traffic "
+                                "mode at K = 5 itself, one process")
+        from camappo.experiments.traffic import traffic_study
+
+        summary = traffic_study(out, progress=progress)
+        return {"trials": len({r for row in summary["rows"] for r in row["runs"]}),
+                "failures": {}}
     if preset_name not in PRESETS:
-        raise ScenarioError(f"preset={preset_name!r} is invalid: allowed {', '.join(PRESETS)}")
+        raise ScenarioError(f"preset={preset_name!r} is invalid: allowed "
+                            f"{', '.join(list(PRESETS) + ['traffic'])}")
+    if traffic is not None:
+        from camappo.scenario import traffic_overrides
+
+        traffic_overrides(traffic)  # an unknown name fails here
+        preset = dataclasses.replace(PRESETS[preset_name], traffic=traffic)
+    else:
+        preset = PRESETS[preset_name]
     if executor not in EXECUTORS:
         raise ScenarioError(f"executor={executor!r} is invalid: allowed {', '.join(EXECUTORS)}")
     if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
@@ -530,7 +556,6 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
     if jobs > 1 and executor != "local":
         raise ScenarioError(f"jobs={jobs} is invalid with executor={executor!r}: the ray "
                             "executor sizes its trials with cpus_per_trial")
-    preset = PRESETS[preset_name]
     if eval_ks is not None:
         ks = tuple(float(k) for k in eval_ks)
         if not ks or not all(math.isfinite(k) and k >= 0 for k in ks):
@@ -543,7 +568,7 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
         run_dir = os.path.join(out, "trials", trial.name)
         config = train_config(trial, preset, run_dir)  # (raises for an invalid option)
         if os.path.exists(os.path.join(run_dir, "config.json")):
-            require_same_config(run_dir, config, trial_scenario(trial))
+            require_same_config(run_dir, config, trial_scenario(trial, preset))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "preset.json"),
                       json.dumps(dataclasses.asdict(preset), indent=2) + "\n")

@@ -174,7 +174,8 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
                "variant": variant_of(train), "scenario": scenario,
                "attack": evaluation.get("attack", "gaussian"),
                "target": TARGET_OF[scenario], "k": evaluation["k"], "episodes": r["episodes"],
-               "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir))}
+               "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir)),
+               "traffic": config.get("scenario", {}).get("traffic", "paper")}
         for name in FIELDS + ("episode_length",):
             for suffix in ("", "_ci95", "_ci95_lo", "_ci95_hi"):
                 if name + suffix in r:  # rates carry their Wilson bounds

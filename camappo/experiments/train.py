@@ -272,6 +272,19 @@ RUN_OPTIONS = ("select_every", "select_min_speed", "select_score")
 """TrainConfig fields that ``--hp FIELD=VALUE`` (``overrides``) may set beside the learner's."""
 
 
+def config_scenario(config: str | None, items=(), traffic: str | None = None) -> Scenario:
+    """The scenario a named configuration trains in (its traffic mode and Scenario overrides;
+    None: the paper's), then ``--traffic`` and ``--set`` ``items`` on top."""
+    from camappo.configs import config_named
+    from camappo.util import scenario_overrides
+
+    base: dict[str, Any] = {}
+    if config is not None:
+        named = config_named(config)
+        base = scenario_overrides(list(named.scenario), named.traffic)
+    return Scenario().with_overrides(**{**base, **scenario_overrides(items, traffic)})
+
+
 def config_from_args(algo: str, k_target, seed: int = 0, total_env_steps: int | None = None,
                      overrides=(), train_attack: str = PAPER_TRAIN_ATTACK,
                      curriculum=(), victim: str | None = None, population=(),

@@ -30,23 +30,27 @@ def _power(x, exponent: float):
     return x**exponent
 
 
-def desired_gap(sc: Scenario, speed, dv):
-    """IDM desired gap d* = d0 + v T + v dv / (2 sqrt(a b)) (m); dv = v - v_leader, projected."""
+def desired_gap(sc: Scenario, speed, dv, time_wanted=None):
+    """IDM desired gap d* = d0 + v T + v dv / (2 sqrt(a b)) (m); dv = v - v_leader, projected.
+    ``time_wanted``: T (s), per vehicle for drivers of their own; default the Scenario's."""
     ab = sc.idm_comfort_acc * sc.idm_comfort_dec
-    return sc.idm_distance_wanted + speed * sc.idm_time_wanted + speed * dv / (2.0 * math.sqrt(ab))
+    t = sc.idm_time_wanted if time_wanted is None else time_wanted
+    return sc.idm_distance_wanted + speed * t + speed * dv / (2.0 * math.sqrt(ab))
 
 
-def idm_acceleration(sc: Scenario, speed, target_speed, has_front, gap, dv):
+def idm_acceleration(sc: Scenario, speed, target_speed, has_front, gap, dv, time_wanted=None):
     """IDM acceleration (m/s^2), before the +-idm_acc_max clip.
 
     ``target_speed`` is the ego's own target speed, clipped to the lane speed limit (20 m/s by
     default) as highway-env does. Without a leader only the free-road term remains.
+    ``time_wanted`` as in :func:`desired_gap`.
     """
     v0 = jnp.clip(target_speed, 0.0, sc.hdv_speed_limit)
     free = sc.idm_comfort_acc * (
         1.0 - _power(jnp.maximum(speed, 0.0) / jnp.abs(not_zero(v0)), sc.idm_delta)
     )
-    interaction = sc.idm_comfort_acc * (desired_gap(sc, speed, dv) / not_zero(gap)) ** 2
+    interaction = sc.idm_comfort_acc * (
+        desired_gap(sc, speed, dv, time_wanted) / not_zero(gap)) ** 2
     return free - jnp.where(has_front, interaction, 0.0)
 
 

@@ -32,6 +32,8 @@ class Traffic(NamedTuple):
     crashed: jnp.ndarray  # bool
     present: jnp.ndarray  # bool
     timer: jnp.ndarray  # s since the last MOBIL decision (HDVs)
+    time_wanted: jnp.ndarray  # s, IDM's desired time gap of each HDV (Scenario.hdv_drivers)
+    politeness: jnp.ndarray  # MOBIL politeness of each HDV
 
 
 def _side_lane(sc: Scenario, lane, x, y):
@@ -61,6 +63,11 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     ecos, esin = ext(cos_h, 1.0), ext(sin_h, 0.0)
 
     gather = behaviour.gather
+    # Drivers of their own (hdv_drivers): each vehicle's time gap and politeness, as highway-env's
+    # instance constants; a vehicle predicts others' accelerations with its own constants (its
+    # row). Identical drivers keep the scalar constants (and the paper's program).
+    varied = sc.hdv_drivers != "identical"
+    time_wanted = tr.time_wanted if varied else sc.idm_time_wanted
 
     def idm_between(follower, leader):
         """IDM acceleration of entity ``follower`` behind entity ``leader`` (-1: none), [V]."""
@@ -68,7 +75,7 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
         c_f, s_f = gather(ecos, follower), gather(esin, follower)
         gap = gather(ex, leader) - gather(ex, follower)
         dv = v_f - (gather(evx, leader) * c_f + gather(evy, leader) * s_f)
-        acc = behaviour.idm_acceleration(sc, v_f, ts_f, leader >= 0, gap, dv)
+        acc = behaviour.idm_acceleration(sc, v_f, ts_f, leader >= 0, gap, dv, time_wanted)
         is_vehicle = (follower >= 0) & (follower < n_v)  # an obstacle has no acceleration
         return jnp.where(is_vehicle, acc, 0.0)
 
@@ -79,7 +86,8 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
 
     # HDV: abort a lane change if someone else is changing into the same lane just ahead.
     lead_proj = evx[None, :n_v] * cos_h[:, None] + evy[None, :n_v] * sin_h[:, None]
-    dstar = behaviour.desired_gap(sc, tr.speed[:, None], tr.speed[:, None] - lead_proj)
+    dstar = behaviour.desired_gap(sc, tr.speed[:, None], tr.speed[:, None] - lead_proj,
+                                  time_wanted[:, None] if varied else time_wanted)
     d = tr.x[None, :] - tr.x[:, None]
     rival = (
         tr.present[None, :]
@@ -95,7 +103,7 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     # Leaders on the current, the (old) target and the side lane; followers on the side lane
     # (and on the current lane when MOBIL is polite).
     side = _side_lane(sc, lane, tr.x, tr.y)
-    polite = sc.mobil_politeness != 0.0
+    polite = varied or sc.mobil_politeness != 0.0
     rear_lanes = jnp.stack([side, lane] if polite else [side], axis=1)
     nb = behaviour.find_neighbours(
         tr.x, ex, eon_lane, epresent, jnp.stack([lane, target, side], axis=1), rear_lanes
@@ -111,7 +119,7 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     gain = self_pred_a - self_a
     if polite:
         rear_here = nb.rear[:, 1]
-        gain = gain + sc.mobil_politeness * (
+        gain = gain + (tr.politeness if varied else sc.mobil_politeness) * (
             new_rear_pred_a - idm_between(new_rear, new_front)
             + idm_between(rear_here, front_here) - idm_between(rear_here, me)
         )
@@ -154,5 +162,5 @@ def frame(sc: Scenario, tr: Traffic, is_av) -> Traffic:
     )
     crashed = tr.crashed | hit[:n_v]
     return Traffic(x, y, heading, speed, lane, target, tr.target_speed, crashed, tr.present,
-                   timer + sc.dt)
+                   timer + sc.dt, tr.time_wanted, tr.politeness)
 
