@@ -65,6 +65,7 @@ class TrafficMode:
     main_spawn_slots: tuple[float, ...]  # m, x of the slots on each main lane
     ramp_spawn_slots: tuple[float, ...]  # m, x of the slots on the ramp
     about: str
+    mixture_share: float  # of the episodes under "mixture"
 
 
 def _slots(first: float, gap: float, n: int) -> tuple[float, ...]:
@@ -75,17 +76,17 @@ PAPER_MAIN_SLOTS = _slots(10.0, 40.0, 6)  # m: MARL_CAVs' slots
 PAPER_RAMP_SLOTS = _slots(5.0, 40.0, 6)  # m
 TRAFFIC_MODES: dict[str, TrafficMode] = {
     "sparse": TrafficMode((1, 3), PAPER_MAIN_SLOTS, PAPER_RAMP_SLOTS,
-                          "1-3 HDVs on the paper's slots"),
+                          "1-3 HDVs on the paper's slots", 0.1),
     "paper": TrafficMode((4, 6), PAPER_MAIN_SLOTS, PAPER_RAMP_SLOTS,
-                         "the paper's 4-6 HDVs (Table 1, MARL_CAVs' slots)"),
+                         "the paper's 4-6 HDVs (Table 1, MARL_CAVs' slots)", 0.2),
     # 3 HDVs a lane at most beside one AV a main lane and 4 ramp AVs: 7 slots, 32 m apart
     "dense": TrafficMode((7, 9), _slots(10.0, 32.0, 7), _slots(5.0, 32.0, 7),
-                         "7-9 HDVs, 7 slots a lane 32 m apart"),
+                         "7-9 HDVs, 7 slots a lane 32 m apart", 0.3),
     # 4 HDVs a lane: 8 slots, 28 m apart (a 1.1 s headway at the spawn speed)
     "congested": TrafficMode((10, 12), _slots(10.0, 28.0, 8), _slots(5.0, 28.0, 8),
-                             "10-12 HDVs, 8 slots a lane 28 m apart"),
+                             "10-12 HDVs, 8 slots a lane 28 m apart", 0.4),
 }
-TRAFFIC_MIXTURE = "mixture"  # beyond the paper: each episode in one of TRAFFIC_MODES, uniformly
+TRAFFIC_MIXTURE = "mixture"  # beyond the paper: each episode in one of TRAFFIC_MODES, by share
 TRAFFIC_NAMES: tuple[str, ...] = tuple(TRAFFIC_MODES) + (TRAFFIC_MIXTURE,)
 DEFAULT_TRAFFIC = "paper"
 

@@ -59,9 +59,10 @@ def test_each_modes_spawn_puts_every_vehicle_on_its_lane_without_overlap(mode):
 def test_the_densest_mode_has_at_least_ten_hdvs_and_the_mixture_draws_every_mode():
     assert TRAFFIC_MODES["congested"].hdv_count == (10, 12)
     sp = _spawns(Scenario().with_overrides(traffic="mixture"), n=400)
-    bands = [sum(m.hdv_count[0] <= n <= m.hdv_count[1] for n in sp.n_hdvs)
-             for m in TRAFFIC_MODES.values()]
-    assert all(abs(c / 400 - 0.25) < 0.07 for c in bands), bands  # one mode in four
+    for m in TRAFFIC_MODES.values():  # each mode's episodes in its share
+        share = np.mean([m.hdv_count[0] <= n <= m.hdv_count[1] for n in sp.n_hdvs])
+        assert abs(share - m.mixture_share) < 0.05, (m, share)
+    assert sum(m.mixture_share for m in TRAFFIC_MODES.values()) == pytest.approx(1.0)
 
 
 def _fingerprint(sc: Scenario) -> str:

@@ -67,7 +67,7 @@ class Layout(NamedTuple):
 
 def layout(key, sc: Scenario) -> Layout:
     """The slots and HDV count range of this episode: the Scenario's, or under "mixture" those
-    of a mode drawn uniformly from ``key``."""
+    of a mode drawn from ``key`` by the modes' ``mixture_share``."""
     if sc.traffic != TRAFFIC_MIXTURE:
         n_main, n_ramp = len(sc.main_spawn_slots), len(sc.ramp_spawn_slots)
         return Layout(sc.hdv_count[0], sc.hdv_count[1], jnp.asarray(sc.main_spawn_slots,
@@ -79,7 +79,9 @@ def layout(key, sc: Scenario) -> Layout:
     def table(rows):
         return jnp.asarray([r + (r[-1],) * (width - len(r)) for r in rows], jnp.float32)
 
-    m = jax.random.randint(key, (), 0, len(modes))
+    edges = jnp.cumsum(jnp.asarray([x.mixture_share for x in modes], jnp.float32))
+    m = jnp.minimum(jnp.sum(jax.random.uniform(key, (), maxval=edges[-1]) >= edges),
+                    len(modes) - 1)
     pick = lambda values: jnp.asarray(values)[m]  # noqa: E731
     return Layout(pick([x.hdv_count[0] for x in modes]), pick([x.hdv_count[1] for x in modes]),
                   table([x.main_spawn_slots for x in modes])[m],
