@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: run test test-all bench results curriculum paper robustness defence clean
+.PHONY: run test test-all bench results curriculum paper robustness defence traffic clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -108,6 +108,19 @@ defence: $(VENV)/.installed
 	     results/robustness/trials/$$n/; \
 	  for a in $$d/adversary/*/; do m=results/robustness/trials/$$n/adversary/$$(basename $$a); \
 	    mkdir -p $$m; cp $$a/config.json $$a/policy.msgpack $$m/; done; done
+
+# What results/traffic holds: the learners of results/ in every traffic mode with identical and
+# mixed drivers, the planner row per condition, and the traffic-mixture learner (3 seeds,
+# trained here; resumable). Copy results/traffic/ into runs/traffic/ first to reuse its
+# policies and evaluations.
+traffic: $(VENV)/.installed
+	$(BIN)/camappo reproduce --preset traffic --out runs/traffic
+	mkdir -p results/traffic
+	cp -r runs/traffic/summary.json runs/traffic/summary.md runs/traffic/evals \
+	   runs/traffic/planner results/traffic/
+	for d in runs/traffic/trials/*/; do n=$$(basename $$d); mkdir -p results/traffic/trials/$$n; \
+	  cp $$d/config.json $$d/policy.msgpack $$d/metrics.jsonl $$d/selection.json \
+	     results/traffic/trials/$$n/; done
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .jax_cache

@@ -460,7 +460,8 @@ def _reproduce(args) -> int:
                        cpus_per_trial=getattr(args, "cpus_per_trial", None),
                        jobs=getattr(args, "jobs", 1), eval_ks=getattr(args, "eval_k", None),
                        traffic=getattr(args, "traffic", None))
-    print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/REPORT.md")
+    report = "summary.md" if args.preset == "traffic" else "REPORT.md"
+    print(f"{result['trials']} trials, {len(result['failures'])} failed; report in {out}/{report}")
     return 1 if result["failures"] else 0
 
 

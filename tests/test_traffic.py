@@ -238,3 +238,27 @@ def test_the_traffic_study_trains_the_mixture_evaluates_every_condition_and_resu
     monkeypatch.setattr(evaluate, "evaluate_run", lambda *a, **k: pytest.fail("re-evaluated"))
     again = tf.traffic_study(str(tmp_path), preset, progress=False)
     assert again["rows"] == out["rows"]
+
+
+def test_a_reproduction_trains_and_plans_in_its_traffic_mode(tmp_path):
+    import dataclasses
+
+    from camappo.experiments import reproduce as rp
+
+    preset = dataclasses.replace(rp.PRESETS["quick"], traffic="dense")
+    sc = rp.trial_scenario(rp.grid(preset)[0], preset)
+    assert sc.traffic == "dense" and sc.hdv_count == (7, 9) and len(sc.main_spawn_slots) == 7
+    assert rp.trial_scenario(rp.grid(preset)[0]) == Scenario()  # no preset: the paper's
+    with pytest.raises(ScenarioError, match="traffic='jam' is invalid"):
+        rp.reproduce("quick", str(tmp_path / "q"), traffic="jam")
+    with pytest.raises(ScenarioError, match="preset='traffic' takes only --out"):
+        rp.reproduce("traffic", str(tmp_path / "t"), traffic="dense")
+    assert not (tmp_path / "q").exists()  # refused before any work
+
+
+def test_runs_of_the_same_name_in_two_grids_keep_their_own_evaluations():
+    from camappo.experiments.traffic import eval_file
+
+    a = eval_file("out", "results/trials/mappo_s0", "dense", "mixed", "sample")
+    b = eval_file("out", "results/paper/trials/mappo_s0", "dense", "mixed", "sample")
+    assert a != b and a.endswith("dense+mixed_sample.json")

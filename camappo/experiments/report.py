@@ -548,7 +548,9 @@ def report(out: str, progress: bool = True) -> str:
         lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, evaluated at K = "
                   f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
                   f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "
-                  f"disjoint from training's), " + budget, ""]
+                  f"disjoint from training's), " + budget
+                  + ("" if preset.get("traffic", "paper") == "paper" else
+                     f" Traffic: `{preset['traffic']}` (trained and evaluated in it)."), ""]
     lines += [CELLS + (" The planner row (`camappo plan`, one evaluation stream, Wilson "
                        "intervals) is the ceiling: it acts on the true state, so the attacks do "
                        "not reach it." if os.path.exists(os.path.join(out, "mpc.json")) else ""),

@@ -167,15 +167,19 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
         # move its curriculum (K0 = K_target) from its identical Ad-MAPPO twin: not trained
         timing.update(train_wall_s=None, train_steps_per_s=None, same_as=config["same_as"])
     rows = []
+    traffic = config.get("scenario", {}).get("traffic", "paper")
+    # runs trained in another traffic are another learner: never averaged with the paper's
+    variant = ", ".join(v for v in (variant_of(train),
+                                    "" if traffic == "paper" else f"traffic={traffic}") if v)
     for scenario, r in evaluation["results"].items():
         row = {"algo": train["algo"], "k_target": train["k_target"], "seed": train["seed"],
                "train_attack": (train.get("train_attack", PAPER_TRAIN_ATTACK)
                                 if train["k_target"] is not None else None),
-               "variant": variant_of(train), "scenario": scenario,
+               "variant": variant, "scenario": scenario,
                "attack": evaluation.get("attack", "gaussian"),
                "target": TARGET_OF[scenario], "k": evaluation["k"], "episodes": r["episodes"],
                "policy": evaluation["policy"], "run": os.path.basename(os.path.normpath(run_dir)),
-               "traffic": config.get("scenario", {}).get("traffic", "paper")}
+               "traffic": traffic}
         for name in FIELDS + ("episode_length",):
             for suffix in ("", "_ci95", "_ci95_lo", "_ci95_hi"):
                 if name + suffix in r:  # rates carry their Wilson bounds
@@ -245,7 +249,8 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             g = sorted(g, key=lambda r: r["seed"])
             cell_row = {"algo": algo, "k_target": kt, "train_attack": atk, "variant": var, "k": k,
                         "scenario": sc, "attack": attack, "target": TARGET_OF[sc],
-                        "policy": policy, "seeds": [r["seed"] for r in g],
+                        "policy": policy, "traffic": g[0].get("traffic", "paper"),
+                        "seeds": [r["seed"] for r in g],
                         "episodes_per_seed": sorted({r["episodes"] for r in g}),
                         "per_seed": {}}
             for name in FIELDS + ("episode_length",):

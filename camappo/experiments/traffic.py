@@ -62,6 +62,7 @@ LEARNERS = (
             _seeds("results/trials/ca-mappo_k5_vs-either-straight_s{}"), greedy=True),
     Learner("CA-MAPPO (vs the first straight)", _seeds("results/trials/ca-mappo_k5_s{}")),
     Learner("MAPPO (paper grid)", _seeds("results/paper/trials/mappo_s{}")),
+    Learner("Ad-MAPPO (K_target 5, paper grid)", _seeds("results/paper/trials/ad-mappo_k5_s{}")),
     Learner("CA-MAPPO (`paper`)", _seeds("results/paper/trials/ca-mappo_k5_s{}")),
     Learner("defence", _seeds("results/robustness/trials/defence_s{}"), greedy=True),
     Learner(f"CA-MAPPO (`{MIXTURE}`)", _seeds("traffic-mixture_s{}"), greedy=True,
@@ -71,15 +72,22 @@ LEARNERS = (
 
 @dataclasses.dataclass(frozen=True)
 class TrafficPreset:
+    """What the study evaluates and trains (the defaults are ``results/traffic``'s)."""
+
     episodes: int = 1000
     """Evaluation episodes per run, condition, scenario and action choice."""
     planner_episodes: int = 200
     """Episodes of each condition's planner row."""
     mpc_plans: int = 64
+    """Plans per decision of the planner rows (the other presets' 64 x 8)."""
     mpc_horizon: int = 8
+    """Decisions per plan."""
     learners: tuple[Learner, ...] = LEARNERS
+    """The learners evaluated (and the mixture, trained)."""
     modes: tuple[str, ...] = tuple(TRAFFIC_MODES)
+    """Traffic modes of the conditions."""
     drivers: tuple[str, ...] = DRIVERS
+    """Driver populations of the conditions (each with every mode)."""
     train_steps: int | None = None
     """The mixture's training budget (None: the configuration's)."""
     train_overrides: tuple[str, ...] = ()
@@ -115,13 +123,19 @@ def _run_dir(out: str, learner: Learner, run: str) -> str:
     return os.path.join(out, "trials", run) if learner.trained else run
 
 
+def eval_file(out: str, run: str, mode: str, drivers: str, policy: str) -> str:
+    """Where one run's evaluation in one condition is kept: the run's whole path names its
+    folder (the paper grid's mappo_s0 is not results/'s)."""
+    return os.path.join(out, "evals", os.path.normpath(run).replace(os.sep, "__"),
+                        f"{condition_name(mode, drivers)}_{policy}.json")
+
+
 def evaluate_condition(out: str, learner: Learner, run: str, mode: str, drivers: str,
                        policy: str, episodes: int) -> dict[str, Any]:
     """One run's evaluation in one condition (cached in OUT/evals)."""
     from camappo.experiments.evaluate import evaluate_run
 
-    path = os.path.join(out, "evals", os.path.basename(run),
-                        f"{condition_name(mode, drivers)}_{policy}.json")
+    path = eval_file(out, run, mode, drivers, policy)
     if os.path.exists(path):
         with open(path) as f:
             kept = json.load(f)
@@ -165,7 +179,8 @@ def _train_times(out: str, learner: Learner) -> list[float | None]:
 def summarize(out: str, preset: TrafficPreset, evals: list[dict[str, Any]],
               planners: list[dict[str, Any]]) -> dict[str, Any]:
     """summary.json's content: a row per learner, condition, scenario and action choice (mean
-    over seeds, t interval across them) and a planner row per condition."""
+    over seeds, t interval across them), a planner row per condition, and the training time
+    of each seed of the learners trained here."""
     rows = []
     by_key: dict[tuple, list[dict[str, Any]]] = {}
     for e in evals:
@@ -188,7 +203,8 @@ def summarize(out: str, preset: TrafficPreset, evals: list[dict[str, Any]],
                      **{k: p[k] for k in p if k.startswith(("success_rate", "avg_speed",
                                                             "collision_rate"))}}
                     for p in planners]
-    times = {learner.label: _train_times(out, learner) for learner in preset.learners}
+    times = {learner.label: _train_times(out, learner) for learner in preset.learners
+             if learner.trained}  # the committed learners' times are in their own reports
     return {"k": K, "attack": "gaussian", "conditions": [
         {"traffic": m, "drivers": d, "hdv_count": list(TRAFFIC_MODES[m].hdv_count)}
         for d in preset.drivers for m in preset.modes],
@@ -223,7 +239,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                  f"{c['traffic']} {c['hdv_count'][0]}-{c['hdv_count'][1]}"
                  for c in summary["conditions"] if c["drivers"] == "identical") + ".", ""]
     lines += markdown_table(head, body)
-    lines += ["", "Training wall time per seed [s]: " + "; ".join(
+    lines += ["", "Training wall time per seed of the learners trained here [s]: " + "; ".join(
         f"{k}: {', '.join('—' if t is None else f'{t:.0f}' for t in v)}"
         for k, v in summary["train_wall_s"].items())]
     return "\n".join(lines) + "\n"
