@@ -348,7 +348,7 @@ def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
                             config="recommended")
     assert (mine.ppo.update_epochs, mine.select_every, mine.ppo.lane_features) == (3, 5, True)
     with pytest.raises(ScenarioError, match="config='fast' is invalid: allowed recommended, "
-                                            "paper, defence"):
+                                            "traffic-mixture, paper, defence"):
         config_from_args("mappo", None, config="fast")
     with pytest.raises(ScenarioError, match="invalid for algo='maacktr'"):
         config_from_args("maacktr", None, config="recommended")
@@ -366,8 +366,17 @@ def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
     assert cli.main(["train", "--config", "defence", "--algo", "mappo", "--out", "x"]) == 2
     assert "--algo is invalid with --config defence" in capsys.readouterr().err
     assert cli.main(["train", "--out", "x"]) == 2
-    assert "pass --config NAME (recommended, paper, defence) or --algo" in \
+    assert "pass --config NAME (recommended, traffic-mixture, paper, defence) or --algo" in \
         capsys.readouterr().err
+    # a configuration's traffic and scenario options, under --traffic and --set
+    from camappo.experiments.train import config_scenario
+
+    mix = config_scenario("traffic-mixture")
+    assert (mix.traffic, mix.hdv_drivers, mix.hdv_count) == ("mixture", "mixed", (1, 12))
+    assert config_scenario("traffic-mixture", ["hdv_drivers=identical"]).hdv_drivers == \
+        "identical"
+    assert config_scenario("recommended", traffic="dense").hdv_count == (7, 9)
+    assert config_scenario(None) == config_scenario("paper")
 
 
 def test_config_json_records_the_curriculum_in_force():
