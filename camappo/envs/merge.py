@@ -120,6 +120,11 @@ def vehicles_to_initial(params: Scenario, avs, hdvs=()) -> dict[str, np.ndarray]
     return init
 
 
+INITIAL_FIELDS = ("x", "y", "heading", "speed", "lane", "present")
+DRIVER_FIELDS = ("desired_speed", "time_wanted", "politeness")
+"""Optional in an initial-condition dict: absent, the drivers are identical (the paper's)."""
+
+
 def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
     """A spawn drawn by the shared rule, as NumPy arrays over the vehicle slots (AVs first):
     ``x, y, heading, speed, lane, present`` and the drivers' ``desired_speed, time_wanted,
@@ -127,10 +132,6 @@ def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
     sp = jax.device_get(spawn(key, params))
     return {name: np.array(getattr(sp, name)) for name in INITIAL_FIELDS + DRIVER_FIELDS}
 
-
-INITIAL_FIELDS = ("x", "y", "heading", "speed", "lane", "present")
-DRIVER_FIELDS = ("desired_speed", "time_wanted", "politeness")
-"""Optional in an initial-condition dict: absent, the drivers are identical (the paper's)."""
 
 
 def state_from_initial(params: Scenario, initial: dict[str, Any], key,
@@ -147,9 +148,9 @@ def state_from_initial(params: Scenario, initial: dict[str, Any], key,
             )
     present = arrays["present"].astype(bool)
     speed = arrays["speed"].astype(jnp.float32)
-    drivers = [jnp.asarray(initial[k], jnp.float32) if k in initial else None
-               for k in DRIVER_FIELDS]
-    if any(d is None for d in drivers):
+    if all(k in initial for k in DRIVER_FIELDS):
+        drivers = [jnp.asarray(initial[k], jnp.float32) for k in DRIVER_FIELDS]
+    else:
         drivers = [speed, jnp.full((n_v,), params.idm_time_wanted, jnp.float32),
                    jnp.full((n_v,), params.mobil_politeness, jnp.float32)]
     sp = Spawn(arrays["x"].astype(jnp.float32), arrays["y"].astype(jnp.float32),

@@ -175,6 +175,8 @@ class ReferenceSim:
 
     # -- state --------------------------------------------------------------------------
     def reset(self, initial: dict[str, np.ndarray]) -> None:
+        from camappo.envs.merge import DRIVER_FIELDS
+
         sc = self.params
         _, HDV, AV, _ = _classes(sc)
         self.road = build_road(sc)
@@ -194,7 +196,7 @@ class ReferenceSim:
                        target_lane_index=lane_index,
                        target_speed=sc.target_speeds[sc.initial_target_speed_index],
                        target_speeds=np.asarray(sc.target_speeds))
-            elif sc.hdv_drivers == "identical" or "desired_speed" not in initial:
+            elif sc.hdv_drivers == "identical" or not all(k in initial for k in DRIVER_FIELDS):
                 v = HDV(self.road, [x, y], heading=heading, speed=speed,
                         target_lane_index=lane_index)
             else:  # drivers of their own: highway-env reads these constants from the instance

@@ -20,10 +20,10 @@ from camappo import stats
 from camappo.algos import mpc
 from camappo.experiments import evaluate as ev
 from camappo.scenario import Scenario, ScenarioError
+from camappo.util import markdown_table
 
 # The attack kinds whose rows show the clean observation's vehicles (mpc.belief)
 NOISE_KINDS = ("gaussian", "uniform", "correlated", "bias")
-from camappo.util import markdown_table
 
 
 def run_planner(params: Scenario, cfg: mpc.MPCConfig, episodes: int, seed: int = 0,
