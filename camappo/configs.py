@@ -10,7 +10,8 @@ the command line lists them without importing JAX programs).
 - ``paper``: the paper's method, CA-MAPPO (Algorithm 1, K_target 5, trained against the attack
   on the first-straight AV) with this project's defaults; the learners of ``results/paper``.
 - ``traffic-mixture``: the recommended configuration trained in every traffic mode (each
-  episode's drawn) with mixed drivers: the learner of ``results/traffic`` that generalises.
+  episode's drawn) with mixed drivers, its checkpoints scored by their mean success over the
+  modes and action choices: the learner of ``results/traffic`` that generalises.
 - ``defence``: the policy that holds against adaptive attacks: Ad-MAPPO with 4 frames of memory
   trained under the paper's noise on every AV or none, then hardened in seven ATLA rounds
   (``DEFENCE``), the later ones against a population of the earlier rounds' learned
@@ -108,7 +109,7 @@ CONFIGS: dict[str, Config] = {
     # The recommended learner trained on every traffic mode (one per episode) with mixed drivers
     "traffic-mixture": Config(
         "ca-mappo", 5.0, "either-straight", 3_800_000, _RECOMMENDED_OPTIONS,
-        run=("select_every=20", "select_min_speed=22", "select_score=worst"),
+        run=("select_every=20", "select_min_speed=22", "select_score=mean"),
         about="the recommended CA-MAPPO trained on a mixture of traffic modes and drivers",
         scenario=("hdv_drivers=mixed",), traffic="mixture"),
     "paper": Config("ca-mappo", 5.0, "first-straight", 3_200_000,

@@ -343,6 +343,9 @@ def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
         (4, True, True, 2, (64, 64), 0.001, 2000, 12, 16, -0.01, 0.6)
     # the run's options land on the run, not on the learner
     assert (rec.select_every, rec.select_min_speed, rec.select_score) == (20, 22, "worst")
+    # the mixture's: the mean over its modes' rates (the worst of eight is mostly the noise of
+    # the hardest mode's)
+    assert config_from_args("ca-mappo", 5.0, config="traffic-mixture").select_score == "mean"
     assert config_from_args("ca-mappo", 5.0, config="paper") == config_from_args("ca-mappo", 5.0)
     mine = config_from_args("mappo", None, overrides=["update_epochs=3", "select_every=5"],
                             config="recommended")
@@ -531,3 +534,42 @@ def test_selection_ranks_by_the_speed_floor_first_then_by_the_success_score():
     assert selection_rank(even, 22.0, "worst") > selection_rank(lopsided, 22.0, "worst")
 
 
+
+
+def test_a_mixture_run_validates_in_each_traffic_mode_apart(tmp_path, monkeypatch):
+    from camappo.experiments import train
+    from camappo.scenario import TRAFFIC_MODES, Scenario
+
+    monkeypatch.setattr(train, "SELECT_EPISODES", 4)
+    c = cfg(algo="ca-mappo", k_target=5.0, ppo=TINY, select_every=2, select_score="worst")
+    mixture = Scenario().with_overrides(traffic="mixture", hdv_drivers="mixed")
+    run = Run(c, str(tmp_path / "mix"), scenario=mixture, progress=False)
+    scenarios, episodes = run._validation_scenarios(3.0)
+    # each mode with its own HDV count, drivers and the training attack at K; half the episodes
+    assert [s.traffic for s in scenarios] == list(TRAFFIC_MODES) and episodes == 2
+    assert [s.hdv_count for s in scenarios] == [m.hdv_count for m in TRAFFIC_MODES.values()]
+    assert {(s.hdv_drivers, s.attack_k) for s in scenarios} == {("mixed", 3.0)}
+    # a stand-in evaluator: success = the HDVs of the mode's densest episode / 100, speed = 20
+    # sampled, 10 greedy, so each rate says which mode and action choice played it
+    played = []
+
+    def evaluator_of(net, n, horizon):
+        def evaluate(key, inputs, sc):
+            played.append((n, sc.traffic, bool(inputs["greedy"])))
+            return {"success": np.full(n, sc.hdv_count[1] / 100),
+                    "avg_speed": np.full(n, 10.0 if inputs["greedy"] else 20.0)}
+        return evaluate
+
+    monkeypatch.setattr(train, "run_evaluator", evaluator_of)
+    v = run._validate(None, 3.0)
+    hdvs = [m.hdv_count[1] / 100 for m in TRAFFIC_MODES.values()]
+    assert v == {"success": hdvs + hdvs, "avg_speed": [20.0] * 4 + [10.0] * 4}
+    assert played == [(2, m, g) for g in (False, True) for m in TRAFFIC_MODES]
+    # greedy in sparse traffic (the 5th rate) failing sinks a checkpoint under "worst", however
+    # well it does elsewhere
+    weak_sparse = {"success": [1.0] * 4 + [0.8, 1.0, 1.0, 1.0], "avg_speed": [20.0] * 8}
+    even = {"success": [0.9] * 8, "avg_speed": [20.0] * 8}
+    assert train.selection_rank(weak_sparse, 0.0, "worst") < train.selection_rank(even, 0.0, "worst")
+    # a run in one mode validates there only, on all the episodes
+    one = Run(c, str(tmp_path / "one"), progress=False)
+    assert one._validation_scenarios(3.0) == ([train._training_scenario(c, Scenario(), 3.0)], 4)

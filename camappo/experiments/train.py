@@ -42,8 +42,8 @@ from camappo.experiments.rundir import (
 )
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS,
-    ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAIN_ATTACK_TARGETS, Scenario, ScenarioError,
-    require_ints,
+    ATTACK_NONE, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TRAFFIC_MIXTURE, TRAFFIC_MODES,
+    TRAIN_ATTACK_TARGETS, Scenario, ScenarioError, require_ints,
 )
 from camappo.util import atomic_write_bytes, atomic_write_text
 
@@ -53,8 +53,9 @@ NOISELESS = ("mappo", "maacktr")  # trained in the ideal environment
 TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGETS}
 
 
-# Checkpoint selection (TrainConfig.select_every): validation episodes per action choice, and
-# the share of the updates after which the validations start.
+# Checkpoint selection (TrainConfig.select_every): validation episodes per action choice (a
+# run in the traffic mixture: this many in each of its modes, halved: the same cost within two
+# times), and the share of the updates after which the validations start.
 SELECT_EPISODES, SELECT_FROM = 256, 0.5
 # TrainConfig.select_score: how a validation's two success rates (sampled, greedy) make its score
 SELECT_SCORES = {"mean": np.mean, "worst": np.min}
@@ -123,7 +124,8 @@ class TrainConfig:
     """Checkpoint selection, a run option (0 = off: the run keeps its last policy, as in the
     paper): from half of the updates on, every ``select_every`` updates and after the last one
     the policy plays 256 validation episodes with sampled and again with greedy actions in the
-    scenario it trains in at that moment, and ``policy.msgpack`` is the policy of the best
+    scenario it trains in at that moment (a run in the traffic mixture: 128 in each of its
+    modes, so that a rare mode counts as much as a common one), and ``policy.msgpack`` is the policy of the best
     validation (``select_min_speed``, then ``select_score``; a tie keeps the later). The
     validation episodes are the same at every validation, so that policies are compared on the
     same traffic, and their keys come from the training stream, never the evaluation's. The
@@ -136,9 +138,9 @@ class TrainConfig:
     most successful of all only when none does. Success and speed trade against each other
     late in training; the floor says which speed a user asks for."""
     select_score: str = "mean"
-    """How a validation's two success rates (sampled, greedy) make its score: ``mean`` (their
-    mean) or ``worst`` (the lower of the two: the kept policy must be safe whichever way its
-    actions are chosen)."""
+    """How a validation's success rates (sampled and greedy; in each mode of the traffic
+    mixture) make its score: ``mean`` (their mean) or ``worst`` (the lowest: the kept policy
+    must be safe whichever way its actions are chosen, in whichever traffic)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -504,16 +506,27 @@ class Run:
         """Success rates and mean speeds (m/s), [sampled, greedy], of ``params`` on the run's
         validation episodes: the same keys at every validation (from the training stream, apart
         from the curriculum tests' and the evaluation's), in the scenario the run trains in at
-        K. Selection scores the success rates; the speeds are logged beside them."""
-        evaluator = run_evaluator(self.net, SELECT_EPISODES, self.scenario.horizon)
-        sc = _training_scenario(self.cfg, self.scenario, k)
+        K. A run in the traffic mixture validates in each of its modes apart: [sampled in each
+        mode (``TRAFFIC_MODES``' order), then greedy in each]. Selection scores the success
+        rates; the speeds are logged beside them."""
+        scenarios, episodes = self._validation_scenarios(k)
+        evaluator = run_evaluator(self.net, episodes, self.scenario.horizon)
         key = jax.random.fold_in(ev.train_key(self.cfg.seed), 2_000_000)
         out = {"success": [], "avg_speed": []}
         for policy in ("sample", "greedy"):
-            episodes = jax.device_get(evaluator(key, evaluator_input(params, policy), sc))
-            for name in out:
-                out[name].append(float(np.mean(episodes[name])))
+            for one in scenarios:
+                played = jax.device_get(evaluator(key, evaluator_input(params, policy), one))
+                for name in out:
+                    out[name].append(float(np.mean(played[name])))
         return out
+
+    def _validation_scenarios(self, k: float) -> tuple[list[Scenario], int]:
+        """The scenarios of a validation at K and its episodes in each."""
+        sc = _training_scenario(self.cfg, self.scenario, k)
+        if sc.traffic != TRAFFIC_MIXTURE:
+            return [sc], SELECT_EPISODES
+        # each mode apart: under the mixture's shares a rare mode would weigh little
+        return [sc.with_overrides(traffic=m) for m in TRAFFIC_MODES], SELECT_EPISODES // 2
 
     def _selects_at(self, done: int) -> bool:
         # the last policy always competes, whatever the spacing
@@ -592,7 +605,7 @@ class Run:
                 final = self.best["params"]
             atomic_write_text(os.path.join(self.out, "selection.json"), json.dumps(
                 {"update": self.best["update"], "score": self.best["score"],
-                 "last_update": total, "episodes": SELECT_EPISODES,
+                 "last_update": total, "episodes": self._validation_scenarios(0.0)[1],
                  "min_speed": cfg.select_min_speed, "reaches_min_speed": self.best["fast"],
                  "score_of": cfg.select_score},
                 indent=1) + "\n")
@@ -604,9 +617,9 @@ class Run:
 def selection_rank(validation: dict[str, list[float]], min_speed: float,
                    score: str = "mean") -> tuple[bool, float]:
     """How checkpoint selection ranks a validation (``Run._validate``'s rates and speeds,
-    [sampled, greedy]): first whether its mean speed reaches ``min_speed`` (m/s,
-    TrainConfig.select_min_speed), then its success score (TrainConfig.select_score: the mean
-    of the two rates, or the worst); the larger pair wins."""
+    [sampled, greedy], each per mode under the traffic mixture): first whether its mean speed
+    reaches ``min_speed`` (m/s, TrainConfig.select_min_speed), then its success score
+    (TrainConfig.select_score: the mean of the rates, or the worst); the larger pair wins."""
     return (float(np.mean(validation["avg_speed"])) >= min_speed,
             float(SELECT_SCORES[score](validation["success"])))
 
