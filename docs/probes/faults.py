@@ -45,7 +45,8 @@ def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False) 
             base = evaluate_run(dst, 5.0, 1000, policy, scenarios=("ideal",) + SCENARIOS,
                                 overrides=overrides)
             row = {"run": run, "policy": policy, "v2v_fusion": fusion,
-                   "gaussian": {s: base["results"][s]["success_rate"] for s in base["results"]}}
+                   "gaussian": {s: base["results"][s]["success_rate"] for s in base["results"]},
+                   "ideal_speed": base["results"]["ideal"]["avg_speed"]}
             for kind in PERSISTENT_ATTACKS:
                 res = evaluate_run(dst, 5.0, 1000, policy, attack=kind, scenarios=SCENARIOS,
                                    overrides=overrides)
@@ -70,6 +71,8 @@ def write_summary(out: str, rows: list[dict]) -> None:
             for s in group[0][kind]:
                 v = np.array([g[kind][s] for g in group])
                 cell[f"{kind}/{s}"] = stats.fmt_across(v)
+        if all("ideal_speed" in g for g in group):  # m/s, noise-free
+            cell["ideal_speed"] = stats.fmt_across(np.array([g["ideal_speed"] for g in group]))
         means.append(cell)
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "summary.json"), "w") as f:
