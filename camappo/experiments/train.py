@@ -54,10 +54,10 @@ TRAIN_ATTACKS = {name: ATTACK_TARGETS.index(name) for name in TRAIN_ATTACK_TARGE
 
 
 # Checkpoint selection (TrainConfig.select_every): validation episodes per action choice (a
-# run in the traffic mixture: this many in each of its modes, halved: the same cost within two
-# times), and the share of the updates after which the validations start.
+# run in the traffic mixture: half as many in each of its modes), and the share of the updates
+# after which the validations start.
 SELECT_EPISODES, SELECT_FROM = 256, 0.5
-# TrainConfig.select_score: how a validation's two success rates (sampled, greedy) make its score
+# TrainConfig.select_score: how a validation's success rates make its score
 SELECT_SCORES = {"mean": np.mean, "worst": np.min}
 
 
@@ -125,12 +125,12 @@ class TrainConfig:
     paper): from half of the updates on, every ``select_every`` updates and after the last one
     the policy plays 256 validation episodes with sampled and again with greedy actions in the
     scenario it trains in at that moment (a run in the traffic mixture: 128 in each of its
-    modes, so that a rare mode counts as much as a common one), and ``policy.msgpack`` is the policy of the best
-    validation (``select_min_speed``, then ``select_score``; a tie keeps the later). The
-    validation episodes are the same at every validation, so that policies are compared on the
-    same traffic, and their keys come from the training stream, never the evaluation's. The
-    last policy is kept beside it (``policy_last.msgpack``); the validations run inside the
-    run's time. The PPO family only."""
+    modes, so that a rare mode counts as much as a common one), and ``policy.msgpack`` is the
+    policy of the best validation (``select_min_speed``, then ``select_score``; a tie keeps
+    the later). The validation episodes are the same at every validation, so that policies are
+    compared on the same traffic, and their keys come from the training stream, never the
+    evaluation's. The last policy is kept beside it (``policy_last.msgpack``); the validations
+    run inside the run's time. The PPO family only."""
     select_min_speed: float = 0.0
     """Speed floor of checkpoint selection, m/s (0 = none): a validation whose mean speed (of
     its sampled and greedy episodes) is below it ranks after every one that reaches it, so the
