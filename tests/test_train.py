@@ -534,8 +534,6 @@ def test_selection_ranks_by_the_speed_floor_first_then_by_the_success_score():
     assert selection_rank(even, 22.0, "worst") > selection_rank(lopsided, 22.0, "worst")
 
 
-
-
 def test_a_mixture_run_validates_in_each_traffic_mode_apart(tmp_path, monkeypatch):
     from camappo.experiments import train
     from camappo.scenario import TRAFFIC_MODES, Scenario
@@ -565,11 +563,10 @@ def test_a_mixture_run_validates_in_each_traffic_mode_apart(tmp_path, monkeypatc
     hdvs = [m.hdv_count[1] / 100 for m in TRAFFIC_MODES.values()]
     assert v == {"success": hdvs + hdvs, "avg_speed": [20.0] * 4 + [10.0] * 4}
     assert played == [(2, m, g) for g in (False, True) for m in TRAFFIC_MODES]
-    # greedy in sparse traffic (the 5th rate) failing sinks a checkpoint under "worst", however
-    # well it does elsewhere
-    weak_sparse = {"success": [1.0] * 4 + [0.8, 1.0, 1.0, 1.0], "avg_speed": [20.0] * 8}
-    even = {"success": [0.9] * 8, "avg_speed": [20.0] * 8}
-    assert train.selection_rank(weak_sparse, 0.0, "worst") < train.selection_rank(even, 0.0, "worst")
+    # the mixture configuration's mean weighs each mode alike: greedy in sparse traffic (the
+    # 5th rate) at 0.6 costs 0.4 / 8, not its 0.1 share of the mixture's episodes
+    weak_sparse = {"success": [1.0] * 4 + [0.6, 1.0, 1.0, 1.0], "avg_speed": [20.0] * 8}
+    assert train.selection_rank(weak_sparse, 0.0, "mean") == (True, pytest.approx(0.95))
     # a run in one mode validates there only, on all the episodes
     one = Run(c, str(tmp_path / "one"), progress=False)
     assert one._validation_scenarios(3.0) == ([train._training_scenario(c, Scenario(), 3.0)], 4)

@@ -133,7 +133,6 @@ def initial_conditions(key, params: Scenario) -> dict[str, np.ndarray]:
     return {name: np.array(getattr(sp, name)) for name in INITIAL_FIELDS + DRIVER_FIELDS}
 
 
-
 def state_from_initial(params: Scenario, initial: dict[str, Any], key,
                        speed_index=None) -> EnvState:
     """The fast backend's EnvState for an initial-condition dict (see initial_conditions)."""
