@@ -134,6 +134,9 @@ def traffic_overrides(name: str) -> dict[str, Any]:
 
 # Observation features (Section 3.2).
 FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy")
+# the columns ``v2v_check`` appends (observation.check): a teammate observes the row's vehicle,
+# and this AV's estimate of it minus the teammates' mean, normalised like x, y, vx, vy
+CHECK_FEATURES: tuple[str, ...] = ("checked", "dx", "dy", "dvx", "dvy")
 
 
 class ScenarioError(ValueError):
@@ -223,6 +226,10 @@ class Scenario:
     v2v_fusion: bool = static(False)
     # ^ beyond the paper: cooperative perception over a trusted V2V channel; each AV's rows are
     #   the median of what the AVs observe of those vehicles (observation.fuse)
+    v2v_check: bool = static(False)
+    # ^ beyond the paper: each row also says whether a connected teammate observes that vehicle
+    #   and how far this AV's estimate is from the teammates' (CHECK_FEATURES,
+    #   observation.check): an attack on one view shows as disagreement
     obs_range: tuple[float, float, float, float] = static((200.0, 12.0, 80.0, 80.0))
     # ^ x m, y m, vx m/s, vy m/s: feature / range maps highway-env's ranges onto [-1, 1]
     obs_clip: float = static(5.0)  # clip of normalised features (the ego's absolute x reaches ~4)
@@ -306,8 +313,9 @@ class Scenario:
 
     @property
     def features(self) -> tuple[str, ...]:
-        """The observation's columns: the paper's five."""
-        return FEATURES
+        """The observation's columns: the paper's five (and ``CHECK_FEATURES`` with
+        ``v2v_check``)."""
+        return FEATURES + CHECK_FEATURES if self.v2v_check else FEATURES
 
     @property
     def obs_shape(self) -> tuple[int, int]:
@@ -431,9 +439,12 @@ def _validate(sc: Scenario) -> None:
         _fail("initial_target_speed_index", sc.initial_target_speed_index,
               f"must be an integer in [0, {len(speeds) - 1}]")
 
-    for name in ("attack_absent_rows", "v2v_fusion"):
+    for name in ("attack_absent_rows", "v2v_fusion", "v2v_check"):
         if not isinstance(getattr(sc, name), bool):
             _fail(name, getattr(sc, name), "must be True or False")
+    if sc.v2v_check and sc.v2v_fusion:
+        _fail("v2v_check", sc.v2v_check, "must be False with v2v_fusion=True (the fused rows "
+              "are the team's already; one of the two)")
     for name in ("obs_range", "attack_sigma"):
         value = getattr(sc, name)
         if (

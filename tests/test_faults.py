@@ -217,3 +217,82 @@ def test_fusion_leaves_clean_observations_as_they_are_and_shrinks_one_avs_noise(
         both = np.asarray(noisy)[:, 0, 0, 0] > 0  # episodes where AV 0 is present
         errors.append(np.abs(np.asarray(noisy)[:, 0, 1:, 1] - truth)[both].mean())
     assert errors[1] < 0.6 * errors[0]  # the teammates' clean views pull AV 0's toward truth
+
+
+# -- cross-checked perception (Scenario.v2v_check) ---------------------------------------------
+def _three_views():
+    """Three AVs' rows (x only, physical) and ids: AV 0 sees itself at 104, AV 1 at +8, HDV 3 at
+    +26 and HDV 4 at +40; AV 1 sees itself at 110, AV 0 at -10, HDV 3 at +10 (its last row
+    empty); AV 2 sees itself at 200 and HDV 3 at -75."""
+    rows = np.zeros((3, 4, 5), np.float32)
+    rows[0, :, :2] = [[1, 104], [1, 8], [1, 26], [1, 40]]
+    rows[1, :3, :2] = [[1, 110], [1, -10], [1, 10]]
+    rows[2, :2, :2] = [[1, 200], [1, -75]]
+    ids = jnp.array([[0, 1, 3, 4], [1, 0, 3, -1], [2, 3, -1, -1]])
+    return jnp.asarray(rows), ids
+
+
+def test_the_cross_check_is_each_estimate_minus_the_teammates_mean_by_hand():
+    rows, ids = _three_views()
+    sc = Scenario().replace(obs_vehicles=4)
+    out = np.asarray(observation.check(sc, rows, ids, 5))
+    assert out.shape == (3, 4, 10)
+    np.testing.assert_array_equal(out[..., :5], np.asarray(rows))  # the AV keeps its own rows
+    # absolute x: AV 0 sees 104, 112, 130, 144; AV 1 110, 100, 120; AV 2 200, 125. HDV 3 by
+    # AV 0: 130 - (120 + 125) / 2 = 7.5 m; by AV 2: 125 - (130 + 120) / 2 = 0; nobody else
+    # sees HDV 4 or AV 2. Divided by the x range 200 m.
+    checked = [[1, 1, 1, 0], [1, 1, 1, 0], [0, 1, 0, 0]]
+    dx = np.array([[4, 2, 7.5, 0], [-2, -4, -7.5, 0], [0, 0, 0, 0]]) / 200.0
+    assert out[..., 5].tolist() == checked
+    np.testing.assert_allclose(out[..., 6], dx, atol=1e-7)
+    assert (out[..., 7:] == 0).all()  # y, vx, vy agree everywhere
+
+
+def test_the_cross_check_is_silent_without_attack_and_shows_a_bias_on_one_view():
+    base = Scenario().replace(attack_target=ATTACK_FIRST, v2v_check=True)
+    keys = jax.random.split(jax.random.key(3), 200)
+    reset = jax.jit(jax.vmap(merge.reset, in_axes=(0, None)), static_argnums=1)
+    paper, _ = reset(keys, base.replace(v2v_check=False))
+    clean, _ = reset(keys, base)
+    clean, paper = np.asarray(clean), np.asarray(paper)
+    np.testing.assert_array_equal(clean[..., :5], paper)
+    assert clean[..., 5].mean() > 0.2  # teammates often see the same vehicles
+    assert np.abs(clean[..., 6:]).max() < 1e-5  # and agree on them
+    biased, state = reset(keys, base.replace(attack_kind="bias", attack_k=5.0))
+    biased = np.asarray(biased)
+    scale = np.asarray(observation.feature_scale(base))[1:5]
+    seen = biased[:, 0, :, 5] > 0  # AV 0's rows of vehicles a teammate sees too
+    assert seen.sum() > 100 and (np.abs(biased[:, 0, :, 6:])[seen] > 0).all()
+    # the clean teammates' mean is the truth: AV 0's estimate minus its difference restores it
+    own = np.asarray(observation.absolute(biased[:, 0, :, :5] * np.r_[1.0, scale]))
+    truth = np.asarray(observation.absolute(paper[:, 0] * np.r_[1.0, scale]))
+    np.testing.assert_allclose((own - biased[:, 0, :, 6:] * scale)[seen], truth[seen],
+                               rtol=1e-4, atol=1e-2)
+
+
+def test_an_adaptive_attack_sees_the_disagreement_it_causes():
+    # a victim that reads only the cross-check: its action changes only through the
+    # disagreement, so MAD moves it only if the attack differentiates through the check
+    rows, ids = _three_views()
+    sc = Scenario().replace(obs_vehicles=4, attack_kind="mad", attack_steps=10)
+    mask = jnp.ones((3, 5), bool)
+
+    def victim(o):
+        assert o.shape == (3, 4, 10)  # the checked input, not the paper's five columns
+        return jnp.zeros((3, 5)).at[:, 0].set(50.0 * o[:, 2, 6]), jnp.zeros(3)
+
+    view = lambda r: observation.normalise(sc, observation.check(sc, r, ids, 5))  # noqa: E731
+    attacked = jnp.array([True, False, False])
+    seen = attack.adaptive(sc, jax.random.key(0), rows, attacked, 5.0, victim, mask, view=view)
+    f = attack.objective(sc, "mad", victim, rows, mask, view=view)
+    assert float(f(seen)[0]) > 0.5  # AV 0's action distribution moved
+    assert (np.asarray(seen)[1:] == np.asarray(rows)[1:]).all()  # the others' rows are clean
+
+
+@pytest.mark.parametrize("overrides, field", [
+    ({"v2v_check": 1}, "v2v_check"),
+    ({"v2v_check": True, "v2v_fusion": True}, "v2v_check"),
+])
+def test_cross_check_fields_are_checked(overrides, field):
+    with pytest.raises(ScenarioError, match=f"{field}=.*is invalid"):
+        Scenario().replace(**overrides)

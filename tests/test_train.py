@@ -9,8 +9,9 @@ import pytest
 from camappo import cli
 from camappo.algos.actor_critic import OBS_COUNT0
 from camappo.algos.ppo import PPOConfig
+from camappo.experiments.evaluate import evaluate_run
 from camappo.experiments.train import CheckpointError, Run, TrainConfig, load_policy
-from camappo.scenario import ScenarioError
+from camappo.scenario import Scenario, ScenarioError
 
 TINY = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 5, num_minibatches=2,
                  update_epochs=1, hidden=(16, 16))
@@ -570,3 +571,19 @@ def test_a_mixture_run_validates_in_each_traffic_mode_apart(tmp_path, monkeypatc
     # a run in one mode validates there only, on all the episodes
     one = Run(c, str(tmp_path / "one"), progress=False)
     assert one._validation_scenarios(3.0) == ([train._training_scenario(c, Scenario(), 3.0)], 4)
+
+
+def test_a_cross_checked_run_trains_loads_and_refuses_what_it_cannot_do(tmp_path):
+    sc = Scenario().replace(v2v_check=True)
+    Run(cfg(), str(tmp_path / "run"), sc, progress=False).train()
+    net, params, conf = load_policy(str(tmp_path / "run"))
+    assert conf["scenario"]["v2v_check"] is True
+    # the network reads the ten columns of every row of its frames
+    assert params["params"]["obs_mean"].shape == (net.window * sc.obs_vehicles * 10,)
+    with pytest.raises(ScenarioError, match="v2v_check=False is invalid for this run"):
+        evaluate_run(str(tmp_path / "run"), 5.0, 2, overrides={"v2v_check": False})
+    with pytest.raises(ScenarioError, match="smooth_coef=0.1 is invalid with v2v_check=True"):
+        Run(cfg(ppo=dataclasses.replace(TINY, smooth_coef=0.1)), str(tmp_path / "b"), sc)
+    with pytest.raises(ScenarioError, match="v2v_check=True is invalid for algo='adversary'"):
+        Run(cfg(algo="adversary", k_target=5.0, victim=str(tmp_path / "run")),
+            str(tmp_path / "c"), sc)

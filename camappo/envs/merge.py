@@ -201,7 +201,7 @@ def physical_rows(state: EnvState, seen, params: Scenario):
 
 
 def observation_of(key, state: EnvState, seen, params: Scenario):
-    """(policy observation [A, N, 5], state) of ``state`` given who each AV sees. A drawn
+    """(policy observation [A, N, F], state) of ``state`` given who each AV sees. A drawn
     attack (gaussian, uniform, a persistent fault, whose state the returned state carries on)
     is applied here; an adaptive one (mad, critic, learned) is not: it needs the victim, and
     the episode runner that knows the victim applies it (``attack.adaptive``)."""
@@ -223,6 +223,8 @@ def observation_of(key, state: EnvState, seen, params: Scenario):
                               params.attack_target)
     if params.v2v_fusion:
         rows = observation.fuse(params, rows, ids, params.max_vehicles)
+    if params.v2v_check:
+        rows = observation.check(params, rows, ids, params.max_vehicles)
     return observation.normalise(params, rows), state.replace(fault=fault)
 
 

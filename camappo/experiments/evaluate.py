@@ -50,12 +50,18 @@ def train_key(seed: int):
     return jax.random.fold_in(jax.random.key(seed), TRAIN_STREAM)
 
 
-def scenario_of(conf: dict[str, Any]) -> Scenario:
-    """The scenario a run was trained in (its config.json), without its attack settings."""
-    return Scenario().with_overrides(**{
+def scenario_of(conf: dict[str, Any], overrides: dict[str, Any] | None = None) -> Scenario:
+    """The scenario a run was trained in (its config.json), without its attack settings, with
+    ``overrides``; they may not change the network's input (``v2v_check``)."""
+    trained = Scenario().with_overrides(**{
         k: tuple(v) if isinstance(v, list) else v for k, v in conf["scenario"].items()
         if k not in ("attack_k", "attack_target")
     })
+    sc = trained.with_overrides(**overrides) if overrides else trained
+    if sc.v2v_check != trained.v2v_check:
+        raise ScenarioError(f"v2v_check={sc.v2v_check!r} is invalid for this run: its network "
+                            f"reads the columns of v2v_check={trained.v2v_check!r}")
+    return sc
 
 
 def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = None,
@@ -110,16 +116,25 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             return merge.observation_of(k_env, state2, seen, scenario)  # as merge.step does
 
         def policy_input(k, rows, state, mask, history, fresh):
-            """The adaptive attack on the attacked AVs' rows, normalised."""
+            """The adaptive attack on the attacked AVs' rows, normalised (and cross-checked
+            with ``v2v_check``: the attack then sees the disagreement it causes)."""
             k_att = jax.random.fold_in(k, 1)
+            view_all = lambda r: observation.normalise(scenario, r)  # noqa: E731
+            if scenario.v2v_check:  # an adaptive attack hides nobody: the state's rows' ids
+                tr = state.traffic
+                n_av = scenario.max_avs
+                ids = observation.row_ids(observation.nearest_vehicles(
+                    scenario, tr.x, tr.y, tr.present, n_av), tr.present[:n_av])
+                view_all = lambda r: observation.normalise(  # noqa: E731
+                    scenario, observation.check(scenario, r, ids, scenario.max_vehicles))
 
-            def attacked_rows(rows, attacked, m, index, goal, hist):
+            def attacked_rows(rows, attacked, m, index, goal, hist, view):
                 def against(o):
                     logits, values = victim(net_params, advance_stack(hist, o, fresh))
                     return masked_logits(logits, m), values
 
                 return attack.adaptive(scenario, k_att, rows, attacked, scenario.attack_k,
-                                       against, m, index, goal)
+                                       against, m, index, goal, view)
 
             goal = None
             if scenario.attack_kind == "learned":
@@ -127,13 +142,15 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                 goal = jnp.argmax(masked_logits(logits, mask), -1)
             if single_target:
                 i = jnp.argmax(state.attacked)
+                # the attacked AV's input given its perturbed rows, the teammates' clean
+                view_i = lambda o: view_all(rows.at[i].set(o[0]))[i][None]  # noqa: E731
                 one = attacked_rows(rows[i][None], state.attacked[i][None], mask[i][None],
                                     i[None], None if goal is None else goal[i][None],
-                                    history[i][None])
+                                    history[i][None], view_i)
                 rows = rows.at[i].set(one[0])
             else:
-                rows = attacked_rows(rows, state.attacked, mask, None, goal, history)
-            return observation.normalise(scenario, rows)
+                rows = attacked_rows(rows, state.attacked, mask, None, goal, history, view_all)
+            return view_all(rows)
 
         def body(carry, k):
             obs, state, mask, pcarry, history, alive, ret, speed, length, crashed, success = carry
@@ -306,9 +323,7 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     if not todo:
         return out
     net, params, conf = load_policy(run_dir, weights)
-    base = scenario_of(conf)
-    if overrides:
-        base = base.with_overrides(**overrides)
+    base = scenario_of(conf, overrides)
     evaluator = run_evaluator(net, episodes, base.horizon)
     single = run_evaluator(net, episodes, base.horizon, single_target=True)
     inputs = evaluator_input(params, policy)

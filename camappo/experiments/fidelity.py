@@ -244,7 +244,7 @@ def evaluate_backends(run_dir: str, scenario: str, k: float, episodes: int,
                             "adaptive attacks run in the fast backend's jitted evaluation; "
                             "allowed: gaussian, uniform")
     net, params, conf = load_policy(run_dir, weights)
-    sc = ev.eval_scenario(ev.scenario_of(conf).with_overrides(**(overrides or {})), scenario, k,
+    sc = ev.eval_scenario(ev.scenario_of(conf, overrides), scenario, k,
                           attack)
     play = numpy_policy(net, params, policy == "greedy")
     # evaluation seeds: the stream's seed shifted past anything training draws from

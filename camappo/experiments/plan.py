@@ -43,9 +43,10 @@ def run_planner(params: Scenario, cfg: mpc.MPCConfig, episodes: int, seed: int =
         if params.attack_kind not in NOISE_KINDS:
             raise ScenarioError(f"attack_kind={params.attack_kind!r} is invalid for the "
                                 f"information ceiling: allowed {', '.join(NOISE_KINDS)}")
-        if params.v2v_fusion:
-            raise ScenarioError("v2v_fusion=True is invalid for the information ceiling: the "
-                                "belief is built from the AV's own rows")
+        for name in ("v2v_fusion", "v2v_check"):
+            if getattr(params, name):
+                raise ScenarioError(f"{name}=True is invalid for the information ceiling: the "
+                                    "belief is built from the AV's own rows")
         act, carry0 = mpc.observing_policy(cfg, params, window)
         scenario = params.replace(attack_target=ev.SCENARIOS[observed])
     else:

@@ -398,6 +398,13 @@ class Run:
                 "adaptive attacks need a fixed victim and are evaluation attacks (camappo "
                 "evaluate --attack); training attacks allowed: "
                 f"{', '.join(k for k in ATTACK_KINDS if k not in ADAPTIVE_ATTACKS)}")
+        if self.scenario.v2v_check and cfg.algo in ("atla", "adversary"):
+            raise ScenarioError(f"v2v_check=True is invalid for algo={cfg.algo!r}: the learned "
+                                "adversary's rollouts build the five paper columns only")
+        if self.scenario.v2v_check and cfg.algo != "maacktr" and cfg.ppo.smooth_coef > 0:
+            raise ScenarioError(f"smooth_coef={cfg.ppo.smooth_coef!r} is invalid with "
+                                "v2v_check=True: the regulariser perturbs the five paper "
+                                "columns only; allowed 0")
         self.ckpt_path = os.path.join(out, "checkpoints", "latest.msgpack")
         self.metrics_path = os.path.join(out, "metrics.jsonl")
         if os.path.exists(out) and not os.path.isdir(out):

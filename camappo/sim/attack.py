@@ -45,7 +45,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from camappo.scenario import (
-    ADAPTIVE_ATTACKS, ATTACK_ALL, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE,
+    ADAPTIVE_ATTACKS, ATTACK_ALL, FEATURES, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE,
     ATTACK_RANDOM, ATTACK_SECOND, PERSISTENT_ATTACKS, Scenario,
 )
 from camappo.sim.observation import normalise
@@ -137,8 +137,9 @@ def init_fault(sc: Scenario, key) -> Fault:
     missing = (jax.random.bernoulli(jax.random.fold_in(key, 1), sc.attack_drop, (n_av, n_v))
                if kind == "missing" else jnp.zeros((0,), bool))
     stale = kind == "stale"
-    history = (jnp.zeros((sc.attack_delay, n_av) + sc.obs_shape, jnp.float32) if stale
-               else empty)
+    # the clean rows' own five columns (``v2v_check`` appends its columns afterwards)
+    history = (jnp.zeros((sc.attack_delay, n_av, sc.obs_vehicles, len(FEATURES)), jnp.float32)
+               if stale else empty)
     history_ids = jnp.zeros((sc.attack_delay, n_av, sc.obs_vehicles) if stale else (0,),
                             jnp.int32)
     return Fault(noise, missing, history, history_ids)
@@ -224,21 +225,25 @@ def kl(logits_p, logits_q, mask):
     return jnp.sum(jnp.where(mask, jnp.exp(lp) * (lp - lq), 0.0), axis=-1)
 
 
-def objective(sc: Scenario, kind: str, victim: Victim, obs, mask, goal=None):
+def objective(sc: Scenario, kind: str, victim: Victim, obs, mask, goal=None, view=None):
     """f(perturbed physical obs) -> [A], what the adaptive attack ``kind`` maximises per AV:
     mad, the KL between the victim's clean and perturbed action distributions; critic, minus the
-    victim's value; learned, the victim's log-probability of the action ``goal`` [A] (int)."""
+    victim's value; learned, the victim's log-probability of the action ``goal`` [A] (int).
+    ``view`` maps the physical rows to the victim's input (default ``normalise``; with
+    ``Scenario.v2v_check`` it appends the cross-check, so the attack sees its own
+    disagreement)."""
+    view = (lambda o: normalise(sc, o)) if view is None else view
     if kind == "mad":
-        clean = jax.lax.stop_gradient(victim(normalise(sc, obs))[0])
-        return lambda o: kl(clean, victim(normalise(sc, o))[0], mask)
+        clean = jax.lax.stop_gradient(victim(view(obs))[0])
+        return lambda o: kl(clean, victim(view(o))[0], mask)
     if kind == "critic":
-        return lambda o: -victim(normalise(sc, o))[1]
+        return lambda o: -victim(view(o))[1]
     if kind == "learned":
         if goal is None:
             raise ValueError("attack_kind='learned' needs the adversary's goal actions")
 
         def log_p(o):
-            logp = jax.nn.log_softmax(victim(normalise(sc, o))[0])
+            logp = jax.nn.log_softmax(victim(view(o))[0])
             return jnp.take_along_axis(logp, goal[:, None], axis=-1)[:, 0]
 
         return log_p
@@ -274,12 +279,14 @@ def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None):
     return best
 
 
-def adaptive(sc: Scenario, key, obs, attacked, k, victim: Victim, mask, index=None, goal=None):
+def adaptive(sc: Scenario, key, obs, attacked, k, victim: Victim, mask, index=None, goal=None,
+             view=None):
     """The observation [A, N, 5] (physical units) under the scenario's adaptive attack.
 
-    ``victim`` maps a normalised observation to the victim's (masked logits, values); ``mask``
-    [A, 5] are the actions available now; ``index``: the AV slots of the rows (see ``pgd``);
-    ``goal`` [A]: the actions the learned attack pushes the victim to. Rows nobody attacks, and
-    K = 0, get a zero perturbation (the box and the rows mask it)."""
-    f = objective(sc, sc.attack_kind, victim, obs, mask, goal)
+    ``victim`` maps the victim's input (``view`` of the physical rows; default ``normalise``)
+    to its (masked logits, values); ``mask`` [A, 5] are the actions available now; ``index``:
+    the AV slots of the rows (see ``pgd``); ``goal`` [A]: the actions the learned attack pushes
+    the victim to. Rows nobody attacks, and K = 0, get a zero perturbation (the box and the rows
+    mask it)."""
+    f = objective(sc, sc.attack_kind, victim, obs, mask, goal, view)
     return apply(obs, pgd(sc, key, obs, attacked, k, f, sc.attack_steps, index))

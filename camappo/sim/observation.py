@@ -125,3 +125,31 @@ def fuse(sc: Scenario, rows, ids, n_vehicles: int):
         jnp.where(known[:, None], jnp.nanmedian(estimate, axis=0), 0.0), -1, 0)
     return kinematic_rows(fx, fy, fvx, fvy, known,
                           nearest_vehicles(sc, fx, fy, known, n_av))
+
+
+def check(sc: Scenario, rows, ids, n_vehicles: int):
+    """Cross-checked perception (``Scenario.v2v_check``): the rows [A, N, 5] (physical units,
+    as each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N], with the
+    columns of ``CHECK_FEATURES`` appended: [A, N, 10]. Per row: whether a connected teammate
+    also observes that vehicle, and this AV's estimate of its absolute state (``absolute``)
+    minus the mean of the teammates' estimates, divided by the feature ranges like x, y, vx, vy
+    (0 where no teammate observes it). Without an attack every difference is 0 (up to
+    rounding), so a fault on one view shows as disagreement; the channel is trusted, and
+    unlike ``fuse`` the AV keeps its own rows."""
+    n_av = ids.shape[0]
+    observer = jnp.arange(n_av)[:, None]
+    slot = jnp.where(ids >= 0, ids, n_vehicles)  # rows of nobody write nowhere
+    own = absolute(rows)  # [A, N, 4]
+    estimate = jnp.zeros((n_av, n_vehicles, 4), rows.dtype).at[observer, slot].set(
+        own, mode="drop")
+    sees = jnp.zeros((n_av, n_vehicles), rows.dtype).at[observer, slot].set(1.0, mode="drop")
+    # the teammates' sum and count per observer: everyone's less the observer's own
+    total = jnp.sum(estimate * sees[..., None], axis=0)  # [V, 4]
+    count = jnp.sum(sees, axis=0)  # [V]
+    at = jnp.clip(ids, 0)
+    others = count[at] - sees[observer, at]  # [A, N]
+    team = (total[at] - estimate[observer, at]) / jnp.maximum(others, 1.0)[..., None]
+    checked = (ids >= 0) & (others > 0)
+    diff = jnp.clip((own - team) / feature_scale(sc, rows.dtype)[1:5], -sc.obs_clip, sc.obs_clip)
+    diff = jnp.where(checked[..., None], diff, 0.0)
+    return jnp.concatenate([rows, checked[..., None].astype(rows.dtype), diff], axis=-1)
