@@ -252,6 +252,11 @@ class Scenario:
     attack_steps: int = static(3)  # projected-gradient steps of the adaptive attacks
     # ^ decision: 3 steps hurt about as much as 10 at a third of the gradient steps
     #   (docs/experiments.md)
+    attack_drift: float = static(2.0)
+    # ^ mad, critic, learned: the most a vehicle's perturbation may change from one decision
+    #   to the next, in units of the box eps = K sigma, in (0, 2]. 2 (the default) reaches the
+    #   whole box from anywhere (a fresh search per decision); below, the perturbation persists
+    #   (temporally coupled, as in GRAD, Liang et al. 2024)
     attack_correlation: float = static(0.9)
     # ^ correlated: AR(1) coefficient of the noise from one decision to the next, in [0, 1]
     #   (0: Eq. 13 exactly; 1: a bias drawn once per episode, the kind ``bias``)
@@ -461,6 +466,8 @@ def _validate(sc: Scenario) -> None:
         value = getattr(sc, name)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             _fail(name, value, "must be an integer >= 1")
+    if not (_is_number(sc.attack_drift) and 0.0 < sc.attack_drift <= 2.0):
+        _fail("attack_drift", sc.attack_drift, "must be a number in (0, 2] (units of K sigma)")
     if not (_is_number(sc.attack_correlation) and 0.0 <= sc.attack_correlation <= 1.0):
         _fail("attack_correlation", sc.attack_correlation, "must be a number in [0, 1]")
     if not (_is_number(sc.attack_drop) and 0.0 <= sc.attack_drop < 1.0):

@@ -376,3 +376,22 @@ def test_the_defence_trains_every_stage_into_its_layout_and_resumes_without_retr
     other = dataclasses.replace(tiny, round_steps=128)
     with pytest.raises(ScenarioError, match="total_env_steps: 64 in the run, 128 now"):
         train_defence(0, str(out), progress=False, defence=other)
+
+
+@pytest.mark.slow  # a cross-checked victim and the director's rollout to compile; make test-all
+def test_a_cross_checked_victim_sees_the_disagreement_the_director_causes(tmp_path):
+    checked = Scenario().replace(v2v_check=True)
+    out = str(tmp_path / "victim")
+    Run(TrainConfig(algo="mappo", ppo=TINY), out, checked, progress=False).train()
+    net_v, params_v, _ = load_policy(out)
+    sc = checked.replace(attack_k=5.0, attack_target="second-straight")
+    net = ppo.make_network(TINY)
+    reset, rollout = adversary.rollout_against(net_v, params_v, checked=True)(
+        TINY, net, sc.replace(v2v_check=False))
+    params = net.init(jax.random.key(0), ppo.init_obs(sc.replace(v2v_check=False)))
+    runner, ro = jax.jit(rollout)(reset(jax.random.key(1), params, None), sc)
+    assert ro.traj.obs.shape[-1] == 5  # the director reads the paper's columns
+    stack = np.asarray(runner.memory[1])  # the victim's last input [E, A, N, 10]
+    assert stack.shape[-1] == 10
+    attacked, seen = stack[:, 1], stack[:, 1, :, 5] > 0
+    assert (np.abs(attacked[..., 6:]).max(-1)[seen] > 0).all()  # PGD moved the attacked view

@@ -6,7 +6,7 @@ import pytest
 from camappo.envs import merge
 from camappo.scenario import (
     ATTACK_ALL, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE, ATTACK_RANDOM,
-    ATTACK_SECOND,
+    ATTACK_SECOND, Scenario,
 )
 from camappo.sim import attack
 
@@ -231,3 +231,42 @@ def test_single_target_path_gives_the_full_paths_episodes(sc):
         jax.random.key(2), params, scenario)) for single in (False, True)]
     for name in ("return", "length", "success"):
         assert np.allclose(out[0][name], out[1][name], atol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["mad", "learned"])
+def test_a_coupled_attack_moves_each_perturbation_at_most_its_drift(sc, kind):
+    """attack_drift 0.2: from the last decision's perturbation (inside the box) each feature
+    moves at most 0.2 K sigma and stays in the box; the search does move it."""
+    s = sc.replace(attack_kind=kind, attack_drift=0.2)
+    assert attack.coupled(s) and not attack.coupled(sc)
+    sig = np.array(sc.attack_sigma)
+    for trial in range(4):
+        obs, mask = _physical_obs(sc, trial)
+        attacked = obs[:, 0, 0] > 0
+        k = 3.0
+        prev = attack.uniform_noise(sc, jax.random.key(50 + trial), obs, attacked, k)
+        goal = jax.random.categorical(jax.random.key(trial), jnp.where(mask, 0.0, -1e9))
+        d = np.asarray(attack.adaptive(s, jax.random.key(trial), obs, attacked, k,
+                                       _masked(_victim(sc), mask), mask, goal=goal,
+                                       prev=prev) - obs)[..., 1:]
+        step = np.abs(d - np.asarray(prev))
+        assert (np.abs(d) <= k * sig * (1 + 1e-5) + 1e-5).all()
+        assert (step <= 0.2 * k * sig * (1 + 1e-5) + 1e-5).all()
+        assert step.max() > 0.1 * k * sig.min()
+
+
+@pytest.mark.parametrize("value", [0.0, 2.5, "0.5"])
+def test_attack_drift_is_checked(value):
+    with pytest.raises(ScenarioError, match=r"attack_drift=.* is invalid: must be a number in "
+                                            r"\(0, 2\]"):
+        Scenario().replace(attack_drift=value)
+
+
+def test_a_drift_couples_only_the_adaptive_attacks(sc):
+    from camappo.experiments import evaluate as ev
+
+    evaluator = ev.make_evaluator(lambda p, key, obs, mask: jnp.ones(6, jnp.int32), 2, 3)
+    with pytest.raises(ScenarioError, match="attack_drift=0.5 is invalid with "
+                                            "attack_kind='bias'"):
+        evaluator(jax.random.key(0), None, sc.replace(attack_kind="bias", attack_k=1.0,
+                                                      attack_drift=0.5))

@@ -584,6 +584,6 @@ def test_a_cross_checked_run_trains_loads_and_refuses_what_it_cannot_do(tmp_path
         evaluate_run(str(tmp_path / "run"), 5.0, 2, overrides={"v2v_check": False})
     with pytest.raises(ScenarioError, match="smooth_coef=0.1 is invalid with v2v_check=True"):
         Run(cfg(ppo=dataclasses.replace(TINY, smooth_coef=0.1)), str(tmp_path / "b"), sc)
-    with pytest.raises(ScenarioError, match="v2v_check=True is invalid for algo='adversary'"):
-        Run(cfg(algo="adversary", k_target=5.0, victim=str(tmp_path / "run")),
+    with pytest.raises(ScenarioError, match="v2v_check=True is invalid for algo='atla'"):
+        Run(cfg(algo="atla", k_target=5.0, victim=str(tmp_path / "run")),
             str(tmp_path / "c"), sc)

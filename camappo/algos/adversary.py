@@ -39,10 +39,10 @@ from camappo.algos.actor_critic import (
     ActorCritic, Decision, RolloutConfig, RunnerState, advance_stack, collect, make_network,
     masked_logits, stacked, training_scenario,
 )
-from camappo.envs import wrappers
+from camappo.envs import merge, wrappers
 from camappo.scenario import Scenario
 from camappo.sim import attack
-from camappo.sim.observation import normalise
+from camappo.sim.observation import check, normalise
 
 
 def row_envs():
@@ -54,28 +54,44 @@ def row_envs():
             jax.vmap(wrappers.action_mask, in_axes=(0, None)))
 
 
+def victim_view(sc: Scenario, rows, ids=None):
+    """The victim's input [.., A, N, F] of physical rows [.., A, N, 5]: normalised, and
+    cross-checked (``observation.check``) when ``ids`` [.., A, N] are given (a victim trained
+    with ``v2v_check``)."""
+    if ids is None:
+        return normalise(sc, rows)
+    one = lambda r, i: normalise(sc, check(sc, r, i, sc.max_vehicles))  # noqa: E731
+    for _ in range(rows.ndim - 3):
+        one = jax.vmap(one)
+    return one(rows, ids)
+
+
 def pushed_stack(sc: Scenario, key, victim_net: ActorCritic, victim_params, rows, attacked,
-                 mask, goal, stack, fresh):
-    """The victim's inputs [E, A, S * N, 5] after this decision's observation under the learned
+                 mask, goal, stack, fresh, ids=None):
+    """The victim's inputs [E, A, S * N, F] after this decision's observation under the learned
     attack (the evaluations' ``attack.adaptive``): the director's ``goal`` actions [E, A] pushed
     by PGD on the clean physical ``rows`` [E, A, N, 5] of the ``attacked`` AVs, against the
     victim's view of its previous ``stack`` extended by the perturbed frame (a fresh stack
-    where ``fresh`` [E])."""
+    where ``fresh`` [E]); ``ids`` [E, A, N]: the rows' vehicles, for a cross-checked victim
+    (``victim_view``)."""
     learned = sc.replace(attack_kind="learned")
 
-    def push(key, rows, attacked, mask, goal, stack, fresh):  # one environment
+    def push(key, rows, attacked, mask, goal, stack, fresh, ids):  # one environment
         def victim(o):  # the victim's view: its stack ending in o
             logits, value = victim_net.apply(victim_params, advance_stack(stack, o, fresh))
             return masked_logits(logits, mask), value
 
-        return attack.adaptive(learned, key, rows, attacked, sc.attack_k, victim, mask, goal=goal)
+        view = lambda r: victim_view(sc, r, ids)  # noqa: E731
+        return attack.adaptive(learned, key, rows, attacked, sc.attack_k, victim, mask,
+                               goal=goal, view=view)
 
-    seen = jax.vmap(push)(jax.random.split(key, rows.shape[0]), rows, attacked, mask, goal, stack,
-                          fresh)
-    return advance_stack(stack, normalise(sc, seen), fresh)
+    seen = jax.vmap(push, in_axes=(0,) * 7 + (None if ids is None else 0,))(
+        jax.random.split(key, rows.shape[0]), rows, attacked, mask, goal, stack, fresh, ids)
+    return advance_stack(stack, victim_view(sc, seen, ids), fresh)
 
 
-def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False):
+def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False,
+                    checked: bool = False):
     """``rollout_of`` for ``ppo.make_update``: the director's experience against the frozen
     victim. The director's agents are the attacked AV slots (``Transition.agent``: attacked and
     present); each is rewarded with minus the team's mean reward of the decision (the
@@ -84,11 +100,17 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
     ``RunnerState.memory`` (with its stack and fresh flags), ``victim_params`` from the reset
     on: hardening (``make_atla_update``) replaces them before each update. ``greedy``: the
     victim takes its most likely action instead of sampling one (the adversary of a victim
-    evaluated greedily: one trained against sampling meets another policy there)."""
+    evaluated greedily: one trained against sampling meets another policy there). ``checked``:
+    the victim reads cross-checked rows (``v2v_check``; the director reads the paper's
+    five columns)."""
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
         v_reset, v_step, v_mask = row_envs()
+        ids_of = jax.vmap(merge.row_ids, in_axes=(0, None))
+
+        def ids(sc, env_state):
+            return ids_of(env_state.env, sc) if checked else None
 
         def agents(env_state):
             return env_state.env.traffic.present[:, :n_av] & env_state.env.attacked
@@ -97,7 +119,8 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
             sc = training_scenario(cfg, env_params)
             k_env, k_run = jax.random.split(key)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
-            memory = (victim_params, stacked(normalise(sc, rows), victim_net.window),
+            memory = (victim_params,
+                      stacked(victim_view(sc, rows, ids(sc, env_state)), victim_net.window),
                       jnp.ones((cfg.num_envs,), bool))
             return RunnerState(params, opt_state, env_state, rows, v_mask(env_state, sc),
                                agents(env_state), k_run, jnp.zeros((), jnp.int32), memory)
@@ -113,7 +136,8 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
                 goal = jax.random.categorical(k_goal, logits)
                 victim_params, stack, fresh = r.memory
                 stack = pushed_stack(sc, k_pgd, victim_net, victim_params, r.obs,
-                                     r.env_state.env.attacked, r.mask, goal, stack, fresh)
+                                     r.env_state.env.attacked, r.mask, goal, stack, fresh,
+                                     ids(sc, r.env_state))
                 v_logits, _ = victim_net.apply(victim_params, stack)
                 v_logits = masked_logits(v_logits, r.mask)
                 action = (jnp.argmax(v_logits, -1) if greedy

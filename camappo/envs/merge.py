@@ -200,6 +200,15 @@ def physical_rows(state: EnvState, seen, params: Scenario):
     return observation.kinematic_rows(tr.x, tr.y, vx, vy, tr.present, seen)
 
 
+def row_ids(state: EnvState, params: Scenario):
+    """[A, N] the vehicle slot of each row of ``state``'s clean observation (-1 none): what
+    ``observation.check`` needs of rows that a caller perturbs itself (nobody hidden)."""
+    tr = state.traffic
+    n_av = params.max_avs
+    seen = observation.nearest_vehicles(params, tr.x, tr.y, tr.present, n_av)
+    return observation.row_ids(seen, tr.present[:n_av])
+
+
 def observation_of(key, state: EnvState, seen, params: Scenario):
     """(policy observation [A, N, F], state) of ``state`` given who each AV sees. A drawn
     attack (gaussian, uniform, a persistent fault, whose state the returned state carries on)

@@ -88,7 +88,9 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
     likely action per attacked AV is what the perturbation pushes the victim to. With
     ``window`` W > 1 the policy (and the victim of an adaptive attack) is given its last W
     observations (``actor_critic.advance_stack``; a network with memory reads its frames from
-    them): an attack perturbs the newest, the older ones stay as they were seen."""
+    them): an attack perturbs the newest, the older ones stay as they were seen. A coupled
+    adaptive attack (``Scenario.attack_drift`` < 2) carries each (observer, vehicle)'s
+    perturbation from one decision to the next (a vehicle's first starts at 0)."""
     stateful = carry0 is not None
 
     def one_episode(key, net_params, scenario: Scenario):
@@ -101,6 +103,10 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             raise ScenarioError(f"v2v_fusion=True with attack_kind={scenario.attack_kind!r} is "
                                 "invalid: cooperative perception fuses the drawn attacks "
                                 f"only ({', '.join(a for a in ATTACK_KINDS if a not in ADAPTIVE_ATTACKS)})")
+        if attack.coupled(scenario) and not adaptive:
+            raise ScenarioError(f"attack_drift={scenario.attack_drift!r} is invalid with "
+                                f"attack_kind={scenario.attack_kind!r}: it couples the adaptive "
+                                f"attacks ({', '.join(ADAPTIVE_ATTACKS)}); allowed 2 here")
         if scenario.attack_kind == "learned" and director is None:
             raise ScenarioError("attack_kind='learned' needs a trained adversary (camappo "
                                 "attack RUN_DIR)")
@@ -115,26 +121,30 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                 return merge.physical_rows(state2, seen, scenario), state2
             return merge.observation_of(k_env, state2, seen, scenario)  # as merge.step does
 
-        def policy_input(k, rows, state, mask, history, fresh):
+        coupled = adaptive and attack.coupled(scenario)
+
+        def policy_input(k, rows, state, mask, history, fresh, drift):
             """The adaptive attack on the attacked AVs' rows, normalised (and cross-checked
-            with ``v2v_check``: the attack then sees the disagreement it causes)."""
+            with ``v2v_check``: the attack then sees the disagreement it causes), and the
+            perturbation of each (observer, vehicle) [A, V, 4] a coupled attack remembers."""
             k_att = jax.random.fold_in(k, 1)
             view_all = lambda r: observation.normalise(scenario, r)  # noqa: E731
-            if scenario.v2v_check:  # an adaptive attack hides nobody: the state's rows' ids
-                tr = state.traffic
-                n_av = scenario.max_avs
-                ids = observation.row_ids(observation.nearest_vehicles(
-                    scenario, tr.x, tr.y, tr.present, n_av), tr.present[:n_av])
+            ids = merge.row_ids(state, scenario) if scenario.v2v_check or coupled else None
+            if scenario.v2v_check:
                 view_all = lambda r: observation.normalise(  # noqa: E731
                     scenario, observation.check(scenario, r, ids, scenario.max_vehicles))
+            prev = None
+            if coupled:  # each row's vehicle's last perturbation (0 for a new one, each episode)
+                observer = jnp.arange(rows.shape[0])[:, None]
+                prev = jnp.where((ids >= 0)[..., None], drift[observer, jnp.clip(ids, 0)], 0.0)
 
-            def attacked_rows(rows, attacked, m, index, goal, hist, view):
+            def attacked_rows(rows, attacked, m, index, goal, hist, view, prev):
                 def against(o):
                     logits, values = victim(net_params, advance_stack(hist, o, fresh))
                     return masked_logits(logits, m), values
 
                 return attack.adaptive(scenario, k_att, rows, attacked, scenario.attack_k,
-                                       against, m, index, goal, view)
+                                       against, m, index, goal, view, prev)
 
             goal = None
             if scenario.attack_kind == "learned":
@@ -146,17 +156,26 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                 view_i = lambda o: view_all(rows.at[i].set(o[0]))[i][None]  # noqa: E731
                 one = attacked_rows(rows[i][None], state.attacked[i][None], mask[i][None],
                                     i[None], None if goal is None else goal[i][None],
-                                    history[i][None], view_i)
-                rows = rows.at[i].set(one[0])
+                                    history[i][None], view_i, None if prev is None else
+                                    prev[i][None])
+                seen = rows.at[i].set(one[0])
             else:
-                rows = attacked_rows(rows, state.attacked, mask, None, goal, history, view_all)
-            return view_all(rows)
+                seen = attacked_rows(rows, state.attacked, mask, None, goal, history, view_all,
+                                     prev)
+            if coupled:
+                slot = jnp.where(ids >= 0, ids, drift.shape[1])  # rows of nobody write nowhere
+                drift = drift.at[observer, slot].set(seen[..., 1:5] - rows[..., 1:5],
+                                                     mode="drop")
+            return view_all(seen), drift
 
         def body(carry, k):
-            obs, state, mask, pcarry, history, alive, ret, speed, length, crashed, success = carry
+            (obs, state, mask, pcarry, history, drift, alive, ret, speed, length, crashed,
+             success) = carry
             k_act, k_env = jax.random.split(k)
             fresh = length == 0
-            seen_obs = policy_input(k, obs, state, mask, history, fresh) if adaptive else obs
+            seen_obs = obs
+            if adaptive:
+                seen_obs, drift = policy_input(k, obs, state, mask, history, fresh, drift)
             history = advance_stack(history, seen_obs, fresh)
             if stateful:
                 actions, pcarry = act(net_params, k_act, history, mask, state, pcarry)
@@ -174,12 +193,14 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                          "obs": observation.normalise(scenario, obs2) if adaptive else obs2}
                         if record else None)
             alive = alive & ~done
-            return (obs2, state2, info["action_mask"], pcarry, history, alive, ret, speed, length,
-                    crashed, success), step_out
+            return (obs2, state2, info["action_mask"], pcarry, history, drift, alive, ret, speed,
+                    length, crashed, success), step_out
 
+        n_av = scenario.max_avs
         init = (obs, state, mask, carry0 if stateful else jnp.zeros(()),
-                stacked(jnp.zeros_like(obs), window), jnp.array(True), 0.0, 0.0,
-                jnp.int32(0), jnp.array(False), jnp.array(False))
+                stacked(jnp.zeros((n_av,) + scenario.obs_shape, obs.dtype), window),
+                jnp.zeros((n_av, scenario.max_vehicles, 4) if coupled else ()),
+                jnp.array(True), 0.0, 0.0, jnp.int32(0), jnp.array(False), jnp.array(False))
         out, steps = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
         ret, speed, length, crashed, success = out[-5:]
         result = {"return": ret, "avg_speed": speed / jnp.maximum(length, 1), "length": length,

@@ -91,7 +91,8 @@ def load_policy(run_dir: str, weights: str = "kept"):
         # predate the current Scenario)
         shape = Scenario(obs_range=tuple(sc.get("obs_range", Scenario.obs_range)),
                          lane_width=sc.get("lane_width", Scenario.lane_width),
-                         v2v_check=sc.get("v2v_check", False))
+                         # a learned adversary reads the paper's columns, whatever its victim
+                         v2v_check=sc.get("v2v_check", False) and train["algo"] != "adversary")
         net = make_network(ppo.PPOConfig(**network_fields(learner)), shape)
         obs = jnp.zeros((sc["av_count"][1], net.window * sc["obs_vehicles"],
                          shape.obs_shape[1]))

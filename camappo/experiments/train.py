@@ -236,8 +236,10 @@ class TrainConfig:
             victim_net, victim_params, _ = load_policy(self.victim)
             # its first episodes attacked too: it learns nothing where nobody is attacked
             attacked = _training_scenario(self, scenario, float(self.k_target))
-            return ppo.make_update(self.ppo, attacked, rollout_against(
-                victim_net, victim_params, greedy=self.victim_policy == "greedy"))
+            # the director reads the paper's five columns, a cross-checked victim its own
+            return ppo.make_update(self.ppo, attacked.replace(v2v_check=False), rollout_against(
+                victim_net, victim_params, greedy=self.victim_policy == "greedy",
+                checked=scenario.v2v_check))
         if self.algo == "atla":
             from camappo.algos.adversary import make_atla_update
 
@@ -398,9 +400,9 @@ class Run:
                 "adaptive attacks need a fixed victim and are evaluation attacks (camappo "
                 "evaluate --attack); training attacks allowed: "
                 f"{', '.join(k for k in ATTACK_KINDS if k not in ADAPTIVE_ATTACKS)}")
-        if self.scenario.v2v_check and cfg.algo in ("atla", "adversary"):
-            raise ScenarioError(f"v2v_check=True is invalid for algo={cfg.algo!r}: the learned "
-                                "adversary's rollouts build the five paper columns only")
+        if self.scenario.v2v_check and cfg.algo == "atla":
+            raise ScenarioError("v2v_check=True is invalid for algo='atla': the hardened "
+                                "policy's rollouts build the five paper columns only")
         if self.scenario.v2v_check and cfg.algo != "maacktr" and cfg.ppo.smooth_coef > 0:
             raise ScenarioError(f"smooth_coef={cfg.ppo.smooth_coef!r} is invalid with "
                                 "v2v_check=True: the regulariser perturbs the five paper "
