@@ -135,8 +135,9 @@ def traffic_overrides(name: str) -> dict[str, Any]:
 # Observation features (Section 3.2).
 FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy")
 # the columns ``v2v_check`` appends (observation.check): a teammate observes the row's vehicle,
-# and this AV's estimate of it minus the teammates' mean, normalised like x, y, vx, vy
-CHECK_FEATURES: tuple[str, ...] = ("checked", "dx", "dy", "dvx", "dvy")
+# this AV's estimate of it minus the teammates' mean, normalised like x, y, vx, vy, and (row 0)
+# how many vehicles the teammates see where this AV should but does not
+CHECK_FEATURES: tuple[str, ...] = ("checked", "dx", "dy", "dvx", "dvy", "unseen")
 
 
 class ScenarioError(ValueError):

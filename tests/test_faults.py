@@ -236,7 +236,7 @@ def test_the_cross_check_is_each_estimate_minus_the_teammates_mean_by_hand():
     rows, ids = _three_views()
     sc = Scenario().replace(obs_vehicles=4)
     out = np.asarray(observation.check(sc, rows, ids, 5))
-    assert out.shape == (3, 4, 10)
+    assert out.shape == (3, 4, 11)
     np.testing.assert_array_equal(out[..., :5], np.asarray(rows))  # the AV keeps its own rows
     # absolute x: AV 0 sees 104, 112, 130, 144; AV 1 110, 100, 120; AV 2 200, 125. HDV 3 by
     # AV 0: 130 - (120 + 125) / 2 = 7.5 m; by AV 2: 125 - (130 + 120) / 2 = 0; nobody else
@@ -245,7 +245,11 @@ def test_the_cross_check_is_each_estimate_minus_the_teammates_mean_by_hand():
     dx = np.array([[4, 2, 7.5, 0], [-2, -4, -7.5, 0], [0, 0, 0, 0]]) / 200.0
     assert out[..., 5].tolist() == checked
     np.testing.assert_allclose(out[..., 6], dx, atol=1e-7)
-    assert (out[..., 7:] == 0).all()  # y, vx, vy agree everywhere
+    assert (out[..., 7:10] == 0).all()  # y, vx, vy agree everywhere
+    # unseen (row 0): AV 0's rows are full, reaching 40 m; AV 2 (200, 96 m away) is beyond.
+    # AV 1 has an empty row, so its whole range counts: AV 2 (90 m) and HDV 4 (144, 34 m).
+    # AV 2: AV 0 (96 m), AV 1 (the mean of 112 and 110, 89 m) and HDV 4 (56 m).
+    assert out[..., 10].tolist() == [[0, 0, 0, 0], [2, 0, 0, 0], [3, 0, 0, 0]]
 
 
 def test_the_cross_check_is_silent_without_attack_and_shows_a_bias_on_one_view():
@@ -257,16 +261,19 @@ def test_the_cross_check_is_silent_without_attack_and_shows_a_bias_on_one_view()
     clean, paper = np.asarray(clean), np.asarray(paper)
     np.testing.assert_array_equal(clean[..., :5], paper)
     assert clean[..., 5].mean() > 0.2  # teammates often see the same vehicles
-    assert np.abs(clean[..., 6:]).max() < 1e-5  # and agree on them
-    biased, state = reset(keys, base.replace(attack_kind="bias", attack_k=5.0))
+    assert np.abs(clean[..., 6:]).max() < 1e-5  # and agree on them, and miss nobody
+    missing, _ = reset(keys, base.replace(attack_kind="missing", attack_k=5.0))
+    unseen = np.asarray(missing)[:, :, 0, 10]
+    assert unseen[:, 0].mean() > 0.5 and (unseen[:, 1:] == 0).all()  # only AV 0 misses some
+    biased, _ = reset(keys, base.replace(attack_kind="bias", attack_k=5.0))
     biased = np.asarray(biased)
     scale = np.asarray(observation.feature_scale(base))[1:5]
     seen = biased[:, 0, :, 5] > 0  # AV 0's rows of vehicles a teammate sees too
-    assert seen.sum() > 100 and (np.abs(biased[:, 0, :, 6:])[seen] > 0).all()
+    assert seen.sum() > 100 and (np.abs(biased[:, 0, :, 6:10])[seen] > 0).all()
     # the clean teammates' mean is the truth: AV 0's estimate minus its difference restores it
     own = np.asarray(observation.absolute(biased[:, 0, :, :5] * np.r_[1.0, scale]))
     truth = np.asarray(observation.absolute(paper[:, 0] * np.r_[1.0, scale]))
-    np.testing.assert_allclose((own - biased[:, 0, :, 6:] * scale)[seen], truth[seen],
+    np.testing.assert_allclose((own - biased[:, 0, :, 6:10] * scale)[seen], truth[seen],
                                rtol=1e-4, atol=1e-2)
 
 
@@ -278,7 +285,7 @@ def test_an_adaptive_attack_sees_the_disagreement_it_causes():
     mask = jnp.ones((3, 5), bool)
 
     def victim(o):
-        assert o.shape == (3, 4, 10)  # the checked input, not the paper's five columns
+        assert o.shape == (3, 4, 11)  # the checked input, not the paper's five columns
         return jnp.zeros((3, 5)).at[:, 0].set(50.0 * o[:, 2, 6]), jnp.zeros(3)
 
     view = lambda r: observation.normalise(sc, observation.check(sc, r, ids, 5))  # noqa: E731

@@ -130,10 +130,13 @@ def fuse(sc: Scenario, rows, ids, n_vehicles: int):
 def check(sc: Scenario, rows, ids, n_vehicles: int):
     """Cross-checked perception (``Scenario.v2v_check``): the rows [A, N, 5] (physical units,
     as each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N], with the
-    columns of ``CHECK_FEATURES`` appended: [A, N, 10]. Per row: whether a connected teammate
+    columns of ``CHECK_FEATURES`` appended: [A, N, 11]. Per row: whether a connected teammate
     also observes that vehicle, and this AV's estimate of its absolute state (``absolute``)
     minus the mean of the teammates' estimates, divided by the feature ranges like x, y, vx, vy
-    (0 where no teammate observes it). Without an attack every difference is 0 (up to
+    (0 where no teammate observes it). Row 0 also counts the vehicles it should see but does
+    not (``unseen``): those a teammate observes, within range and nearer (by the teammates'
+    estimate) than this AV's farthest row, or anywhere in range while it has an empty row;
+    the other rows carry 0 there. Without a fault every difference and count is 0 (up to
     rounding), so a fault on one view shows as disagreement; the channel is trusted, and
     unlike ``fuse`` the AV keeps its own rows."""
     n_av = ids.shape[0]
@@ -152,4 +155,17 @@ def check(sc: Scenario, rows, ids, n_vehicles: int):
     checked = (ids >= 0) & (others > 0)
     diff = jnp.clip((own - team) / feature_scale(sc, rows.dtype)[1:5], -sc.obs_clip, sc.obs_clip)
     diff = jnp.where(checked[..., None], diff, 0.0)
-    return jnp.concatenate([rows, checked[..., None].astype(rows.dtype), diff], axis=-1)
+    # unseen: what the teammates see [A, V] where this AV's own rows reach
+    by_team = count[None, :] - sees  # [A, V]
+    where_team = (total[None] - estimate * sees[..., None]) / jnp.maximum(by_team, 1.0)[..., None]
+    gap = jnp.hypot(where_team[..., 0] - own[:, :1, 0], where_team[..., 1] - own[:, :1, 1])
+    filled = rows[:, 1:, 0] > 0
+    farthest = jnp.where(jnp.all(filled, axis=1),
+                         jnp.max(jnp.hypot(rows[:, 1:, 1], rows[:, 1:, 2]), axis=1),
+                         sc.perception_distance)
+    reach = jnp.minimum(farthest, sc.perception_distance)[:, None]
+    unseen = jnp.sum((by_team > 0) & (sees == 0) & (gap < reach), axis=1).astype(rows.dtype)
+    unseen = jnp.where((ids[:, 0] >= 0), unseen, 0.0)  # absent AVs count nothing
+    first = jnp.arange(rows.shape[1])[None, :] == 0
+    return jnp.concatenate([rows, checked[..., None].astype(rows.dtype), diff,
+                            jnp.where(first, unseen[:, None], 0.0)[..., None]], axis=-1)
