@@ -143,6 +143,15 @@ def build_parser() -> argparse.ArgumentParser:
                               "select_min_speed, select_score: checkpoint selection); repeatable")
     _add_scenario(p_train)
 
+    p_gate = sub.add_parser("gate", help="compose two trained runs behind the V2V "
+                                         "consistency gate (a defence; nothing is trained)")
+    p_gate.add_argument("fast", help="the run each AV follows while its view agrees with its "
+                                     "teammates'")
+    p_gate.add_argument("robust", help="the run it follows once it does not")
+    p_gate.add_argument("--out", required=True, help="the gated run directory to write")
+    p_gate.add_argument("--threshold", type=float, default=None,
+                        help="disagreement in sigma that raises the alarm (default 0.5)")
+
     p_att = sub.add_parser("attack", help="train a learned adversary against a trained run")
     p_att.add_argument("run_dir", help="the victim's run directory")
     p_att.add_argument("--target", default="first-straight", metavar="T",
@@ -324,6 +333,16 @@ def _train(args) -> int:
     print(f"done: {last.get('env_steps', 0):,} env steps in {last.get('wall_s', 0.0):.0f} s; "
           f"last rollout success {last.get('episode_success', float('nan')):.2f}, "
           f"K {last.get('k', 0.0):.2f}; policy in {args.out}/policy.msgpack")
+    return 0
+
+
+def _gate(args) -> int:
+    from camappo.experiments.rundir import write_gate
+
+    conf = write_gate(args.fast, args.robust, args.out, args.threshold)
+    print(f"wrote {args.out}/config.json: {conf['train']['fast']} while the views agree, "
+          f"{conf['train']['robust']} beyond {conf['train']['threshold']:g} sigma; evaluate "
+          f"with camappo evaluate {args.out} --attack bias --target all")
     return 0
 
 
@@ -576,7 +595,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         handlers = {"fidelity": _fidelity, "train": _train, "evaluate": _evaluate,
                     "summarize": _summarize, "render": _render, "reproduce": _reproduce,
-                    "report": _report, "plan": _plan, "attack": _attack}
+                    "report": _report, "plan": _plan, "attack": _attack,
+                    "gate": _gate}
         if args.command in handlers:
             return handlers[args.command](args)
     except ScenarioError as err:

@@ -85,6 +85,12 @@ def load_policy(run_dir: str, weights: str = "kept"):
         with open(cfg_path) as f:
             conf = json.load(f)
         train = conf["train"]
+        gated = train["algo"] == "gate"
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{cfg_path} is corrupt: {err!r}") from None
+    if gated:
+        return _load_gate(run_dir, conf, weights)
+    try:
         learner = train["acktr"] if train["algo"] == "maacktr" else train["ppo"]
         sc = conf["scenario"]
         # the fields the network and its input shape depend on (a run's other fields may
@@ -115,6 +121,60 @@ def load_policy(run_dir: str, weights: str = "kept"):
     except Exception as err:
         raise CheckpointError(f"{path} is corrupt: {err}") from None
     return net, params, conf
+
+
+def _load_gate(run_dir: str, conf: dict[str, Any], weights: str):
+    """(net, params, config) of a gated run (``write_gate``): its two policies composed."""
+    from camappo.algos.gate import Gated, tolerance
+
+    train = conf["train"]
+    parts = {name: load_policy(recorded_path(run_dir, train[name]), weights)
+             for name in ("fast", "robust")}
+    shape = Scenario(attack_sigma=tuple(conf["scenario"]["attack_sigma"]),
+                     obs_range=tuple(conf["scenario"]["obs_range"]))
+    net = Gated(parts["fast"][0], parts["robust"][0], tolerance(shape, train["threshold"]))
+    return net, {"params": {n: p[1]["params"] for n, p in parts.items()}}, conf
+
+
+def write_gate(fast: str, robust: str, out: str, threshold: float | None = None) -> dict:
+    """A gated run directory ``out`` (``camappo.algos.gate``): the run directories ``fast``
+    and ``robust`` (recorded relative to ``out``) behind the V2V consistency gate at
+    ``threshold`` sigma; its scenario is the fast run's with ``v2v_check``. Returns its
+    config."""
+    from camappo.algos.gate import DEFAULT_THRESHOLD
+    from camappo.util import atomic_write_text
+
+    threshold = DEFAULT_THRESHOLD if threshold is None else threshold
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or \
+            not 0 < threshold < float("inf"):
+        raise ScenarioError(f"threshold={threshold!r} is invalid: allowed a number of sigma > 0")
+    confs = {}
+    for name, path in (("fast", fast), ("robust", robust)):
+        net, _, conf = load_policy(path)
+        if conf["train"]["algo"] in ("gate", "adversary", "maacktr") or \
+                conf["scenario"].get("v2v_check", False):
+            raise ScenarioError(f"{name}={path!r} is invalid: allowed a PPO-family run on the "
+                                "paper's five columns (not a gate, an adversary, MAACKTR or a "
+                                "v2v_check run)")
+        confs[name] = (net, conf)
+    (f_net, f_conf), (r_net, r_conf) = confs["fast"], confs["robust"]
+    if f_net.window != r_net.window:
+        raise ScenarioError(f"robust={robust!r} is invalid: its memory is {r_net.window} frames, "
+                            f"the fast policy's {f_net.window}; allowed the same")
+    same = ("obs_vehicles", "obs_range", "attack_sigma", "av_count", "horizon")
+    differ = [n for n in same if f_conf["scenario"].get(n) != r_conf["scenario"].get(n)]
+    if differ:
+        raise ScenarioError(f"robust={robust!r} is invalid: its {', '.join(differ)} differ "
+                            "from the fast run's; allowed runs of one scenario")
+    if os.path.exists(os.path.join(out, "config.json")):
+        raise ScenarioError(f"out={out!r} already holds a run: allowed a new folder")
+    rel = lambda p: os.path.relpath(os.path.abspath(p), os.path.abspath(out))  # noqa: E731
+    conf = {"train": {"algo": "gate", "fast": rel(fast), "robust": rel(robust),
+                      "threshold": float(threshold)},
+            "scenario": {**f_conf["scenario"], "v2v_check": True}}
+    os.makedirs(out, exist_ok=True)
+    atomic_write_text(os.path.join(out, "config.json"), json.dumps(conf, indent=2) + "\n")
+    return conf
 
 
 # The weights a finished run keeps, by name: the policy it stands for (its last, or what
