@@ -2,6 +2,7 @@
 correlated noise, a bias, missing and stale detections, on one AV and on every AV, at K = 5.
 
     python docs/probes/faults.py OUT [RUN ...] [--greedy | --greedy-only] [--fusion]
+                                 [--adaptive]
     python docs/probes/faults.py --join OUT OUT_A OUT_B   # one summary of several OUTs
 
 Each RUN (default: the recommended CA-MAPPO and MAPPO of results/trials and the paper's
@@ -9,7 +10,10 @@ CA-MAPPO of results/paper/trials, 3 seeds each) is copied to OUT (its config and
 and evaluated there on 1,000 episodes per scenario, sampled (and greedy with ``--greedy``); OUT/summary.json has
 the rates per run and kind, and the mean ± t across seeds per learner. Evaluation keys are the
 evaluator's (seed 0), disjoint from training. ``--fusion`` evaluates with cooperative
-perception (``Scenario.v2v_fusion``); nothing is then kept in the run folders.
+perception (``Scenario.v2v_fusion``); nothing is then kept in the run folders. A gated run
+(``camappo gate``) is evaluated where it is (its parts are found from there). ``--adaptive``
+adds the gradient attack (``mad``) and the same coupled in time (``mad_coupled``:
+``attack_drift`` 0.2, each vehicle's perturbation moving at most 0.2 K sigma per decision).
 """
 
 from __future__ import annotations
@@ -32,15 +36,22 @@ DEFAULT = sorted(glob.glob("results/trials/ca-mappo_k5_vs-either-straight_s*")
                  + glob.glob("results/paper/trials/ca-mappo_k5_s*"))
 
 
-def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False) -> None:
+ADAPTIVE = {"mad": ("mad", None), "mad_coupled": ("mad", {"attack_drift": 0.2})}
+
+
+def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False,
+         adaptive: bool = False) -> None:
     overrides = {"v2v_fusion": True} if fusion else None
     rows = []
     for run in runs:
-        name = os.path.relpath(run).replace(os.sep, "+")
-        dst = os.path.join(out, name)
-        os.makedirs(dst, exist_ok=True)
-        for f in ("config.json", "policy.msgpack"):
-            shutil.copy(os.path.join(run, f), dst)
+        with open(os.path.join(run, "config.json")) as f:
+            gated = json.load(f)["train"]["algo"] == "gate"
+        dst = run
+        if not gated:
+            dst = os.path.join(out, os.path.relpath(run).replace(os.sep, "+"))
+            os.makedirs(dst, exist_ok=True)
+            for f in ("config.json", "policy.msgpack"):
+                shutil.copy(os.path.join(run, f), dst)
         for policy in policies:
             base = evaluate_run(dst, 5.0, 1000, policy, scenarios=("ideal",) + SCENARIOS,
                                 overrides=overrides)
@@ -51,6 +62,10 @@ def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False) 
                 res = evaluate_run(dst, 5.0, 1000, policy, attack=kind, scenarios=SCENARIOS,
                                    overrides=overrides)
                 row[kind] = {s: res["results"][s]["success_rate"] for s in SCENARIOS}
+            for name, (kind, extra) in (ADAPTIVE.items() if adaptive else ()):
+                res = evaluate_run(dst, 5.0, 1000, policy, attack=kind, scenarios=SCENARIOS,
+                                   overrides={**(overrides or {}), **(extra or {})} or None)
+                row[name] = {s: res["results"][s]["success_rate"] for s in SCENARIOS}
             rows.append(row)
             print(json.dumps(row), flush=True)
     write_summary(out, rows)
@@ -67,7 +82,9 @@ def write_summary(out: str, rows: list[dict]) -> None:
     means = []
     for (learner, policy, fusion), group in sorted(learners.items()):
         cell = {"learner": learner, "policy": policy, "v2v_fusion": fusion, "seeds": len(group)}
-        for kind in ("gaussian",) + PERSISTENT_ATTACKS:
+        for kind in ("gaussian",) + PERSISTENT_ATTACKS + tuple(ADAPTIVE):
+            if not all(kind in g for g in group):
+                continue
             for s in group[0][kind]:
                 v = np.array([g[kind][s] for g in group])
                 cell[f"{kind}/{s}"] = stats.fmt_across(v)
@@ -84,8 +101,9 @@ if __name__ == "__main__":
         write_summary(sys.argv[2], [r for d in sys.argv[3:] for r in
                                     json.load(open(os.path.join(d, "summary.json")))["runs"]])
     else:
-        args = [a for a in sys.argv[2:] if a not in ("--greedy", "--greedy-only", "--fusion")]
+        flags = ("--greedy", "--greedy-only", "--fusion", "--adaptive")
+        args = [a for a in sys.argv[2:] if a not in flags]
         main(sys.argv[1], args or DEFAULT,
              ("greedy",) if "--greedy-only" in sys.argv else
              ("sample", "greedy") if "--greedy" in sys.argv else ("sample",),
-             "--fusion" in sys.argv)
+             "--fusion" in sys.argv, "--adaptive" in sys.argv)
