@@ -15,6 +15,11 @@ AVs' observations and all rewards use the true state. ``Scenario.attack_kind`` n
   adversary policy chooses per AV and decision (``camappo.algos.adversary``; PA-AD's split of
   a learned "director" and a gradient "actor", Sun et al. 2022).
 
+``attack_drift`` < 2 couples these three in time (GRAD's temporally coupled perturbations,
+Liang et al. 2024): each observed vehicle's perturbation starts where it was at the last
+decision and moves at most ``attack_drift`` eps per feature (``pgd``'s ``prev``; the episode
+runner carries it).
+
 Persistent faults remember across decisions; the environment carries their ``Fault`` state:
 
 - ``correlated``: AR(1) noise, u_t = rho u_(t-1) + sqrt(1 - rho^2) z_t with z_t ~ N(0, 1) and
@@ -45,8 +50,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from camappo.scenario import (
-    ADAPTIVE_ATTACKS, ATTACK_ALL, FEATURES, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE,
-    ATTACK_RANDOM, ATTACK_SECOND, PERSISTENT_ATTACKS, Scenario,
+    ADAPTIVE_ATTACKS, ATTACK_ALL, ATTACK_ALL_OR_NONE, ATTACK_EITHER, ATTACK_FIRST, ATTACK_NONE,
+    ATTACK_RANDOM, ATTACK_SECOND, FEATURES, PERSISTENT_ATTACKS, Scenario,
 )
 from camappo.sim.observation import normalise
 
