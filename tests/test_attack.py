@@ -265,6 +265,12 @@ def test_attack_drift_is_checked(value):
 def test_a_drift_couples_only_the_adaptive_attacks(sc):
     from camappo.experiments import evaluate as ev
 
+    coupled = sc.replace(attack_drift=0.5)
+    assert ev.eval_scenario(coupled, "attack-all", 5.0, "mad").attack_drift == 0.5
+    assert ev.eval_scenario(coupled, "ideal", 5.0, "mad").attack_drift == 2.0  # nobody attacked
+    with pytest.raises(ScenarioError, match="attack_drift=0.5 is invalid with attack='bias'"):
+        ev.eval_scenario(coupled, "attack-all", 5.0, "bias")
+
     evaluator = ev.make_evaluator(lambda p, key, obs, mask: jnp.ones(6, jnp.int32), 2, 3)
     with pytest.raises(ScenarioError, match="attack_drift=0.5 is invalid with "
                                             "attack_kind='bias'"):

@@ -278,11 +278,16 @@ SINGLE_TARGET = ("attack-first", "attack-second", "attack-random")  # one AV att
 
 def eval_scenario(base: Scenario, name: str, k: float, attack_kind: str = "gaussian") -> Scenario:
     """``base`` as the test scenario ``name`` at noise intensity K under ``attack_kind``
-    (validated; the ideal scenario attacks nobody)."""
+    (validated; the ideal scenario attacks nobody, so nothing couples there)."""
     check_attack(attack_kind, k, (name,))
     ideal = name == "ideal"
+    if attack.coupled(base) and not ideal and attack_kind not in ADAPTIVE_ATTACKS:
+        raise ScenarioError(f"attack_drift={base.attack_drift!r} is invalid with attack="
+                            f"{attack_kind!r}: it couples the adaptive attacks "
+                            f"({', '.join(ADAPTIVE_ATTACKS)}); allowed 2 here")
     return base.replace(attack_k=0.0 if ideal else float(k), attack_target=SCENARIOS[name],
-                        attack_kind="gaussian" if ideal else attack_kind)
+                        attack_kind="gaussian" if ideal else attack_kind,
+                        attack_drift=2.0 if ideal else base.attack_drift)
 
 
 def evaluate_scenarios(evaluator, net_params, base: Scenario, k: float, seed: int,
