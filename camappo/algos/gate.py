@@ -51,7 +51,7 @@ class Gated(nn.Module):
         return jnp.any(differs, axis=(-2, -1)) | jnp.any(unseen, axis=-1)
 
     @nn.compact
-    def __call__(self, obs, lanes=None):
+    def __call__(self, obs):
         paper = obs[..., :len(FEATURES)]
         fast_logits, fast_value = self.fast(paper)
         robust_logits, robust_value = self.robust(paper)

@@ -105,6 +105,19 @@ def absolute(rows):
     return jnp.where(first, ego, ego + rows[..., 1:5])
 
 
+def estimates(rows, ids, n_vehicles: int):
+    """(estimate [A, V, 4], sees [A, V] bool): each AV's estimate of each vehicle's absolute
+    state (``absolute`` of its rows [A, N, 5] of vehicle slots ``ids`` [A, N]; 0 where it has
+    none), and which vehicles it observes (in one row at most); rows of nobody write nowhere."""
+    n_av = ids.shape[0]
+    observer = jnp.arange(n_av)[:, None]
+    slot = jnp.where(ids >= 0, ids, n_vehicles)
+    estimate = jnp.zeros((n_av, n_vehicles, 4), rows.dtype).at[observer, slot].set(
+        absolute(rows), mode="drop")
+    sees = jnp.zeros((n_av, n_vehicles), bool).at[observer, slot].set(True, mode="drop")
+    return estimate, sees
+
+
 def fuse(sc: Scenario, rows, ids, n_vehicles: int):
     """Cooperative perception (``Scenario.v2v_fusion``): the rows [A, N, 5] (physical units,
     as each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N] become what
@@ -114,17 +127,12 @@ def fuse(sc: Scenario, rows, ids, n_vehicles: int):
     outvoted); each AV's rows are then its N-1 nearest among the vehicles anyone observes,
     relative to its own fused state (``nearest_vehicles``, ``kinematic_rows``). Without noise
     they are the AV's own rows."""
-    n_av = ids.shape[0]
-    # each AV's estimate of each vehicle [A, V, 4], NaN where it has none (an AV sees a vehicle
-    # in one row at most); rows of nobody write nowhere
-    slot = jnp.where(ids >= 0, ids, n_vehicles)
-    estimate = jnp.full((n_av, n_vehicles, 4), jnp.nan, rows.dtype).at[
-        jnp.arange(n_av)[:, None], slot].set(absolute(rows), mode="drop")
-    known = jnp.any(~jnp.isnan(estimate[..., 0]), axis=0)  # [V]: somebody observes it
-    fx, fy, fvx, fvy = jnp.moveaxis(
-        jnp.where(known[:, None], jnp.nanmedian(estimate, axis=0), 0.0), -1, 0)
+    estimate, sees = estimates(rows, ids, n_vehicles)
+    known = jnp.any(sees, axis=0)  # [V]: somebody observes it
+    median = jnp.nanmedian(jnp.where(sees[..., None], estimate, jnp.nan), axis=0)
+    fx, fy, fvx, fvy = jnp.moveaxis(jnp.where(known[:, None], median, 0.0), -1, 0)
     return kinematic_rows(fx, fy, fvx, fvy, known,
-                          nearest_vehicles(sc, fx, fy, known, n_av))
+                          nearest_vehicles(sc, fx, fy, known, ids.shape[0]))
 
 
 def check(sc: Scenario, rows, ids, n_vehicles: int):
@@ -139,33 +147,28 @@ def check(sc: Scenario, rows, ids, n_vehicles: int):
     the other rows carry 0 there. Without a fault every difference and count is 0 (up to
     rounding), so a fault on one view shows as disagreement; the channel is trusted, and
     unlike ``fuse`` the AV keeps its own rows."""
-    n_av = ids.shape[0]
-    observer = jnp.arange(n_av)[:, None]
-    slot = jnp.where(ids >= 0, ids, n_vehicles)  # rows of nobody write nowhere
+    observer = jnp.arange(ids.shape[0])[:, None]
+    estimate, sees = estimates(rows, ids, n_vehicles)
+    seen = sees.astype(rows.dtype)
+    # the teammates' count and mean estimate of each vehicle, per observer [A, V]: everyone's
+    # less the observer's own
+    by_team = jnp.sum(seen, axis=0)[None] - seen
+    team = ((jnp.sum(estimate, axis=0)[None] - estimate)
+            / jnp.maximum(by_team, 1.0)[..., None])  # [A, V, 4]
     own = absolute(rows)  # [A, N, 4]
-    estimate = jnp.zeros((n_av, n_vehicles, 4), rows.dtype).at[observer, slot].set(
-        own, mode="drop")
-    sees = jnp.zeros((n_av, n_vehicles), rows.dtype).at[observer, slot].set(1.0, mode="drop")
-    # the teammates' sum and count per observer: everyone's less the observer's own
-    total = jnp.sum(estimate * sees[..., None], axis=0)  # [V, 4]
-    count = jnp.sum(sees, axis=0)  # [V]
     at = jnp.clip(ids, 0)
-    others = count[at] - sees[observer, at]  # [A, N]
-    team = (total[at] - estimate[observer, at]) / jnp.maximum(others, 1.0)[..., None]
-    checked = (ids >= 0) & (others > 0)
-    diff = jnp.clip((own - team) / feature_scale(sc, rows.dtype)[1:5], -sc.obs_clip, sc.obs_clip)
-    diff = jnp.where(checked[..., None], diff, 0.0)
-    # unseen: what the teammates see [A, V] where this AV's own rows reach
-    by_team = count[None, :] - sees  # [A, V]
-    where_team = (total[None] - estimate * sees[..., None]) / jnp.maximum(by_team, 1.0)[..., None]
-    gap = jnp.hypot(where_team[..., 0] - own[:, :1, 0], where_team[..., 1] - own[:, :1, 1])
+    checked = (ids >= 0) & (by_team[observer, at] > 0)
+    diff = (own - team[observer, at]) / feature_scale(sc, rows.dtype)[1:5]
+    diff = jnp.where(checked[..., None], jnp.clip(diff, -sc.obs_clip, sc.obs_clip), 0.0)
+    # unseen: vehicles the teammates see, this AV not, within what its own rows reach
+    gap = jnp.hypot(team[..., 0] - own[:, :1, 0], team[..., 1] - own[:, :1, 1])  # [A, V]
     filled = rows[:, 1:, 0] > 0
     farthest = jnp.where(jnp.all(filled, axis=1),
                          jnp.max(jnp.hypot(rows[:, 1:, 1], rows[:, 1:, 2]), axis=1),
                          sc.perception_distance)
     reach = jnp.minimum(farthest, sc.perception_distance)[:, None]
-    unseen = jnp.sum((by_team > 0) & (sees == 0) & (gap < reach), axis=1).astype(rows.dtype)
-    unseen = jnp.where((ids[:, 0] >= 0), unseen, 0.0)  # absent AVs count nothing
+    unseen = jnp.sum((by_team > 0) & ~sees & (gap < reach), axis=1).astype(rows.dtype)
+    unseen = jnp.where(ids[:, 0] >= 0, unseen, 0.0)  # absent AVs count nothing
     first = jnp.arange(rows.shape[1])[None, :] == 0
     return jnp.concatenate([rows, checked[..., None].astype(rows.dtype), diff,
                             jnp.where(first, unseen[:, None], 0.0)[..., None]], axis=-1)

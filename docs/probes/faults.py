@@ -4,6 +4,7 @@ correlated noise, a bias, missing and stale detections, on one AV and on every A
     python docs/probes/faults.py OUT [RUN ...] [--greedy | --greedy-only] [--fusion]
                                  [--adaptive]
     python docs/probes/faults.py --join OUT OUT_A OUT_B   # one summary of several OUTs
+    python docs/probes/faults.py --learned OUT   # adds the runs' learned-attack evaluations
 
 Each RUN (default: the recommended CA-MAPPO and MAPPO of results/trials and the paper's
 CA-MAPPO of results/paper/trials, 3 seeds each) is copied to OUT (its config and policy only)
@@ -14,6 +15,9 @@ perception (``Scenario.v2v_fusion``); nothing is then kept in the run folders. A
 (``camappo gate``) is evaluated where it is (its parts are found from there). ``--adaptive``
 adds the gradient attack (``mad``) and the same coupled in time (``mad_coupled``:
 ``attack_drift`` 0.2, each vehicle's perturbation moving at most 0.2 K sigma per decision).
+``--learned OUT`` adds to OUT/summary.json the sampled learned-attack success of each run
+(``camappo evaluate RUN --attack learned --target T``, read from the runs' cached
+eval_learned_k5_sample.json).
 """
 
 from __future__ import annotations
@@ -71,6 +75,32 @@ def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False,
     write_summary(out, rows)
 
 
+def add_learned(out: str) -> None:
+    """OUT/summary.json with each sampled run's learned-attack rates (its cached evaluation)
+    and their mean ± t per learner."""
+    path = os.path.join(out, "summary.json")
+    with open(path) as f:
+        summary = json.load(f)
+    rates = {}
+    for row in summary["runs"]:
+        done = os.path.join(row["run"], "eval_learned_k5_sample.json")
+        if row["policy"] != "sample" or not os.path.exists(done):
+            continue
+        with open(done) as f:
+            res = json.load(f)["results"]
+        row["learned"] = {s: res[s]["success_rate"] for s in SCENARIOS if s in res}
+        learner = row["run"].rstrip("/").rsplit("_s", 1)[0]
+        for s, v in row["learned"].items():
+            rates.setdefault((learner, s), []).append(v)
+    for cell in summary["learners"]:
+        if cell["policy"] == "sample":
+            for (learner, s), v in rates.items():
+                if learner == cell["learner"]:
+                    cell[f"learned/{s}"] = stats.fmt_across(np.array(v))
+    with open(path, "w") as f:
+        json.dump(summary, f, indent=1)
+
+
 def write_summary(out: str, rows: list[dict]) -> None:
     """OUT/summary.json: the runs' rows and, per learner and action choice, mean ± t across
     its seeds (rows of several OUT folders may be joined: ``--join OUT A B``)."""
@@ -97,7 +127,9 @@ def write_summary(out: str, rows: list[dict]) -> None:
 
 
 if __name__ == "__main__":
-    if sys.argv[1] == "--join":
+    if sys.argv[1] == "--learned":
+        add_learned(sys.argv[2])
+    elif sys.argv[1] == "--join":
         write_summary(sys.argv[2], [r for d in sys.argv[3:] for r in
                                     json.load(open(os.path.join(d, "summary.json")))["runs"]])
     else:
