@@ -94,19 +94,26 @@ robustness: $(VENV)/.installed
 	cp runs/robustness/REPORT.md runs/robustness/summary.json runs/robustness/runs.json \
 	   runs/robustness/preset.json runs/robustness/*.png results/robustness/learners/
 
-# What results/robustness holds: the defence (camappo/configs.py), all its stages, 3 seeds,
-# under every attack at K = 5, sampled and greedy (about 2 h a seed on one core; rerun to
-# resume). Copy results/robustness/trials/* into runs/defence/trials/ first to evaluate the
-# committed policies only. Its trials keep their last round, evaluations and adversaries.
+# What results/robustness holds: the defences (camappo/configs.py: the ATLA defence, all its
+# stages, and the gate, both parts), 3 seeds, under every attack at K = 5 and the paper's noise
+# at K = 1, 3, 5, beside MAPPO, the recommended and the paper's CA-MAPPO under the faults that
+# persist; sampled and greedy (about 2 h a seed on one core; rerun to resume).
+# `sh results/robustness/reuse.sh` first puts the committed policies where it evaluates them
+# only. Its trials keep their policies (where no other folder of results/ keeps them),
+# evaluations and adversaries.
 defence: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset defence --out runs/defence --jobs 2
 	mkdir -p results/robustness
 	cp runs/defence/REPORT.md runs/defence/summary.json runs/defence/runs.json \
 	   runs/defence/preset.json runs/defence/*.png results/robustness/
-	for d in runs/defence/trials/*/; do n=$$(basename $$d); mkdir -p results/robustness/trials/$$n; \
-	  cp $$d/config.json $$d/policy.msgpack $$d/metrics.jsonl $$d/done.json $$d/eval_*.json \
-	     results/robustness/trials/$$n/; \
-	  for a in $$d/adversary/*/; do m=results/robustness/trials/$$n/adversary/$$(basename $$a); \
+	for d in runs/defence/trials/*/; do n=$$(basename $$d); m=results/robustness/trials/$$n; \
+	  mkdir -p $$m; cp $$d/config.json $$d/done.json $$d/eval_*.json $$m/; \
+	  case $$n in defence_*) cp $$d/policy.msgpack $$d/metrics.jsonl $$m/;; \
+	    gate_*) for p in fast robust; do mkdir -p $$m/$$p; \
+	      cp $$d/$$p/config.json $$d/$$p/policy.msgpack $$d/$$p/metrics.jsonl $$m/$$p/; done;; \
+	    *) cp $$d/metrics.jsonl $$m/;; esac; \
+	  for a in $$d/adversary/*/; do [ -d $$a ] || continue; \
+	    m=results/robustness/trials/$$n/adversary/$$(basename $$a); \
 	    mkdir -p $$m; cp $$a/config.json $$a/policy.msgpack $$m/; done; done
 
 # What results/traffic holds: the learners of results/ in every traffic mode with identical and

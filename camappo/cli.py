@@ -28,7 +28,7 @@ from camappo.configs import CONFIGS
 from camappo.experiments.rundir import WEIGHT_FILES
 from camappo.experiments.train import ADVERSARY_STEPS
 from camappo.scenario import (
-    ATTACK_KINDS, ATTACK_TARGETS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAFFIC_MODES,
+    ATTACK_TARGETS, EVAL_ATTACKS, PAPER_TRAIN_ATTACK, TEST_SCENARIOS, TRAFFIC_MODES,
     TRAIN_ATTACK_TARGETS, ScenarioError,
 )
 from camappo.util import markdown_table
@@ -103,7 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                              f"{name}: {c.about}" for name, c in CONFIGS.items())
                          + ". Sets the algorithm, K_target, training attack, budget and options "
                            "(the flags given beside it override them; defence trains all its "
-                           "rounds and takes only --seed, --out, --set)")
+                           "rounds, gate both its parts: they take only --seed, --out, --set, "
+                           "--traffic)")
     p_train.add_argument("--algo", default=None,
                          choices=["mappo", "ad-mappo", "ca-mappo", "maacktr", "atla"],
                          help="the learner (required without --config)")
@@ -223,8 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("run_dir")
     p_eval.add_argument("--k", type=float, default=1.0, help="noise intensity of the attacks")
     p_eval.add_argument("--attack", default="gaussian", metavar="NAME",
-                        help=f"attack kind: {', '.join(ATTACK_KINDS)} (gaussian: the paper's "
-                             "Eq. 13)")
+                        help=f"attack: {', '.join(EVAL_ATTACKS)} (gaussian: the paper's "
+                             "Eq. 13; -coupled: the adaptive kind coupled in time)")
     p_eval.add_argument("--target", nargs="+", default=None, metavar="T",
                         help=f"attacked AV(s): {', '.join(EVAL_TARGETS)} (default: the paper's "
                              "first-straight and second-straight); the ideal scenario is always "
@@ -291,11 +292,10 @@ def _simulate(args, episodes: int, seed: int, json_path: str | None) -> int:
 
 def _train(args) -> int:
     from camappo.experiments.train import (
-        NOISELESS, Run, config_from_args, config_scenario, train_defence,
+        NOISELESS, Run, config_from_args, config_scenario, train_defence, train_gate,
     )
 
-    scenario = config_scenario(args.config, args.overrides, args.traffic)
-    if args.config == "defence":
+    if args.config in ("defence", "gate"):
         given = [flag for flag, value in (
             ("--algo", args.algo), ("--k-target", args.k_target), ("--victim", args.victim),
             ("--population", args.population), ("--population-share", args.population_share),
@@ -303,13 +303,21 @@ def _train(args) -> int:
             ("--total-env-steps", args.total_env_steps), ("--hp", args.hp_overrides),
             ("--curriculum", args.curriculum)) if value]
         if given:
-            raise ScenarioError(f"{', '.join(given)} is invalid with --config defence: the "
-                                "defence's rounds are defined in camappo/configs.py; allowed "
-                                "--seed, --out, --set, --resume")
-        train_defence(args.seed, args.out, scenario)
+            raise ScenarioError(f"{', '.join(given)} is invalid with --config {args.config}: "
+                                f"the {args.config}'s {'rounds' if args.config == 'defence' else 'parts'} "
+                                "are defined in camappo/configs.py; allowed --seed, --out, "
+                                "--set, --traffic, --resume")
+        if args.config == "gate":
+            train_gate(args.seed, args.out, args.overrides, args.traffic)
+            print(f"done: the gate of seed {args.seed} in {args.out} (its parts in "
+                  f"{args.out}/fast and {args.out}/robust)")
+            return 0
+        train_defence(args.seed, args.out, config_scenario(args.config, args.overrides,
+                                                           args.traffic))
         print(f"done: the defence of seed {args.seed}; its policy in {args.out}/policy.msgpack, "
               f"its earlier rounds in {args.out}/stages/")
         return 0
+    scenario = config_scenario(args.config, args.overrides, args.traffic)
     named = CONFIGS[args.config] if args.config else None
     if named is None and args.algo is None:
         raise ScenarioError("algo=None is invalid: pass --config NAME "

@@ -17,8 +17,13 @@ the command line lists them without importing JAX programs).
   (``DEFENCE``), the later ones against a population of the earlier rounds' learned
   adversaries, the last two with SA-PPO's smoothness regulariser. The defended rows of
   ``results/robustness``.
+- ``gate``: the V2V consistency gate (``camappo.algos.gate``, ``GATE``): each AV follows MAPPO
+  (the recommended options) while its view agrees with its teammates', else the recommended
+  CA-MAPPO trained against a per-episode bias on every AV or none (this configuration); the
+  defence of ``results/robustness`` that drives at MAPPO's speed noise-free.
 
-``camappo train --config NAME`` trains one (``defence``: all its rounds, resumable),
+``camappo train --config NAME`` trains one (``defence``: all its rounds; ``gate``: both its
+parts; resumable),
 ``camappo reproduce`` grids them (presets ``results``, ``paper``, ``defence``). Measurements
 behind each choice: docs/experiments.md.
 """
@@ -116,7 +121,33 @@ CONFIGS: dict[str, Config] = {
                     about="the paper's method (CA-MAPPO, K_target 5) with the defaults"),
     "defence": Config("ad-mappo", 5.0, "all-or-none", 3_200_000, ("obs_stack=4",),
                       about="memory + seven ATLA rounds: holds against adaptive attacks"),
+    # The gate's robust part (GATE); ``camappo train --config gate`` trains both parts
+    "gate": Config(
+        "ca-mappo", 5.0, "all-or-none", 3_800_000, _RECOMMENDED_OPTIONS,
+        run=("select_every=20", "select_min_speed=22", "select_score=worst"),
+        about="MAPPO while the V2V views agree, else a bias-trained CA-MAPPO: fast and robust",
+        scenario=("attack_kind=bias",)),
 }
+
+
+@dataclasses.dataclass(frozen=True)
+class Gate:
+    """The V2V consistency gate (``camappo.algos.gate``): two learners trained apart, composed."""
+
+    fast: Config
+    """The learner each AV follows while its view agrees with its teammates'."""
+    robust: Config
+    """The learner it follows once it does not."""
+    threshold: float
+    """Disagreement, in sigma of any feature, that raises the alarm."""
+
+
+GATE = Gate(
+    fast=dataclasses.replace(CONFIGS["recommended"], algo="mappo", k_target=None,
+                             train_attack="first-straight", about="the gate's fast part"),
+    robust=CONFIGS["gate"],
+    threshold=0.5,
+)
 
 DEFENCE = Defence(
     base=CONFIGS["defence"],

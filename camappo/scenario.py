@@ -45,6 +45,11 @@ ATTACK_KINDS: tuple[str, ...] = ("gaussian", "uniform", "mad", "critic", "learne
                                  "correlated", "bias", "missing", "stale")
 ADAPTIVE_ATTACKS: tuple[str, ...] = ("mad", "critic", "learned")
 PERSISTENT_ATTACKS: tuple[str, ...] = ("correlated", "bias", "missing", "stale")
+# Evaluation attacks beyond the kinds: an adaptive kind coupled in time, each vehicle's
+# perturbation moving at most COUPLED_DRIFT * K * sigma per decision (``attack_drift``).
+COUPLED_ATTACKS: dict[str, str] = {"mad-coupled": "mad", "learned-coupled": "learned"}
+COUPLED_DRIFT = 0.2
+EVAL_ATTACKS: tuple[str, ...] = ATTACK_KINDS + tuple(COUPLED_ATTACKS)
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")

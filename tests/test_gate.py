@@ -1,5 +1,7 @@
 """The V2V consistency gate (camappo.algos.gate): two policies behind a disagreement detector."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,22 +42,37 @@ def test_the_gate_follows_the_fast_policy_until_a_view_disagrees_or_misses_a_veh
     np.testing.assert_array_equal(values, jnp.stack([vf[0], vr[1], vr[2]]))
 
 
-def test_a_gated_run_drives_as_its_fast_run_without_attack_and_names_bad_parts(tmp_path):
-    from camappo.algos.ppo import PPOConfig
+def test_a_trained_gate_drives_as_its_fast_part_without_attack_and_names_bad_parts(tmp_path):
+    import json
+    import os
+
+    from camappo.configs import Config, Gate
     from camappo.experiments.evaluate import evaluate_run
     from camappo.experiments.rundir import load_policy, write_gate
-    from camappo.experiments.train import Run, TrainConfig
+    from camappo.experiments.train import train_gate
 
-    tiny = PPOConfig(num_envs=4, num_steps=16, total_env_steps=4 * 16 * 2, num_minibatches=2,
-                     update_epochs=1, hidden=(16, 16))
-    runs = [str(tmp_path / f"s{s}") for s in (0, 1)]
-    for s, out in enumerate(runs):
-        Run(TrainConfig(algo="mappo", ppo=tiny, seed=s), out, progress=False).train()
+    net = ("hidden=(16, 16)", "num_envs=4", "num_steps=16", "num_minibatches=2",
+           "update_epochs=1")
+    tiny = Gate(fast=Config("mappo", None, "first-straight", 128, net),
+                robust=Config("ad-mappo", 5.0, "all-or-none", 128, net,
+                              scenario=("attack_kind=bias",)), threshold=0.5)
     gated = str(tmp_path / "gate")
-    conf = write_gate(runs[0], runs[1], gated)
-    assert conf["train"] == {"algo": "gate", "fast": "../s0", "robust": "../s1",
-                             "threshold": 0.5}
+    train_gate(0, gated, progress=False, gate=tiny)
+    runs = [os.path.join(gated, p) for p in ("fast", "robust")]
+    conf = json.load(open(os.path.join(gated, "config.json")))
+    assert conf["train"] == {"algo": "gate", "fast": "fast", "robust": "robust",
+                             "threshold": 0.5, "k_target": None, "seed": 0}
     assert conf["scenario"]["v2v_check"] is True
+    robust = json.load(open(os.path.join(runs[1], "config.json")))
+    assert (robust["train"]["algo"], robust["train"]["train_attack"],
+            robust["scenario"]["attack_kind"]) == ("ad-mappo", "all-or-none", "bias")
+    # a rerun trains nothing; a part of other settings is named, not reused
+    stamps = [os.stat(os.path.join(r, "policy.msgpack")).st_mtime_ns for r in runs]
+    train_gate(0, gated, progress=False, gate=tiny)
+    assert stamps == [os.stat(os.path.join(r, "policy.msgpack")).st_mtime_ns for r in runs]
+    other = Gate(tiny.fast, dataclasses.replace(tiny.robust, total_env_steps=256), 0.5)
+    with pytest.raises(ScenarioError, match="total_env_steps: 128 in the run, 256 now"):
+        train_gate(0, gated, progress=False, gate=other)
     net, params, _ = load_policy(gated)
     assert isinstance(net, Gated) and set(params["params"]) == {"fast", "robust"}
     # noise-free the views agree: the same episodes, action for action, as the fast run
@@ -63,6 +80,15 @@ def test_a_gated_run_drives_as_its_fast_run_without_attack_and_names_bad_parts(t
     theirs = evaluate_run(runs[0], 5.0, 8, scenarios=("ideal",))["results"]["ideal"]
     for m in ("success_rate", "avg_reward", "avg_speed"):
         assert mine[m] == pytest.approx(theirs[m], rel=1e-6)
+    # its row: the gate's seed is the fast part's, its training time the two parts' sum
+    from camappo.experiments.summary import rows_of
+    from camappo.experiments.rundir import training_time
+
+    parts = [training_time(r)["train_wall_s"] for r in runs]
+    row = rows_of(gated, evaluate_run(gated, 5.0, 8, scenarios=("ideal",)))[0]
+    assert (row["algo"], row["seed"], row["k_target"], row["train_parts_wall_s"]) == \
+        ("gate", 0, None, parts)
+    assert row["train_wall_s"] == pytest.approx(parts[0] + parts[1]) and parts[0] > 0
     with pytest.raises(ScenarioError, match="already holds a run"):
         write_gate(runs[0], runs[1], gated)
     with pytest.raises(ScenarioError, match="robust=.* is invalid: allowed a PPO-family run"):

@@ -1,6 +1,7 @@
 """The reproduction pipeline on a tiny grid: interrupted and rerun, it finishes without redoing
 finished trials, and its report has the paper's tables and the figures."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -708,9 +709,56 @@ def test_the_defence_is_its_definition_and_the_committed_runs_match_it():
     # the preset trains it by seed, one trial a chain, and evaluates the learned attack on the
     # second straight only
     preset = rp.PRESETS["defence"]
-    assert [t.name for t in rp.grid(preset)] == ["defence_s0", "defence_s1", "defence_s2"]
+    assert [t.name for t in rp.grid(preset)][:5] == [
+        "defence_s0", "gate_s0", "mappo_s0", "ca-mappo_k5_vs-either-straight_s0", "paper_s0"]
+    assert len(rp.grid(preset)) == 15
     assert rp._learned_targets(preset) == ("attack-second",)
     assert preset.policies == ("sample", "greedy") and preset.episodes == 1000
+
+
+def test_the_gate_is_its_definition_and_the_preset_evaluates_the_defences_deepest(monkeypatch,
+                                                                                tmp_path):
+    from camappo.configs import CONFIGS, GATE
+    from camappo.experiments import evaluate
+    from camappo.experiments.train import config_from_args, config_scenario, gate_config
+
+    fast, robust = gate_config(2, "fast"), gate_config(2, "robust")
+    # the fast part: MAPPO on the recommended options; the robust part: the recommended
+    # CA-MAPPO trained against a per-episode bias on every AV or none
+    assert fast == config_from_args("mappo", None, 2, 3_800_000, config="recommended")
+    assert robust == config_from_args("ca-mappo", 5.0, 2, 3_800_000, train_attack="all-or-none",
+                                      config="recommended")
+    assert config_scenario(GATE.robust).attack_kind == "bias"
+    assert config_scenario(GATE.fast) == rp.Scenario() and GATE.threshold == 0.5
+    assert CONFIGS["gate"] is GATE.robust
+    paper = rp.train_config(rp.Trial("paper", None, 1), rp.PRESETS["defence"], "x")
+    assert paper == config_from_args("ca-mappo", 5.0, 1, 3_200_000)  # the paper's method
+    # the committed gate's parts are this definition
+    from camappo.experiments.train import require_same_config
+
+    for s in (0, 1, 2):
+        for part in ("fast", "robust"):
+            run_dir = os.path.join(ROOT, "results", "robustness", "trials", f"gate_s{s}", part)
+            require_same_config(run_dir, gate_config(s, part), config_scenario(getattr(GATE,
+                                                                                        part)))
+    # the defences: every attack at K = 5, the paper's noise at 1, 3, 5; the others: K = 5,
+    # the paper's noise and the faults that persist
+    calls = []
+    monkeypatch.setattr(evaluate, "evaluate_run",
+                        lambda run, k, n, policy, attack="gaussian", scenarios=None:
+                        calls.append((os.path.basename(run), k, policy, attack)))
+    monkeypatch.setattr(rp, "_train_adversaries", lambda *a, **k: None)
+    preset = dataclasses.replace(rp.PRESETS["defence"], policies=("greedy",))
+    for name in ("gate", "mappo"):
+        trial = rp.Trial(name, None, 0)
+        os.makedirs(tmp_path / "trials" / trial.name)
+        (tmp_path / "trials" / trial.name / "done.json").write_text("{}")
+        rp.run_trial(trial, str(tmp_path), preset, progress=False)
+    gate = [c[1:] for c in calls if c[0] == "gate_s0"]
+    assert gate == [(5.0, "greedy", "gaussian")] + [(5.0, "greedy", a) for a in rp.SUITE] + [
+        (3.0, "greedy", "gaussian"), (1.0, "greedy", "gaussian")]
+    assert [c[1:] for c in calls if c[0] == "mappo_s0"] == [
+        (5.0, "greedy", a) for a in ("gaussian",) + rp.PERSISTENT_ATTACKS]
 
 
 def test_the_main_job_reads_the_paper_grids_policies_and_names_what_is_missing(tmp_path):

@@ -119,6 +119,15 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
         mad = json.load(open(f"{out}/eval_mad_k2_sample.json"))
         assert mad["attack"] == "mad" and set(mad["results"]) == {
             "ideal", "attack-all", "attack-random"}
+        # MAD coupled in time: MAD at attack_drift 0.2, kept under its own name
+        assert cli.main(["evaluate", out, "--k", "2", "--episodes", "3", "--attack",
+                         "mad-coupled", "--target", "all"]) == 0
+        coupled = json.load(open(f"{out}/eval_mad-coupled_k2_sample.json"))
+        from camappo.experiments.evaluate import evaluate_run
+
+        same = evaluate_run(out, 2.0, 3, attack="mad", scenarios=("ideal", "attack-all"),
+                            overrides={"attack_drift": 0.2})
+        assert coupled["attack"] == "mad-coupled" and coupled["results"] == same["results"]
         capsys.readouterr()
         assert cli.main(["evaluate", out, "--k", "2", "--episodes", "2", "--backend",
                          "highway-env", "--target", "second-straight"]) == 0
@@ -141,17 +150,20 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
     # greedy (above) and sampled actions were one compiled program (per attack kind)
     from camappo.experiments.evaluate import run_evaluator
 
-    assert run_evaluator(net, 3, 100)._cache_size() == (2 if obs_norm else 1)  # gaussian, mad
+    # gaussian, mad, mad coupled
+    assert run_evaluator(net, 3, 100)._cache_size() == (3 if obs_norm else 1)
     # the MAD evaluation kept in the run above (the same K and episodes) joins them
     assert {r["scenario"] for r in rows if r["attack"] == "mad"} == (
         {"ideal", "attack-all", "attack-random"} if obs_norm else set())
+    assert {r["scenario"] for r in rows if r["attack"] == "mad-coupled"} == (
+        {"ideal", "attack-all"} if obs_norm else set())
     if obs_norm:  # ... but not when it was made from other initial states (another seed)
         kept = Path(out) / "eval_mad_k2_sample.json"
         mad = kept.read_text()
         kept.write_text(json.dumps({**json.loads(mad), "seed": 1}))
         other = summarize([out], 2.0, str(tmp_path / "res1"), episodes=3, policies=("sample",),
                           progress=False)
-        assert {r["attack"] for r in other} == {"gaussian"}
+        assert {r["attack"] for r in other} == {"gaussian", "mad-coupled"}
         kept.write_text(mad)
     for r in rows:
         assert {"algo", "k_target", "seed", "scenario", "k", "episodes", "success_rate",
@@ -160,7 +172,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path, obs_norm, capsys):
         assert r["episodes"] == 3 and r["train_env_steps"] == 4 * 16 * 5
     assert json.load(open(tmp_path / "res" / "runs.json")) == rows
     cells = json.load(open(tmp_path / "res" / "summary.json"))  # one seed: no spread
-    assert len(cells) == (6 if obs_norm else 3) and all(
+    assert len(cells) == (8 if obs_norm else 3) and all(
         c["seeds"] == [0] and c["success_rate_ci95"] is None for c in cells)
     md = open(tmp_path / "res" / "summary.md").read()
     # the same tables as REPORT.md: K = 2 is none of the paper's, so a table of its own
@@ -352,7 +364,7 @@ def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
                             config="recommended")
     assert (mine.ppo.update_epochs, mine.select_every, mine.ppo.lane_features) == (3, 5, True)
     with pytest.raises(ScenarioError, match="config='fast' is invalid: allowed recommended, "
-                                            "traffic-mixture, paper, defence"):
+                                            "traffic-mixture, paper, defence, gate"):
         config_from_args("mappo", None, config="fast")
     with pytest.raises(ScenarioError, match="invalid for algo='maacktr'"):
         config_from_args("maacktr", None, config="recommended")
@@ -369,8 +381,11 @@ def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
     assert "invalid choice: 'fast'" in capsys.readouterr().err
     assert cli.main(["train", "--config", "defence", "--algo", "mappo", "--out", "x"]) == 2
     assert "--algo is invalid with --config defence" in capsys.readouterr().err
+    assert cli.main(["train", "--config", "gate", "--k-target", "3", "--out", "x"]) == 2
+    assert "--k-target is invalid with --config gate: the gate's parts are defined" in \
+        capsys.readouterr().err
     assert cli.main(["train", "--out", "x"]) == 2
-    assert "pass --config NAME (recommended, traffic-mixture, paper, defence) or --algo" in \
+    assert "pass --config NAME (recommended, traffic-mixture, paper, defence, gate) or --algo" in \
         capsys.readouterr().err
     # a configuration's traffic and scenario options, under --traffic and --set
     from camappo.experiments.train import config_scenario

@@ -29,7 +29,8 @@ from camappo.algos.actor_critic import advance_stack, masked_logits, policy_fn, 
 from camappo.envs import merge
 from camappo.experiments.rundir import eval_path, load_adversary, load_policy
 from camappo.scenario import (
-    ADAPTIVE_ATTACKS, ATTACK_KINDS, ATTACK_TARGETS, TEST_SCENARIOS, Scenario, ScenarioError,
+    ADAPTIVE_ATTACKS, ATTACK_KINDS, ATTACK_TARGETS, COUPLED_ATTACKS, COUPLED_DRIFT, EVAL_ATTACKS,
+    TEST_SCENARIOS, Scenario, ScenarioError,
 )
 from camappo.sim import attack, observation
 from camappo.util import atomic_write_text
@@ -261,10 +262,11 @@ def summarize(per_episode: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def check_attack(attack_kind: str, k: float, scenarios=PAPER_SCENARIOS) -> None:
+def check_attack(attack_kind: str, k: float, scenarios=PAPER_SCENARIOS,
+                 allowed=ATTACK_KINDS) -> None:
     """Raise ScenarioError naming the field unless the attack, K and scenarios are valid."""
-    if attack_kind not in ATTACK_KINDS:
-        raise ScenarioError(f"attack={attack_kind!r} is invalid: allowed {', '.join(ATTACK_KINDS)}")
+    if attack_kind not in allowed:
+        raise ScenarioError(f"attack={attack_kind!r} is invalid: allowed {', '.join(allowed)}")
     if not (isinstance(k, (int, float)) and not isinstance(k, bool) and math.isfinite(k)
             and k >= 0):
         raise ScenarioError(f"k={k!r} is invalid: noise intensity must be a finite number >= 0")
@@ -328,13 +330,16 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     episodes and seed are reused and only the missing ones run; without, the requested ones are
     evaluated again. ``overrides`` (Scenario fields) evaluate in a changed scenario: nothing is
     read from or written to the run directory then. ``weights``: which of the run's weights
-    (``WEIGHT_FILES``; the kept policy by default)."""
+    (``WEIGHT_FILES``; the kept policy by default). ``attack`` may be a coupled one
+    (``COUPLED_ATTACKS``: its kind at ``attack_drift`` = ``COUPLED_DRIFT``), kept under its
+    own name."""
 
     scenarios = tuple(scenarios or PAPER_SCENARIOS)
-    check_attack(attack, k, scenarios)
+    check_attack(attack, k, scenarios, EVAL_ATTACKS)
+    kind = COUPLED_ATTACKS.get(attack, attack)
     if policy not in ("sample", "greedy"):
         raise ScenarioError(f"policy={policy!r} is invalid: allowed sample, greedy")
-    if attack == "learned" and weights != "kept":
+    if kind == "learned" and weights != "kept":
         raise ScenarioError(f"weights={weights!r} is invalid with attack='learned': the "
                             "adversaries were trained against the kept policy; allowed: kept")
     path = eval_path(run_dir, k, policy, attack, weights)
@@ -349,11 +354,12 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     if not todo:
         return out
     net, params, conf = load_policy(run_dir, weights)
-    base = scenario_of(conf, overrides)
+    drift = {"attack_drift": COUPLED_DRIFT} if attack in COUPLED_ATTACKS else {}
+    base = scenario_of(conf, {**drift, **(overrides or {})} or None)
     evaluator = run_evaluator(net, episodes, base.horizon)
     single = run_evaluator(net, episodes, base.horizon, single_target=True)
     inputs = evaluator_input(params, policy)
-    if attack == "learned":  # each target has its own adversary; nobody attacks "ideal"
+    if kind == "learned":  # each target has its own adversary; nobody attacks "ideal"
         for name in todo:
             target = TARGET_OF[name]
             if target == "none":
@@ -365,11 +371,11 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
             one = run_evaluator(net, episodes, base.horizon, single_target=True,
                                 director=director)
             out["results"].update(evaluate_scenarios(
-                run, evaluator_input(params, policy, d_params), base, k, seed, (name,), attack,
+                run, evaluator_input(params, policy, d_params), base, k, seed, (name,), kind,
                 one))
     else:
         out["results"].update(evaluate_scenarios(evaluator, inputs, base, k, seed, todo,
-                                                    attack, single))
+                                                    kind, single))
     if not overrides:
         atomic_write_text(path, json.dumps(out, indent=2) + "\n")
     return out

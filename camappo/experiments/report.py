@@ -35,7 +35,7 @@ from camappo.experiments.summary import (
     learner_suffix, load_paper, rows_of, shared_settings, tell_apart, timing_table,
     trained_against, variant_of,
 )
-from camappo.scenario import ATTACK_KINDS
+from camappo.scenario import EVAL_ATTACKS
 from camappo.stats import fmt_rate
 from camappo.util import atomic_write_text, markdown_table
 
@@ -113,7 +113,7 @@ def robustness_tables(rows) -> list[str]:
     seed the lowest success over the kinds (the attacker picks the strongest attack against
     each trained policy), then its mean ± t across seeds, with the kind that is worst on
     average. Empty unless more than one attack kind was evaluated."""
-    kinds = [a for a in ATTACK_KINDS if any(r.get("attack", "gaussian") == a for r in rows)]
+    kinds = [a for a in EVAL_ATTACKS if any(r.get("attack", "gaussian") == a for r in rows)]
     if len(kinds) < 2:
         return []
     lines = ["## Robustness: success rate under each attack", "",
@@ -123,7 +123,12 @@ def robustness_tables(rows) -> list[str]:
              "victim's clean and attacked action distributions; critic: descent on the victim "
              "critic's value; learned: a trained adversary's choice of action, reached by the "
              "same ascent (with greedy actions, an adversary trained against the greedy "
-             "victim). Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
+             "victim). The faults that persist: correlated (AR(1) over decisions with Eq. 13's "
+             "marginal), bias (one draw per episode), missing (detections absent in runs), "
+             "stale (the observation of some decisions ago): the scenario's fields say how "
+             "much. -coupled: the adaptive kind with each vehicle's perturbation starting "
+             "from the last decision's and moving at most 0.2 K σ per decision. "
+             "Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
              "the lowest success over the kinds evaluated (–: not evaluated) per seed, averaged, "
              "after the kind that is worst on average. summary.json has the collision rates and "
              "speeds.", ""]
@@ -481,7 +486,7 @@ def summarize(run_dirs: list[str], k: float, out: str, episodes: int = 1000,
                     f"{s} {r['success_rate']:.3f}" for s, r in evaluation["results"].items()))
             # evaluations under the other attack kinds kept in the run directory (camappo
             # evaluate --attack KIND) are summarised too; they are never run here
-            for kind in (a for a in ATTACK_KINDS if a != "gaussian"):
+            for kind in (a for a in EVAL_ATTACKS if a != "gaussian"):
                 # evaluate_run's own episodes and seed (0): the same initial states
                 kept = kept_evaluation(eval_path(run_dir, k, policy, kind), episodes)
                 if kept:
@@ -535,16 +540,29 @@ def report(out: str, progress: bool = True) -> str:
     lines = [f"# Reproduction report: `{out}`", ""]
     if preset is not None:
         attacks = ", ".join(("gaussian",) + tuple(preset.get("attacks", ())))
-        if tuple(preset["algos"]) == ("defence",):
-            from camappo.configs import DEFENCE
+        from camappo.configs import DEFENCE, GATE
 
-            budget = (f"the defence of `camappo.configs` (a base learner of "
-                      f"{DEFENCE.base.total_env_steps:,} env steps, then {len(DEFENCE.rounds)} "
-                      f"hardening rounds of {DEFENCE.round_steps:,}; the rows are its last "
-                      "round's).")
-        else:
-            budget = (f"{preset['ppo_steps']:,} env steps (PPO family), "
-                      f"{preset['acktr_steps']:,} (MAACKTR)." + config_text(preset.get("config")))
+        parts = []
+        if "defence" in preset["algos"]:
+            parts.append(f"the defence of `camappo.configs` (a base learner of "
+                         f"{DEFENCE.base.total_env_steps:,} env steps, then "
+                         f"{len(DEFENCE.rounds)} hardening rounds of {DEFENCE.round_steps:,}; "
+                         "the rows are its last round's)")
+        if "gate" in preset["algos"]:
+            parts.append(f"the gate of `camappo.configs` (its fast {GATE.fast.algo} and robust "
+                         f"{GATE.robust.algo} of {GATE.fast.total_env_steps:,} and "
+                         f"{GATE.robust.total_env_steps:,} env steps, at {GATE.threshold:g} sigma)")
+        if "paper" in preset["algos"]:
+            parts.append("the paper's CA-MAPPO (`camappo.configs`' `paper`)")
+        if set(preset["algos"]) - {"defence", "gate", "paper"}:
+            parts.append(f"{preset['ppo_steps']:,} env steps (PPO family), "
+                         f"{preset['acktr_steps']:,} (MAACKTR)")
+        budget = "; ".join(parts) + "." + (config_text(preset.get("config")) if set(
+            preset["algos"]) - {"defence", "gate", "paper"} else "")
+        if preset.get("baseline_attacks") is not None:
+            budget += (" The trials that are no defence: at K = "
+                       f"{', '.join(f'{k:g}' for k in preset.get('attack_ks') or preset['eval_ks'])}"
+                       f" under gaussian, {', '.join(preset['baseline_attacks'])}.")
         lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, evaluated at K = "
                   f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
                   f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "

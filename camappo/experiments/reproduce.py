@@ -43,7 +43,9 @@ import time
 import traceback
 from typing import Any
 
-from camappo.scenario import PAPER_TRAIN_ATTACK, PERSISTENT_ATTACKS, Scenario, ScenarioError
+from camappo.scenario import (
+    COUPLED_ATTACKS, PAPER_TRAIN_ATTACK, PERSISTENT_ATTACKS, Scenario, ScenarioError,
+)
 from camappo.util import atomic_write_text
 
 EXECUTORS = ("local", "ray")
@@ -84,6 +86,12 @@ class Preset:
     attack_targets: tuple[str, ...] = ()
     """Test scenarios of the robustness table (attack-first, attack-second, attack-random,
     attack-all); the Gaussian attack is evaluated in them too."""
+    attack_ks: tuple[float, ...] | None = None
+    """The K of the ``attacks`` (None: every evaluation K); the other ``eval_ks`` are then the
+    paper's Gaussian noise alone."""
+    baseline_attacks: tuple[str, ...] | None = None
+    """The attack kinds of the trials that are no defence (not ``DEFENCES``), which are then
+    evaluated at ``attack_ks`` only (the K sweep is the defences'); None: all trials alike."""
     learned_targets: tuple[str, ...] | None = None
     """The scenarios of ``attack_targets`` in which the learned attack is evaluated (one
     adversary trained per run, target and action choice); None: all of them."""
@@ -110,9 +118,12 @@ class Preset:
     (``camappo.scenario.TRAFFIC_NAMES``; ``--traffic``)."""
 
 
+# Trials of a named configuration that is trained in its own way (all its rounds; both parts)
+DEFENCES = ("defence", "gate")
 # The attack suite of the robustness presets besides the paper's Gaussian noise: bounded,
-# adaptive, learned, and the faults that persist across decisions (camappo.sim.attack).
-SUITE = ("uniform", "mad", "critic", "learned") + PERSISTENT_ATTACKS
+# adaptive, learned, the faults that persist across decisions (camappo.sim.attack), and the
+# adaptive ones coupled in time.
+SUITE = ("uniform", "mad", "critic", "learned") + PERSISTENT_ATTACKS + tuple(COUPLED_ATTACKS)
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),
@@ -135,13 +146,20 @@ PRESETS = {
                          policies=("sample",), obs_sweep=(), mpc_plans=0, attacks=SUITE,
                          attack_targets=("attack-first", "attack-second", "attack-random",
                                          "attack-all")),
-    # The defence (camappo.configs.DEFENCE), every round of it, under the robustness table's
-    # attacks at K = 5 with sampled and greedy actions; its learned adversaries (1M steps, one
-    # per seed and action choice) attack the second straight, the defence's weakest target.
-    "defence": Preset("defence", seeds=(0, 1, 2), algos=("defence",), k_targets=(5.0,),
-                      eval_ks=(5.0,), obs_sweep=(), mpc_plans=0, attacks=SUITE,
+    # The defences (camappo.configs: the ATLA defence, every round of it, and the gate, both
+    # parts) under the robustness table's attacks at K = 5 with sampled and greedy actions, the
+    # paper's noise at K = 1, 3, 5; their learned adversaries (1M steps, one per seed and
+    # action choice) attack the second straight, the defence's weakest target. Beside them, at
+    # K = 5 under the paper's noise and the faults that persist: MAPPO and CA-MAPPO of the
+    # recommended configuration and the paper's CA-MAPPO ("paper": the paper's method).
+    "defence": Preset("defence", seeds=(0, 1, 2),
+                      algos=("defence", "gate", "mappo", "ca-mappo", "paper"),
+                      train_attacks=("either-straight",), variant_algos=(), k_targets=(5.0,),
+                      eval_ks=(5.0, 3.0, 1.0), attack_ks=(5.0,), obs_sweep=(), mpc_plans=0,
+                      attacks=SUITE, baseline_attacks=PERSISTENT_ATTACKS,
                       attack_targets=("attack-first", "attack-second", "attack-all"),
-                      learned_targets=("attack-second",), adversary_steps=1_000_000),
+                      learned_targets=("attack-second",), adversary_steps=1_000_000,
+                      ppo_steps=3_800_000, config="recommended"),
     # The main job's (camappo run): the paper grid's committed policies (results/paper/trials),
     # evaluated afresh on fewer episodes, sampled actions; nothing is trained.
     "main": Preset("main", seeds=(0, 1, 2), episodes=200, policies=("sample",), mpc_plans=64,
@@ -178,7 +196,7 @@ def grid(preset: Preset) -> list[Trial]:
     for level, k in enumerate(sorted(preset.k_targets, reverse=True)):
         for seed in preset.seeds:
             for algo in preset.algos:
-                if algo in ("mappo", "maacktr", "defence"):
+                if algo in ("mappo", "maacktr") + DEFENCES + ("paper",):
                     if level == 0:
                         trials.append(Trial(algo, None, seed))
                 else:
@@ -194,12 +212,21 @@ def grid(preset: Preset) -> list[Trial]:
 
 
 def train_config(trial: Trial, preset: Preset, run_dir: str):
-    """The TrainConfig of a trial trained into ``run_dir`` (the defence: its last round's)."""
-    from camappo.configs import DEFENCE
-    from camappo.experiments.train import PPO_FAMILY, config_from_args, defence_config
+    """The TrainConfig of a trial trained into ``run_dir`` (the defence: its last round's; the
+    gate: its robust part's; "paper": the paper's CA-MAPPO, ``camappo.configs``' "paper")."""
+    from camappo.configs import CONFIGS, DEFENCE
+    from camappo.experiments.train import (
+        PPO_FAMILY, config_from_args, defence_config, gate_config,
+    )
 
     if trial.algo == "defence":
         return defence_config(trial.seed, len(DEFENCE.rounds), run_dir)
+    if trial.algo == "gate":
+        return gate_config(trial.seed, "robust", _rollout_overrides(preset))
+    if trial.algo == "paper":
+        named = CONFIGS["paper"]
+        return config_from_args(named.algo, named.k_target, trial.seed, named.total_env_steps,
+                                _rollout_overrides(preset), named.train_attack, config="paper")
     steps = preset.acktr_steps if trial.algo == "maacktr" else preset.ppo_steps
     if trial.sweep:
         steps = preset.sweep_steps
@@ -224,7 +251,7 @@ def trial_scenario(trial: Trial, preset: Preset | None = None):
 def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and evaluate one trial; returns its done.json record."""
     from camappo.experiments.evaluate import PAPER_SCENARIOS, evaluate_run
-    from camappo.experiments.train import Run, train_defence
+    from camappo.experiments.train import Run, train_defence, train_gate
 
     run_dir = os.path.join(root, "trials", trial.name)
     done_path = os.path.join(run_dir, "done.json")
@@ -233,18 +260,25 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     if not finished and not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
         if trial.algo == "defence":
             train_defence(trial.seed, run_dir, trial_scenario(trial, preset), progress)
+        elif trial.algo == "gate":
+            train_gate(trial.seed, run_dir, traffic=preset.traffic, progress=progress,
+                       overrides=_rollout_overrides(preset))
         else:
             resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
             Run(train_config(trial, preset, run_dir), run_dir, trial_scenario(trial, preset),
                 resume=resume, progress=progress).train()
-    for k in preset.eval_ks:  # cached per K and episodes: only what this preset lacks runs
-        for policy in preset.policies:
+    baseline = preset.baseline_attacks is not None and trial.algo not in DEFENCES
+    attack_ks = preset.eval_ks if preset.attack_ks is None else preset.attack_ks
+    for k in attack_ks if baseline else preset.eval_ks:  # cached per K and episodes: only
+        for policy in preset.policies:                   # what this preset lacks runs
             evaluate_run(run_dir, k, preset.episodes, policy,
                          scenarios=PAPER_SCENARIOS + tuple(
                              s for s in preset.attack_targets if s not in PAPER_SCENARIOS))
-            for attack in preset.attacks:
+            for attack in (preset.baseline_attacks if baseline else preset.attacks):
+                if k not in attack_ks:
+                    break
                 targets = preset.attack_targets
-                if attack == "learned":
+                if COUPLED_ATTACKS.get(attack, attack) == "learned":
                     targets = _learned_targets(preset)
                     _train_adversaries(run_dir, k, preset, progress, policy)
                 evaluate_run(run_dir, k, preset.episodes, policy, attack=attack,
@@ -562,12 +596,22 @@ def reproduce(preset_name: str, out: str, executor: str = "local",
             raise ScenarioError(f"eval_ks={eval_ks!r} is invalid: one or more finite K >= 0")
         preset = dataclasses.replace(preset, eval_ks=ks)
     trials = grid(preset)
-    from camappo.experiments.train import require_same_config
+    from camappo.configs import GATE
+    from camappo.experiments.train import (
+        GATE_PARTS, config_scenario, gate_config, require_same_config,
+    )
 
     for trial in trials:  # before any work: a run of other settings must not be reused or resumed
         run_dir = os.path.join(out, "trials", trial.name)
         config = train_config(trial, preset, run_dir)  # (raises for an invalid option)
-        if os.path.exists(os.path.join(run_dir, "config.json")):
+        if trial.algo == "gate":  # its parts' runs
+            for part in GATE_PARTS:
+                if os.path.exists(os.path.join(run_dir, part, "config.json")):
+                    require_same_config(
+                        os.path.join(run_dir, part),
+                        gate_config(trial.seed, part, _rollout_overrides(preset)),
+                        config_scenario(getattr(GATE, part), traffic=preset.traffic))
+        elif os.path.exists(os.path.join(run_dir, "config.json")):
             require_same_config(run_dir, config, trial_scenario(trial, preset))
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "preset.json"),

@@ -163,6 +163,12 @@ def rows_of(run_dir: str, evaluation: dict[str, Any]) -> list[dict[str, Any]]:
         config = json.load(f)
     train = config["train"]
     timing = training_time(run_dir)
+    if train["algo"] == "gate":  # trains nothing itself: the time is its two parts'
+        parts = [training_time(os.path.join(run_dir, train[p])) for p in ("fast", "robust")]
+        if all(t["train_wall_s"] is not None for t in parts):
+            timing.update(train_env_steps=sum(t["train_env_steps"] for t in parts),
+                          train_wall_s=sum(t["train_wall_s"] for t in parts),
+                          train_parts_wall_s=[t["train_wall_s"] for t in parts])
     if config.get("same_as"):  # grids made before K0 = 0 copied a CA-MAPPO run that could not
         # move its curriculum (K0 = K_target) from its identical Ad-MAPPO twin: not trained
         timing.update(train_wall_s=None, train_steps_per_s=None, same_as=config["same_as"])
@@ -278,6 +284,11 @@ def timing_table(rows: list[dict[str, Any]]) -> str:
                          f"not trained: a copy of {r['same_as']} (identical)", "–"])
             continue
         if r.get("train_wall_s") is None:
+            continue
+        if r.get("train_parts_wall_s"):  # a gate: the sum of its two parts' times
+            fast, robust = r["train_parts_wall_s"]
+            body.append([r["run"], f"{r['train_env_steps']:,}",
+                         f"{r['train_wall_s']:.0f} (fast {fast:.0f} + robust {robust:.0f})", "–"])
             continue
         body.append([r["run"], f"{r['train_env_steps']:,}", f"{r['train_wall_s']:.0f}",
                      f"{r['train_steps_per_s']:,.0f}"])

@@ -276,15 +276,16 @@ RUN_OPTIONS = ("select_every", "select_min_speed", "select_score")
 """TrainConfig fields that ``--hp FIELD=VALUE`` (``overrides``) may set beside the learner's."""
 
 
-def config_scenario(config: str | None, items=(), traffic: str | None = None) -> Scenario:
-    """The scenario a named configuration trains in (its traffic mode and Scenario overrides;
-    None: the paper's), then ``--traffic`` and ``--set`` ``items`` on top."""
+def config_scenario(config, items=(), traffic: str | None = None) -> Scenario:
+    """The scenario a configuration (its name, or a ``camappo.configs.Config``) trains in (its
+    traffic mode and Scenario overrides; None: the paper's), then ``--traffic`` and ``--set``
+    ``items`` on top."""
     from camappo.configs import config_named
     from camappo.util import scenario_overrides
 
     base: dict[str, Any] = {}
     if config is not None:
-        named = config_named(config)
+        named = config_named(config) if isinstance(config, str) else config
         base = scenario_overrides(list(named.scenario), named.traffic)
     return Scenario().with_overrides(**{**base, **scenario_overrides(items, traffic)})
 
@@ -798,3 +799,46 @@ def train_defence(chain: int, out: str, scenario: Scenario | None = None, progre
                                 progress=progress,
                                 resume=os.path.exists(os.path.join(adv, "checkpoints",
                                                                    "latest.msgpack")))
+
+
+# The gate (camappo.configs.GATE): two learners trained apart, composed
+# ---------------------------------------------------------------------------------------------
+GATE_PARTS = ("fast", "robust")
+
+
+def gate_config(seed: int, part: str, overrides=(), gate=None) -> TrainConfig:
+    """The TrainConfig of the gate's ``part`` ("fast" or "robust") of seed ``seed``, from its
+    definition (``gate``, by default ``camappo.configs.GATE``) with the rollout ``overrides``
+    on top."""
+    from camappo.configs import GATE
+
+    named = getattr(gate or GATE, part)
+    options = list(named.options) + list(named.run) + list(overrides)
+    return config_from_args(named.algo, named.k_target, seed, named.total_env_steps, options,
+                            named.train_attack)
+
+
+def train_gate(seed: int, out: str, items=(), traffic: str | None = None, progress: bool = True,
+               overrides=(), gate=None) -> None:
+    """Train (or resume) both parts of the gate of seed ``seed`` into ``out/fast`` and
+    ``out/robust`` (each in its own scenario, ``--set`` ``items`` and ``traffic`` on top), then
+    compose them in ``out`` (``rundir.write_gate``). Finished parts are checked against the
+    definition (``gate``, by default ``camappo.configs.GATE``) and kept."""
+    from camappo.configs import GATE
+    from camappo.experiments.rundir import write_gate
+
+    gate = gate or GATE
+    for part in GATE_PARTS:
+        run_dir = os.path.join(out, part)
+        cfg = gate_config(seed, part, overrides, gate)
+        scenario = config_scenario(getattr(gate, part), items, traffic)
+        if os.path.exists(os.path.join(run_dir, "config.json")):
+            require_same_config(run_dir, cfg, scenario)
+        if not os.path.exists(os.path.join(run_dir, "policy.msgpack")):
+            if progress:
+                print(f"gate seed {seed}: its {part} part ({cfg.algo})", flush=True)
+            resume = os.path.exists(os.path.join(run_dir, "checkpoints", "latest.msgpack"))
+            Run(cfg, run_dir, scenario, resume=resume, progress=progress).train()
+    if not os.path.exists(os.path.join(out, "config.json")):
+        write_gate(os.path.join(out, "fast"), os.path.join(out, "robust"), out, gate.threshold)
+
