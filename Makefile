@@ -99,8 +99,8 @@ robustness: $(VENV)/.installed
 # at K = 1, 3, 5, beside MAPPO, the recommended and the paper's CA-MAPPO under the faults that
 # persist; sampled and greedy (about 2 h a seed on one core; rerun to resume).
 # `sh results/robustness/reuse.sh` first puts the committed policies where it evaluates them
-# only. Its trials keep their policies (where no other folder of results/ keeps them),
-# evaluations and adversaries.
+# only. Its trials keep their policies and training logs where no other folder of results/
+# keeps them (else the last line, for the training time), evaluations and adversaries.
 defence: $(VENV)/.installed
 	$(BIN)/camappo reproduce --preset defence --out runs/defence --jobs 2
 	mkdir -p results/robustness
@@ -110,8 +110,9 @@ defence: $(VENV)/.installed
 	  mkdir -p $$m; cp $$d/config.json $$d/done.json $$d/eval_*.json $$m/; \
 	  case $$n in defence_*) cp $$d/policy.msgpack $$d/metrics.jsonl $$m/;; \
 	    gate_*) for p in fast robust; do mkdir -p $$m/$$p; \
-	      cp $$d/$$p/config.json $$d/$$p/policy.msgpack $$d/$$p/metrics.jsonl $$m/$$p/; done;; \
-	    *) cp $$d/metrics.jsonl $$m/;; esac; \
+	      cp $$d/$$p/config.json $$d/$$p/policy.msgpack $$m/$$p/; done; \
+	      cp $$d/robust/metrics.jsonl $$m/robust/; tail -n 1 $$d/fast/metrics.jsonl > $$m/fast/metrics.jsonl;; \
+	    *) tail -n 1 $$d/metrics.jsonl > $$m/metrics.jsonl;; esac; \
 	  for a in $$d/adversary/*/; do [ -d $$a ] || continue; \
 	    m=results/robustness/trials/$$n/adversary/$$(basename $$a); \
 	    mkdir -p $$m; cp $$a/config.json $$a/policy.msgpack $$m/; done; done

@@ -582,7 +582,7 @@ def test_table_5_lists_hardened_runs_after_the_four_algorithms(tmp_path):
             "collision_rate": 1 - success, "episode_length": 100.0}}}
         rows += rows_of(str(run), evaluation)
     lines = "\n".join(tables_lines(rows, {})).splitlines()
-    assert lines[0] == ("## Table 5: the four algorithms at K = 5, and hardened runs (actions "
+    assert lines[0] == ("## Table 5: the four algorithms at K = 5, and the defences (actions "
                         "sampled from the policy)")
     body = [line for line in lines if line.startswith("| ") and "ideal" in line]
     assert [line.split(" | ")[0] for line in body] == [

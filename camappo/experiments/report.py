@@ -439,7 +439,8 @@ def tables_lines(rows, paper: dict[str, Any], ceiling: dict[str, Any] | None = N
     how = {"sample": "actions sampled from the policy", "greedy": "greedy actions (argmax)"}
     for policy in policies:
         suffix = f" ({how[policy]})"
-        if 1.0 in ks:
+        if any(r["k"] == 1.0 and r["algo"] == "mappo" and r.get("policy", "sample") == policy
+               for r in rows):
             lines += ["## Table 2: MAPPO trained without noise, tested at K = 1" + suffix, "",
                       table(rows, 1.0, [("mappo", None)], paper.get("table2_k1", {}), policy,
                             ceiling), ""]
@@ -450,7 +451,7 @@ def tables_lines(rows, paper: dict[str, Any], ceiling: dict[str, Any] | None = N
             extra = [(a, kt) for a in ALGO_ORDER if a not in PAPER_ALGOS  # hardened runs
                      for kt in sorted({r["k_target"] for r in rows if r["algo"] == a},
                                       key=lambda v: v or 0)]
-            more = ", and hardened runs" if extra else ""
+            more = ", and the defences" if extra else ""
             lines += [f"## Table {name[5]}: the four algorithms at K = {k:g}{more}" + suffix, "",
                       table(rows, k, algos + extra, paper.get(name, {}), policy, ceiling), ""]
         for k in ks:
@@ -555,10 +556,14 @@ def report(out: str, progress: bool = True) -> str:
         if "paper" in preset["algos"]:
             parts.append("the paper's CA-MAPPO (`camappo.configs`' `paper`)")
         if set(preset["algos"]) - {"defence", "gate", "paper"}:
-            parts.append(f"{preset['ppo_steps']:,} env steps (PPO family), "
-                         f"{preset['acktr_steps']:,} (MAACKTR)")
+            parts.append(f"{preset['ppo_steps']:,} env steps (PPO family)"
+                         + (f", {preset['acktr_steps']:,} (MAACKTR)"
+                            if "maacktr" in preset["algos"] else ""))
         budget = "; ".join(parts) + "." + (config_text(preset.get("config")) if set(
             preset["algos"]) - {"defence", "gate", "paper"} else "")
+        if preset.get("attack_ks"):
+            budget += (" The attacks besides the paper's noise at K = "
+                       f"{', '.join(f'{k:g}' for k in preset['attack_ks'])} only.")
         if preset.get("baseline_attacks") is not None:
             budget += (" The trials that are no defence: at K = "
                        f"{', '.join(f'{k:g}' for k in preset.get('attack_ks') or preset['eval_ks'])}"

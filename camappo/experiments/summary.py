@@ -29,7 +29,7 @@ from camappo.scenario import PAPER_TRAIN_ATTACK, TEST_SCENARIOS
 from camappo.util import markdown_table
 
 FIELDS = ("success_rate", "avg_speed", "avg_reward", "collision_rate")
-ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo", "atla")
+ALGO_ORDER = ("mappo", "maacktr", "ad-mappo", "ca-mappo", "atla", "gate")
 SCENARIO_ORDER = tuple(TEST_SCENARIOS)
 # The learner options that add to the paper's method (a training stage or a loss term), with
 # their "off" value: a run with one of them on is another learner (``variant``), never averaged
