@@ -303,10 +303,10 @@ def _train(args) -> int:
             ("--total-env-steps", args.total_env_steps), ("--hp", args.hp_overrides),
             ("--curriculum", args.curriculum)) if value]
         if given:
+            what = "rounds" if args.config == "defence" else "parts"
             raise ScenarioError(f"{', '.join(given)} is invalid with --config {args.config}: "
-                                f"the {args.config}'s {'rounds' if args.config == 'defence' else 'parts'} "
-                                "are defined in camappo/configs.py; allowed --seed, --out, "
-                                "--set, --traffic, --resume")
+                                f"the {args.config}'s {what} are defined in camappo/configs.py; "
+                                "allowed --seed, --out, --set, --traffic, --resume")
         if args.config == "gate":
             train_gate(args.seed, args.out, args.overrides, args.traffic)
             print(f"done: the gate of seed {args.seed} in {args.out} (its parts in "

@@ -54,7 +54,7 @@ def test_a_trained_gate_drives_as_its_fast_part_without_attack_and_names_bad_par
     net = ("hidden=(16, 16)", "num_envs=4", "num_steps=16", "num_minibatches=2",
            "update_epochs=1")
     tiny = Gate(fast=Config("mappo", None, "first-straight", 128, net),
-                robust=Config("ad-mappo", 5.0, "all-or-none", 128, net,
+                robust=Config("mappo", None, "first-straight", 128, net,
                               scenario=("attack_kind=bias",)), threshold=0.5)
     gated = str(tmp_path / "gate")
     train_gate(0, gated, progress=False, gate=tiny)
@@ -64,8 +64,10 @@ def test_a_trained_gate_drives_as_its_fast_part_without_attack_and_names_bad_par
                              "threshold": 0.5, "k_target": None, "seed": 0}
     assert conf["scenario"]["v2v_check"] is True
     robust = json.load(open(os.path.join(runs[1], "config.json")))
-    assert (robust["train"]["algo"], robust["train"]["train_attack"],
-            robust["scenario"]["attack_kind"]) == ("ad-mappo", "all-or-none", "bias")
+    # each part in its own scenario
+    assert (robust["train"]["algo"], robust["scenario"]["attack_kind"]) == ("mappo", "bias")
+    assert json.load(open(os.path.join(runs[0], "config.json")))["scenario"]["attack_kind"] == \
+        "gaussian"
     # a rerun trains nothing; a part of other settings is named, not reused
     stamps = [os.stat(os.path.join(r, "policy.msgpack")).st_mtime_ns for r in runs]
     train_gate(0, gated, progress=False, gate=tiny)

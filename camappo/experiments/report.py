@@ -561,13 +561,12 @@ def report(out: str, progress: bool = True) -> str:
                             if "maacktr" in preset["algos"] else ""))
         budget = "; ".join(parts) + "." + (config_text(preset.get("config")) if set(
             preset["algos"]) - {"defence", "gate", "paper"} else "")
+        attack_ks = ", ".join(f"{k:g}" for k in preset.get("attack_ks") or preset["eval_ks"])
         if preset.get("attack_ks"):
-            budget += (" The attacks besides the paper's noise at K = "
-                       f"{', '.join(f'{k:g}' for k in preset['attack_ks'])} only.")
+            budget += f" The attacks besides the paper's noise at K = {attack_ks} only."
         if preset.get("baseline_attacks") is not None:
-            budget += (" The trials that are no defence: at K = "
-                       f"{', '.join(f'{k:g}' for k in preset.get('attack_ks') or preset['eval_ks'])}"
-                       f" under gaussian, {', '.join(preset['baseline_attacks'])}.")
+            budget += (f" The trials that are no defence: at K = {attack_ks} under gaussian, "
+                       f"{', '.join(preset['baseline_attacks'])}.")
         lines += [f"Preset `{preset['name']}`: seeds {preset['seeds']}, evaluated at K = "
                   f"{', '.join(f'{k:g}' for k in preset['eval_ks'])} under {attacks}, "
                   f"{preset['episodes']} evaluation episodes per scenario, K and seed (keys "

@@ -118,7 +118,7 @@ class Preset:
     (``camappo.scenario.TRAFFIC_NAMES``; ``--traffic``)."""
 
 
-# Trials of a named configuration that is trained in its own way (all its rounds; both parts)
+# The defences: named configurations trained in their own way (all the rounds; both parts)
 DEFENCES = ("defence", "gate")
 # The attack suite of the robustness presets besides the paper's Gaussian noise: bounded,
 # adaptive, learned, the faults that persist across decisions (camappo.sim.attack), and the
@@ -270,13 +270,13 @@ def run_trial(trial: Trial, root: str, preset: Preset, progress: bool = True) ->
     baseline = preset.baseline_attacks is not None and trial.algo not in DEFENCES
     attack_ks = preset.eval_ks if preset.attack_ks is None else preset.attack_ks
     for k in attack_ks if baseline else preset.eval_ks:  # cached per K and episodes: only
-        for policy in preset.policies:                   # what this preset lacks runs
+        attacks = () if k not in attack_ks else (       # what this preset lacks runs
+            preset.baseline_attacks if baseline else preset.attacks)
+        for policy in preset.policies:
             evaluate_run(run_dir, k, preset.episodes, policy,
                          scenarios=PAPER_SCENARIOS + tuple(
                              s for s in preset.attack_targets if s not in PAPER_SCENARIOS))
-            for attack in (preset.baseline_attacks if baseline else preset.attacks):
-                if k not in attack_ks:
-                    break
+            for attack in attacks:
                 targets = preset.attack_targets
                 if COUPLED_ATTACKS.get(attack, attack) == "learned":
                     targets = _learned_targets(preset)
