@@ -341,7 +341,7 @@ def test_curriculum_settings_from_the_command_line():
         config_from_args("ca-mappo", 2.0, curriculum=["k0=3"])  # K0 above K_target
 
 
-def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
+def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys, monkeypatch):
     from camappo.configs import CONFIGS
     from camappo.experiments.train import config_from_args
 
@@ -384,6 +384,15 @@ def test_a_named_configuration_is_its_overrides_and_a_given_hp_wins(capsys):
     assert cli.main(["train", "--config", "gate", "--k-target", "3", "--out", "x"]) == 2
     assert "--k-target is invalid with --config gate: the gate's parts are defined" in \
         capsys.readouterr().err
+    from camappo.experiments import train as train_module
+
+    calls = []
+    monkeypatch.setattr(train_module, "train_gate", lambda *a: calls.append(a))
+    assert cli.main(["train", "--config", "gate", "--seed", "2", "--out", "g", "--traffic",
+                     "dense", "--set", "hdv_drivers=mixed"]) == 0
+    assert calls == [(2, "g", ["hdv_drivers=mixed"], "dense")]
+    assert "the gate of seed 2 in g (its parts in g/fast and g/robust)" in \
+        capsys.readouterr().out
     assert cli.main(["train", "--out", "x"]) == 2
     assert "pass --config NAME (recommended, traffic-mixture, paper, defence, gate) or --algo" in \
         capsys.readouterr().err
