@@ -340,7 +340,7 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     if policy not in ("sample", "greedy"):
         raise ScenarioError(f"policy={policy!r} is invalid: allowed sample, greedy")
     if kind == "learned" and weights != "kept":
-        raise ScenarioError(f"weights={weights!r} is invalid with attack='learned': the "
+        raise ScenarioError(f"weights={weights!r} is invalid with attack={attack!r}: the "
                             "adversaries were trained against the kept policy; allowed: kept")
     path = eval_path(run_dir, k, policy, attack, weights)
     out = {"k": k, "episodes": episodes, "policy": policy, "seed": seed, "attack": attack,

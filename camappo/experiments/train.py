@@ -841,4 +841,3 @@ def train_gate(seed: int, out: str, items=(), traffic: str | None = None, progre
             Run(cfg, run_dir, scenario, resume=resume, progress=progress).train()
     if not os.path.exists(os.path.join(out, "config.json")):
         write_gate(os.path.join(out, "fast"), os.path.join(out, "robust"), out, gate.threshold)
-

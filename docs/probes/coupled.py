@@ -2,7 +2,7 @@
 D (each observed vehicle's perturbation moving at most D K sigma per decision, inside the box
 K sigma) beside the per-decision MAD, at K = 5 on the first / second straight / every AV.
 
-    python docs/probes/coupled.py OUT.json RUN ... [--drift 0.2] [--greedy]
+    python docs/probes/coupled.py OUT.json RUN ... [--drift D] [--greedy]   # D: 0.2 by default
 
 1,000 episodes per cell, sampled (and greedy with ``--greedy``), evaluation seed 0; nothing is
 written to the run folders (the coupled rows are evaluations with overrides; the uncoupled
@@ -19,6 +19,7 @@ import numpy as np
 
 from camappo import stats
 from camappo.experiments.evaluate import evaluate_run
+from camappo.scenario import COUPLED_DRIFT
 
 SCENARIOS = ("attack-first", "attack-second", "attack-all")
 
@@ -48,7 +49,7 @@ def main(out: str, runs: list[str], drift: float, policies) -> None:
 
 if __name__ == "__main__":
     args = sys.argv[1:]
-    drift = float(args[args.index("--drift") + 1]) if "--drift" in args else 0.2
+    drift = float(args[args.index("--drift") + 1]) if "--drift" in args else COUPLED_DRIFT
     runs = [a for i, a in enumerate(args[1:], 1)
             if not a.startswith("--") and args[i - 1] != "--drift"]
     main(args[0], runs, drift, ("sample", "greedy") if "--greedy" in args else ("sample",))

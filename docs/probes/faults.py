@@ -13,8 +13,9 @@ the rates per run and kind, and the mean ± t across seeds per learner. Evaluati
 evaluator's (seed 0), disjoint from training. ``--fusion`` evaluates with cooperative
 perception (``Scenario.v2v_fusion``); nothing is then kept in the run folders. A gated run
 (``camappo gate``) is evaluated where it is (its parts are found from there). ``--adaptive``
-adds the gradient attack (``mad``) and the same coupled in time (``mad_coupled``:
-``attack_drift`` 0.2, each vehicle's perturbation moving at most 0.2 K sigma per decision).
+adds the gradient attack (``mad``) and the same coupled in time (``mad_coupled``: the suite's
+``mad-coupled``, each vehicle's perturbation moving at most ``COUPLED_DRIFT`` K sigma per
+decision).
 ``--learned OUT`` adds to OUT/summary.json the sampled learned-attack success of each run
 (``camappo evaluate RUN --attack learned --target T``, read from the runs' cached
 eval_learned_k5_sample.json).
@@ -40,7 +41,7 @@ DEFAULT = sorted(glob.glob("results/trials/ca-mappo_k5_vs-either-straight_s*")
                  + glob.glob("results/paper/trials/ca-mappo_k5_s*"))
 
 
-ADAPTIVE = {"mad": ("mad", None), "mad_coupled": ("mad", {"attack_drift": 0.2})}
+ADAPTIVE = {"mad": "mad", "mad_coupled": "mad-coupled"}  # summary key: the suite's attack
 
 
 def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False,
@@ -66,9 +67,9 @@ def main(out: str, runs: list[str], policies=("sample",), fusion: bool = False,
                 res = evaluate_run(dst, 5.0, 1000, policy, attack=kind, scenarios=SCENARIOS,
                                    overrides=overrides)
                 row[kind] = {s: res["results"][s]["success_rate"] for s in SCENARIOS}
-            for name, (kind, extra) in (ADAPTIVE.items() if adaptive else ()):
+            for name, kind in (ADAPTIVE.items() if adaptive else ()):
                 res = evaluate_run(dst, 5.0, 1000, policy, attack=kind, scenarios=SCENARIOS,
-                                   overrides={**(overrides or {}), **(extra or {})} or None)
+                                   overrides=overrides)
                 row[name] = {s: res["results"][s]["success_rate"] for s in SCENARIOS}
             rows.append(row)
             print(json.dumps(row), flush=True)
