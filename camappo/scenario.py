@@ -141,8 +141,9 @@ def traffic_overrides(name: str) -> dict[str, Any]:
 FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy")
 # the columns ``v2v_check`` appends (observation.check): a teammate observes the row's vehicle,
 # this AV's estimate of it minus the teammates' mean, normalised like x, y, vx, vy, and (row 0)
-# how many vehicles the teammates see where this AV should but does not
-CHECK_FEATURES: tuple[str, ...] = ("checked", "dx", "dy", "dvx", "dvy", "unseen")
+# how many vehicles the teammates see where this AV should but does not, and how many decisions
+# old this AV's rows are (their time stamp)
+CHECK_FEATURES: tuple[str, ...] = ("checked", "dx", "dy", "dvx", "dvy", "unseen", "age")
 
 
 class ScenarioError(ValueError):

@@ -143,6 +143,28 @@ def test_stale_observations_lag_by_the_delay_from_the_first_observation_on():
     assert out[:, 0, 0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]  # AV 0: now
     # nobody attacked (K = 0): the rows as they are, the state untouched
     assert _run(sc, seq, ids, [False, True], k=0.0)[:, 1, 0, 1].tolist() == [0, 1, 2, 3, 4]
+    # their time stamp: AV 1's rows are t - max(t - 2, 0) decisions old; nobody's at K = 0 or
+    # under another kind
+    age = lambda s, k: [attack.age(s, t, jnp.array([False, True]), k, ATTACK_ALL).tolist()  # noqa: E731
+                        for t in range(5)]
+    assert age(sc, 5.0) == [[0, 0], [0, 1], [0, 2], [0, 2], [0, 2]]
+    assert age(sc, 0.0) == age(sc.replace(attack_kind="bias"), 5.0) == [[0, 0]] * 5
+
+
+def test_a_stale_view_carries_its_age_where_the_cross_check_shows_no_disagreement(jstep):
+    # every AV stale: all views are equally old, so they agree; only the time stamp tells
+    sc = Scenario().replace(attack_kind="stale", attack_delay=3, attack_k=5.0,
+                            attack_target=ATTACK_ALL, v2v_check=True)
+    obs, state = merge.reset(jax.random.key(4), sc)
+    ages, diffs = [], []
+    for t in range(5):
+        ages.append(np.asarray(obs[:, 0, 11]))
+        diffs.append(np.abs(np.asarray(obs[..., 6:10])).max())
+        obs, state, _, _, _ = jstep(jax.random.key(20 + t), state, jnp.ones(sc.max_avs, jnp.int32), sc)
+    present = np.asarray(state.traffic.present[:sc.max_avs])
+    assert present.sum() >= 2
+    assert [a[present].tolist() for a in ages] == [[d] * present.sum() for d in (0, 1, 2, 3, 3)]
+    assert max(diffs) < 1e-5 and all((a[~present] == 0).all() for a in ages)
 
 
 @pytest.mark.parametrize("kind", ["correlated", "bias", "missing", "stale"])
@@ -235,8 +257,8 @@ def _three_views():
 def test_the_cross_check_is_each_estimate_minus_the_teammates_mean_by_hand():
     rows, ids = _three_views()
     sc = Scenario().replace(obs_vehicles=4)
-    out = np.asarray(observation.check(sc, rows, ids, 5))
-    assert out.shape == (3, 4, 11)
+    out = np.asarray(observation.check(sc, rows, ids, 5, jnp.array([0, 3, 0])))
+    assert out.shape == (3, 4, 12)
     np.testing.assert_array_equal(out[..., :5], np.asarray(rows))  # the AV keeps its own rows
     # absolute x: AV 0 sees 104, 112, 130, 144; AV 1 110, 100, 120; AV 2 200, 125. HDV 3 by
     # AV 0: 130 - (120 + 125) / 2 = 7.5 m; by AV 2: 125 - (130 + 120) / 2 = 0; nobody else
@@ -250,6 +272,7 @@ def test_the_cross_check_is_each_estimate_minus_the_teammates_mean_by_hand():
     # AV 1 has an empty row, so its whole range counts: AV 2 (90 m) and HDV 4 (144, 34 m).
     # AV 2: AV 0 (96 m), AV 1 (the mean of 112 and 110, 89 m) and HDV 4 (56 m).
     assert out[..., 10].tolist() == [[0, 0, 0, 0], [2, 0, 0, 0], [3, 0, 0, 0]]
+    assert out[..., 11].tolist() == [[0, 0, 0, 0], [3, 0, 0, 0], [0, 0, 0, 0]]  # AV 1's age
 
 
 def test_the_cross_check_is_silent_without_attack_and_shows_a_bias_on_one_view():
@@ -285,7 +308,7 @@ def test_an_adaptive_attack_sees_the_disagreement_it_causes():
     mask = jnp.ones((3, 5), bool)
 
     def victim(o):
-        assert o.shape == (3, 4, 11)  # the checked input, not the paper's five columns
+        assert o.shape == (3, 4, 12)  # the checked input, not the paper's five columns
         return jnp.zeros((3, 5)).at[:, 0].set(50.0 * o[:, 2, 6]), jnp.zeros(3)
 
     view = lambda r: observation.normalise(sc, observation.check(sc, r, ids, 5))  # noqa: E731

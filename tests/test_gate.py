@@ -18,7 +18,7 @@ def _nets():
     return fast, robust, fast.init(jax.random.key(0), obs), robust.init(jax.random.key(1), obs)
 
 
-def test_the_gate_follows_the_fast_policy_until_a_view_disagrees_or_misses_a_vehicle():
+def test_the_gate_follows_the_fast_policy_until_a_view_disagrees_misses_a_vehicle_or_is_old():
     fast, robust, pf, pr = _nets()
     tol = tolerance(Scenario(), 0.5)
     # 0.5 sigma of (10 m, 1 m, 2 m/s, 0.2 m/s) over the ranges (200 m, 12 m, 80 m/s, 80 m/s)
@@ -26,20 +26,21 @@ def test_the_gate_follows_the_fast_policy_until_a_view_disagrees_or_misses_a_veh
     gate = Gated(fast, robust, tol)
     params = {"params": {"fast": pf["params"], "robust": pr["params"]}}
     rng = np.random.default_rng(0)
-    obs = np.zeros((3, 4, 11), np.float32)
-    obs[..., :5] = rng.normal(size=(3, 4, 5))
+    obs = np.zeros((4, 4, 12), np.float32)
+    obs[..., :5] = rng.normal(size=(4, 4, 5))
     obs[..., 5] = 1.0  # every row checked
     obs[1, 2, 6] = 0.026  # AV 1: x differs by 0.52 sigma from the teammates'
     obs[0, 3, 9] = 0.0012  # AV 0: vy differs by 0.48 sigma: below the threshold
     obs[2, 0, 10] = 1.0  # AV 2: one vehicle the teammates see is missing from its rows
+    obs[3, 0, 11] = 1.0  # AV 3: its rows are one decision old
     logits, values = gate.apply(params, jnp.asarray(obs))
     lf, vf = fast.apply(pf, jnp.asarray(obs[..., :5]))
     lr, vr = robust.apply(pr, jnp.asarray(obs[..., :5]))
     assert np.asarray(gate.apply(params, jnp.asarray(obs), method=Gated.alarm)).tolist() == [
-        False, True, True]
+        False, True, True, True]
     np.testing.assert_array_equal(logits[0], lf[0])
     np.testing.assert_array_equal(logits[1:], lr[1:])
-    np.testing.assert_array_equal(values, jnp.stack([vf[0], vr[1], vr[2]]))
+    np.testing.assert_array_equal(values, jnp.stack([vf[0], vr[1], vr[2], vr[3]]))
 
 
 def test_a_trained_gate_drives_as_its_fast_part_without_attack_and_names_bad_parts(tmp_path):

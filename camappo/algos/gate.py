@@ -4,9 +4,10 @@ Each AV acts by a *fast* policy (one that drives well noise-free) while its cros
 (``Scenario.v2v_check``) agrees with its connected teammates' over the frames of its memory,
 and by a *robust* policy (one trained under the faults, cautious) once it does not: a vehicle
 whose estimate differs from the teammates' by more than ``threshold`` sigma in any feature, or a
-vehicle that the teammates see where this AV should (a missing detection). Clean views agree to
-rounding, so noise-free the team drives as the fast policy does; an attack that hides from the
-gate must stay below the threshold on every vehicle a teammate also sees. Both policies read
+vehicle that the teammates see where this AV should (a missing detection), or rows older than
+the decision (their time stamp: a lag common to every view shows no disagreement). Clean views
+agree to rounding, so noise-free the team drives as the fast policy does; an attack that hides
+from the gate must stay below the threshold on every vehicle a teammate also sees. Both policies read
 the paper's five columns; nothing is trained here. ``camappo gate FAST ROBUST --out DIR``
 writes the composed run directory (``rundir.write_gate``); it is evaluated and attacked like
 any other run.
@@ -31,7 +32,7 @@ def tolerance(sc: Scenario, threshold: float) -> tuple[float, ...]:
 
 class Gated(nn.Module):
     """Actor logits [.., A, 5] and values [.., A] from cross-checked observations
-    [.., A, S * N, 11]: the robust policy's where ``alarm``, else the fast policy's."""
+    [.., A, S * N, 12]: the robust policy's where ``alarm``, else the fast policy's."""
 
     fast: ActorCritic
     robust: ActorCritic
@@ -43,12 +44,12 @@ class Gated(nn.Module):
         return self.fast.window
 
     def alarm(self, obs):
-        """[.., A] bool: some row of the memory disagrees with the teammates', or misses a
-        vehicle they see."""
+        """[.., A] bool: some row of the memory disagrees with the teammates', misses a
+        vehicle they see, or is stale."""
         n = len(FEATURES)
         differs = jnp.abs(obs[..., n + 1:n + 5]) > jnp.asarray(self.tolerance, obs.dtype)
-        unseen = obs[..., n + 5] > 0
-        return jnp.any(differs, axis=(-2, -1)) | jnp.any(unseen, axis=-1)
+        unseen, stale = obs[..., n + 5] > 0, obs[..., n + 6] > 0
+        return jnp.any(differs, axis=(-2, -1)) | jnp.any(unseen | stale, axis=-1)
 
     @nn.compact
     def __call__(self, obs):

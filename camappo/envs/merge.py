@@ -233,7 +233,8 @@ def observation_of(key, state: EnvState, seen, params: Scenario):
     if params.v2v_fusion:
         rows = observation.fuse(params, rows, ids, params.max_vehicles)
     if params.v2v_check:
-        rows = observation.check(params, rows, ids, params.max_vehicles)
+        age = attack.age(params, state.t, state.attacked, params.attack_k, params.attack_target)
+        rows = observation.check(params, rows, ids, params.max_vehicles, age)
     return observation.normalise(params, rows), state.replace(fault=fault)
 
 

@@ -30,7 +30,7 @@ Persistent faults remember across decisions; the environment carries their ``Fau
   list that lacks it), a two-state Markov chain per observer and vehicle with stationary share
   ``attack_drop`` and mean run ``attack_drop_run`` decisions (occlusion; ``hidden``);
 - ``stale``: the attacked AV receives its observation of ``attack_delay`` decisions ago
-  (latency, a dropped link).
+  (latency, a dropped link), with the time it was sensed (``age``).
 
 K > 0 switches missing and stale detections on; their size is set by their own fields.
 
@@ -195,6 +195,17 @@ def persist(sc: Scenario, key, obs, ids, fault: Fault, attacked, k, target, fres
         return obs, fault, ids
     active = (target != ATTACK_NONE) & (k > 0)
     return jax.lax.cond(active, fn, lambda o, f: (o, f, ids), obs, fault)
+
+
+def age(sc: Scenario, t, attacked, k, target):
+    """[A] how many decisions old the rows each AV receives at decision ``t`` are: under stale
+    observations min(t, attack_delay) for the attacked AVs (the first observation is repeated
+    until the delay is reached), else 0. Perception data carries the time it was sensed, so a
+    stale view can know it is stale (``v2v_check``'s ``age``)."""
+    if sc.attack_kind != "stale":
+        return jnp.zeros(attacked.shape, jnp.int32)
+    active = (target != ATTACK_NONE) & (k > 0)
+    return jnp.where(attacked & active, jnp.minimum(t, sc.attack_delay), 0)
 
 
 def hidden(sc: Scenario, key, fault: Fault, attacked, k, target):

@@ -135,18 +135,20 @@ def fuse(sc: Scenario, rows, ids, n_vehicles: int):
                           nearest_vehicles(sc, fx, fy, known, ids.shape[0]))
 
 
-def check(sc: Scenario, rows, ids, n_vehicles: int):
+def check(sc: Scenario, rows, ids, n_vehicles: int, age=None):
     """Cross-checked perception (``Scenario.v2v_check``): the rows [A, N, 5] (physical units,
     as each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N], with the
-    columns of ``CHECK_FEATURES`` appended: [A, N, 11]. Per row: whether a connected teammate
+    columns of ``CHECK_FEATURES`` appended: [A, N, 12]. Per row: whether a connected teammate
     also observes that vehicle, and this AV's estimate of its absolute state (``absolute``)
     minus the mean of the teammates' estimates, divided by the feature ranges like x, y, vx, vy
     (0 where no teammate observes it). Row 0 also counts the vehicles it should see but does
     not (``unseen``): those a teammate observes, within range and nearer (by the teammates'
     estimate) than this AV's farthest row, or anywhere in range while it has an empty row;
-    the other rows carry 0 there. Without a fault every difference and count is 0 (up to
-    rounding), so a fault on one view shows as disagreement; the channel is trusted, and
-    unlike ``fuse`` the AV keeps its own rows."""
+    the other rows carry 0 there. Row 0 carries, last, how many decisions old the AV's rows
+    are (``age`` [A], from their time stamp: ``attack.age``; None: fresh), since a lag common
+    to every view shows as no disagreement. Without a fault every difference, count and age is
+    0 (up to rounding), so a fault on one view shows as disagreement; the channel is trusted,
+    and unlike ``fuse`` the AV keeps its own rows."""
     observer = jnp.arange(ids.shape[0])[:, None]
     estimate, sees = estimates(rows, ids, n_vehicles)
     seen = sees.astype(rows.dtype)
@@ -170,5 +172,7 @@ def check(sc: Scenario, rows, ids, n_vehicles: int):
     unseen = jnp.sum((by_team > 0) & ~sees & (gap < reach), axis=1).astype(rows.dtype)
     unseen = jnp.where(ids[:, 0] >= 0, unseen, 0.0)  # absent AVs count nothing
     first = jnp.arange(rows.shape[1])[None, :] == 0
+    age = jnp.zeros(ids.shape[0], rows.dtype) if age is None else age.astype(rows.dtype)
     return jnp.concatenate([rows, checked[..., None].astype(rows.dtype), diff,
-                            jnp.where(first, unseen[:, None], 0.0)[..., None]], axis=-1)
+                            jnp.where(first, unseen[:, None], 0.0)[..., None],
+                            jnp.where(first, age[:, None], 0.0)[..., None]], axis=-1)
