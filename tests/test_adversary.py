@@ -391,7 +391,7 @@ def test_a_cross_checked_victim_sees_the_disagreement_the_director_causes(tmp_pa
     params = net.init(jax.random.key(0), ppo.init_obs(sc.replace(v2v_check=False)))
     runner, ro = jax.jit(rollout)(reset(jax.random.key(1), params, None), sc)
     assert ro.traj.obs.shape[-1] == 5  # the director reads the paper's columns
-    stack = np.asarray(runner.memory[1])  # the victim's last input [E, A, N, 11]
-    assert stack.shape[-1] == 11
+    stack = np.asarray(runner.memory[1])  # the victim's last input [E, A, N, 12]
+    assert stack.shape[-1] == 12
     attacked, seen = stack[:, 1], stack[:, 1, :, 5] > 0
     assert (np.abs(attacked[..., 6:10]).max(-1)[seen] > 0).all()  # PGD moved the attacked view

@@ -602,8 +602,8 @@ def test_a_cross_checked_run_trains_loads_and_refuses_what_it_cannot_do(tmp_path
     Run(cfg(), str(tmp_path / "run"), sc, progress=False).train()
     net, params, conf = load_policy(str(tmp_path / "run"))
     assert conf["scenario"]["v2v_check"] is True
-    # the network reads the eleven columns of every row of its frames
-    assert params["params"]["obs_mean"].shape == (net.window * sc.obs_vehicles * 11,)
+    # the network reads the twelve columns of every row of its frames
+    assert params["params"]["obs_mean"].shape == (net.window * sc.obs_vehicles * 12,)
     with pytest.raises(ScenarioError, match="v2v_check=False is invalid for this run"):
         evaluate_run(str(tmp_path / "run"), 5.0, 2, overrides={"v2v_check": False})
     with pytest.raises(ScenarioError, match="smooth_coef=0.1 is invalid with v2v_check=True"):
