@@ -33,7 +33,8 @@ def main() -> None:
     window = nets[0][0].window
     sc = Scenario().replace(attack_kind="gaussian", attack_k=5.0, attack_target="first-straight")
     n = args.episodes
-    obs, state = jax.vmap(merge.reset, in_axes=(0, None))(jax.random.split(jax.random.key(123), n), sc)
+    keys = jax.random.split(jax.random.key(123), n)
+    obs, state = jax.vmap(merge.reset, in_axes=(0, None))(keys, sc)
     stack = jax.vmap(lambda o: stacked(o, window))(obs)
     mask_of = jax.jit(jax.vmap(merge.action_mask, in_axes=(0, None)), static_argnums=1)
     step = jax.jit(jax.vmap(merge.step, in_axes=(0, 0, 0, None)), static_argnums=3)
