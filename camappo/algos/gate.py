@@ -7,8 +7,8 @@ whose estimate differs from the teammates' by more than ``threshold`` sigma in a
 vehicle that the teammates see where this AV should (a missing detection), or rows older than
 the decision (their time stamp: a lag common to every view shows no disagreement). Clean views
 agree to rounding, so noise-free the team drives as the fast policy does; an attack that hides
-from the gate must stay below the threshold on every vehicle a teammate also sees. Both policies read
-the paper's five columns; nothing is trained here. ``camappo gate FAST ROBUST --out DIR``
+from the gate must stay below the threshold on every vehicle a teammate also sees. Both
+policies read the paper's five columns; nothing is trained here. ``camappo gate FAST ROBUST --out DIR``
 writes the composed run directory (``rundir.write_gate``); it is evaluated and attacked like
 any other run.
 """
@@ -19,7 +19,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from camappo.algos.actor_critic import ActorCritic
-from camappo.scenario import FEATURES, Scenario
+from camappo.scenario import CHECK_FEATURES, FEATURES, Scenario
 
 DEFAULT_THRESHOLD = 0.5  # sigma: far above rounding (~1e-5 sigma), far below K = 1 noise
 
@@ -46,9 +46,10 @@ class Gated(nn.Module):
     def alarm(self, obs):
         """[.., A] bool: some row of the memory disagrees with the teammates', misses a
         vehicle they see, or is stale."""
-        n = len(FEATURES)
-        differs = jnp.abs(obs[..., n + 1:n + 5]) > jnp.asarray(self.tolerance, obs.dtype)
-        unseen, stale = obs[..., n + 5] > 0, obs[..., n + 6] > 0
+        col = {name: len(FEATURES) + i for i, name in enumerate(CHECK_FEATURES)}
+        diff = obs[..., col["dx"]:col["dvy"] + 1]
+        differs = jnp.abs(diff) > jnp.asarray(self.tolerance, obs.dtype)
+        unseen, stale = obs[..., col["unseen"]] > 0, obs[..., col["age"]] > 0
         return jnp.any(differs, axis=(-2, -1)) | jnp.any(unseen | stale, axis=-1)
 
     @nn.compact

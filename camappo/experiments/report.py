@@ -35,7 +35,7 @@ from camappo.experiments.summary import (
     learner_suffix, load_paper, rows_of, shared_settings, tell_apart, timing_table,
     trained_against, variant_of,
 )
-from camappo.scenario import EVAL_ATTACKS
+from camappo.scenario import COUPLED_DRIFT, EVAL_ATTACKS
 from camappo.stats import fmt_rate
 from camappo.util import atomic_write_text, markdown_table
 
@@ -127,7 +127,7 @@ def robustness_tables(rows) -> list[str]:
              "marginal), bias (one draw per episode), missing (detections absent in runs), "
              "stale (the observation of some decisions ago): the scenario's fields say how "
              "much. -coupled: the adaptive kind with each vehicle's perturbation starting "
-             "from the last decision's and moving at most 0.2 K σ per decision. "
+             f"from the last decision's and moving at most {COUPLED_DRIFT:g} K σ per decision. "
              "Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
              "the lowest success over the kinds evaluated (–: not evaluated) per seed, averaged, "
              "after the kind that is worst on average. summary.json has the collision rates and "
