@@ -237,6 +237,9 @@ class Scenario:
     # ^ beyond the paper: each row also says whether a connected teammate observes that vehicle
     #   and how far this AV's estimate is from the teammates' (CHECK_FEATURES,
     #   observation.check): an attack on one view shows as disagreement
+    v2v_repair: bool = static(False)
+    # ^ beyond the paper: an AV whose view disagrees with the team's (observation.trusted) reads
+    #   the trusted teammates' estimates of the vehicles they also observe (observation.repair)
     obs_range: tuple[float, float, float, float] = static((200.0, 12.0, 80.0, 80.0))
     # ^ x m, y m, vx m/s, vy m/s: feature / range maps highway-env's ranges onto [-1, 1]
     obs_clip: float = static(5.0)  # clip of normalised features (the ego's absolute x reaches ~4)
@@ -451,11 +454,14 @@ def _validate(sc: Scenario) -> None:
         _fail("initial_target_speed_index", sc.initial_target_speed_index,
               f"must be an integer in [0, {len(speeds) - 1}]")
 
-    for name in ("attack_absent_rows", "v2v_fusion", "v2v_check"):
+    for name in ("attack_absent_rows", "v2v_fusion", "v2v_check", "v2v_repair"):
         if not isinstance(getattr(sc, name), bool):
             _fail(name, getattr(sc, name), "must be True or False")
     if sc.v2v_check and sc.v2v_fusion:
         _fail("v2v_check", sc.v2v_check, "must be False with v2v_fusion=True (the fused rows "
+              "are the team's already; one of the two)")
+    if sc.v2v_repair and sc.v2v_fusion:
+        _fail("v2v_repair", sc.v2v_repair, "must be False with v2v_fusion=True (the fused rows "
               "are the team's already; one of the two)")
     for name in ("obs_range", "attack_sigma"):
         value = getattr(sc, name)

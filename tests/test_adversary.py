@@ -386,7 +386,7 @@ def test_a_cross_checked_victim_sees_the_disagreement_the_director_causes(tmp_pa
     net_v, params_v, _ = load_policy(out)
     sc = checked.replace(attack_k=5.0, attack_target="second-straight")
     net = ppo.make_network(TINY)
-    reset, rollout = adversary.rollout_against(net_v, params_v, checked=True)(
+    reset, rollout = adversary.rollout_against(net_v, params_v, v2v={"v2v_check": True})(
         TINY, net, sc.replace(v2v_check=False))
     params = net.init(jax.random.key(0), ppo.init_obs(sc.replace(v2v_check=False)))
     runner, ro = jax.jit(rollout)(reset(jax.random.key(1), params, None), sc)

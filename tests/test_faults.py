@@ -319,9 +319,90 @@ def test_an_adaptive_attack_sees_the_disagreement_it_causes():
     assert (np.asarray(seen)[1:] == np.asarray(rows)[1:]).all()  # the others' rows are clean
 
 
+# -- repaired perception (Scenario.v2v_repair) --------------------------------------------------
+def _line(shift=0.0):
+    """Three AVs in a line at x = 100, 110, 120 and HDV 3 at 130, each seeing the other three
+    (x only, physical); AV 0's every estimate ``shift`` m off (its row 0)."""
+    rows = np.zeros((3, 4, 5), np.float32)
+    rows[..., 0] = 1.0
+    rows[0, :, 1] = [100 + shift, 10, 20, 30]
+    rows[1, :, 1] = [110, -10, 10, 20]
+    rows[2, :, 1] = [120, -10, 10, -20]
+    ids = jnp.array([[0, 1, 2, 3], [1, 0, 2, 3], [2, 1, 3, 0]])
+    return jnp.asarray(rows), ids
+
+
+def test_repair_replaces_the_outvoted_view_by_the_trusted_teammates_estimates():
+    sc = Scenario().replace(obs_vehicles=4)
+    clean, ids = _line()
+    rows, _ = _line(shift=30.0)  # 3 sigma in x: AV 0 disagrees with both teammates
+    est, sees = observation.estimates(rows, ids, 4)
+    assert np.asarray(observation.trusted(sc, est, sees)).tolist() == [False, True, True]
+    out = np.asarray(observation.repair(sc, rows, ids, 4))
+    np.testing.assert_allclose(out, np.asarray(clean), atol=1e-5)  # AV 0: 100, +10, +20, +30
+    # below the threshold (0.5 sigma = 5 m in x) nobody is outvoted and nothing changes
+    near, _ = _line(shift=4.0)
+    np.testing.assert_array_equal(np.asarray(observation.repair(sc, near, ids, 4)), near)
+    # old rows are not trusted, even when they agree
+    est, sees = observation.estimates(clean, ids, 4)
+    assert np.asarray(observation.trusted(sc, est, sees, jnp.array([0, 2, 0]))).tolist() == [
+        True, False, True]
+
+
+def test_a_lone_disagreeing_pair_loses_both_and_keeps_its_rows():
+    sc = Scenario().replace(obs_vehicles=4)
+    rows, ids = _line(shift=30.0)
+    rows = rows.at[2].set(0.0)  # AV 2 absent: AVs 0 and 1 disagree, nobody can tell who is right
+    ids = ids.at[2].set(-1)
+    est, sees = observation.estimates(rows, ids, 4)
+    assert np.asarray(observation.trusted(sc, est, sees)).tolist() == [False, False, True]
+    np.testing.assert_array_equal(np.asarray(observation.repair(sc, rows, ids, 4)), rows)
+
+
+def test_repair_restores_one_biased_view_and_leaves_the_teammates_clean():
+    base = Scenario().replace(attack_target=ATTACK_FIRST, v2v_check=True, v2v_repair=True)
+    keys = jax.random.split(jax.random.key(3), 200)
+    reset = jax.jit(jax.vmap(merge.reset, in_axes=(0, None)), static_argnums=1)
+    clean, _ = reset(keys, base)
+    biased, _ = reset(keys, base.replace(attack_kind="bias", attack_k=5.0))
+    clean, biased = np.asarray(clean), np.asarray(biased)
+    np.testing.assert_allclose(biased[:, 1:, :, :5], clean[:, 1:, :, :5], atol=1e-5)
+    seen = biased[:, 0, :, 5] > 0  # AV 0's rows of vehicles a teammate sees too
+    assert (np.abs(biased[:, 0, :, 6:10])[seen] > 0).all()  # the check compares the raw views
+    restored = np.abs(biased[:, 0, :, :5] - clean[:, 0, :, :5]).max(-1) < 1e-4
+    assert restored[seen].mean() > 0.9  # unless AV 0 and one teammate alone disagree
+    # without repair the biased AV's rows are off
+    plain, _ = reset(keys, base.replace(attack_kind="bias", attack_k=5.0, v2v_repair=False))
+    assert (np.abs(np.asarray(plain)[:, 0, :, :5] - clean[:, 0, :, :5]).max(-1) < 1e-4)[
+        seen].mean() < 0.01
+
+
+def test_an_adaptive_attack_on_an_outvoted_view_reaches_the_policy_repaired():
+    # a victim that reads AV 0's row of HDV 3, which both teammates also see: every
+    # perturbation beyond the threshold is outvoted and repaired away, so MAD cannot move it
+    clean, ids = _line()
+    sc = Scenario().replace(obs_vehicles=4, attack_kind="mad", attack_steps=10,
+                            v2v_repair=True)
+    mask = jnp.ones((3, 5), bool)
+
+    def victim(o):
+        return jnp.zeros((3, 5)).at[:, 0].set(50.0 * o[:, 3, 1]), jnp.zeros(3)
+
+    attacked = jnp.array([True, False, False])
+    for repaired, moved in ((True, False), (False, True)):
+        view = lambda r: observation.normalise(  # noqa: E731
+            sc, observation.perceive(sc.replace(v2v_repair=repaired), r, ids))
+        seen = attack.adaptive(sc, jax.random.key(0), clean, attacked, 5.0, victim, mask,
+                               view=view)
+        f = attack.objective(sc, "mad", victim, clean, mask, view=view)
+        assert (float(f(seen)[0]) > 0.5) == moved, repaired
+
+
 @pytest.mark.parametrize("overrides, field", [
     ({"v2v_check": 1}, "v2v_check"),
     ({"v2v_check": True, "v2v_fusion": True}, "v2v_check"),
+    ({"v2v_repair": "yes"}, "v2v_repair"),
+    ({"v2v_repair": True, "v2v_fusion": True}, "v2v_repair"),
 ])
 def test_cross_check_fields_are_checked(overrides, field):
     with pytest.raises(ScenarioError, match=f"{field}=.*is invalid"):

@@ -63,7 +63,7 @@ def test_a_trained_gate_drives_as_its_fast_part_without_attack_and_names_bad_par
     conf = json.load(open(os.path.join(gated, "config.json")))
     assert conf["train"] == {"algo": "gate", "fast": "fast", "robust": "robust",
                              "threshold": 0.5, "k_target": None, "seed": 0}
-    assert conf["scenario"]["v2v_check"] is True
+    assert conf["scenario"]["v2v_check"] is conf["scenario"]["v2v_repair"] is True
     robust = json.load(open(os.path.join(runs[1], "config.json")))
     # each part in its own scenario
     assert (robust["train"]["algo"], robust["scenario"]["attack_kind"]) == ("mappo", "bias")

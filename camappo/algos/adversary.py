@@ -42,7 +42,7 @@ from camappo.algos.actor_critic import (
 from camappo.envs import merge, wrappers
 from camappo.scenario import Scenario
 from camappo.sim import attack
-from camappo.sim.observation import check, normalise
+from camappo.sim.observation import normalise, perceive
 
 
 def row_envs():
@@ -56,11 +56,11 @@ def row_envs():
 
 def victim_view(sc: Scenario, rows, ids=None):
     """The victim's input [.., A, N, F] of physical rows [.., A, N, 5]: normalised, and
-    cross-checked (``observation.check``) when ``ids`` [.., A, N] are given (a victim trained
-    with ``v2v_check``)."""
+    perceived through ``sc``'s V2V options (``observation.perceive``) when ``ids`` [.., A, N]
+    are given (a victim trained with ``v2v_check`` or evaluated with ``v2v_repair``)."""
     if ids is None:
         return normalise(sc, rows)
-    one = lambda r, i: normalise(sc, check(sc, r, i, sc.max_vehicles))  # noqa: E731
+    one = lambda r, i: normalise(sc, perceive(sc, r, i))  # noqa: E731
     for _ in range(rows.ndim - 3):
         one = jax.vmap(one)
     return one(rows, ids)
@@ -91,7 +91,7 @@ def pushed_stack(sc: Scenario, key, victim_net: ActorCritic, victim_params, rows
 
 
 def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False,
-                    checked: bool = False):
+                    v2v: dict | None = None):
     """``rollout_of`` for ``ppo.make_update``: the director's experience against the frozen
     victim. The director's agents are the attacked AV slots (``Transition.agent``: attacked and
     present); each is rewarded with minus the team's mean reward of the decision (the
@@ -100,9 +100,10 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
     ``RunnerState.memory`` (with its stack and fresh flags), ``victim_params`` from the reset
     on: hardening (``make_atla_update``) replaces them before each update. ``greedy``: the
     victim takes its most likely action instead of sampling one (the adversary of a victim
-    evaluated greedily: one trained against sampling meets another policy there). ``checked``:
-    the victim reads cross-checked rows (``v2v_check``; the director reads the paper's
-    five columns)."""
+    evaluated greedily: one trained against sampling meets another policy there). ``v2v``: the
+    victim's V2V options (``v2v_check``, ``v2v_repair``: what it reads; the director reads
+    the paper's five columns of the clean rows)."""
+    v2v = {k: v for k, v in (v2v or {}).items() if v}
 
     def rollout_of(cfg: RolloutConfig, net: ActorCritic, env_params: Scenario):
         n_av = env_params.max_avs
@@ -110,7 +111,7 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
         ids_of = jax.vmap(merge.row_ids, in_axes=(0, None))
 
         def ids(sc, env_state):
-            return ids_of(env_state.env, sc) if checked else None
+            return ids_of(env_state.env, sc) if v2v else None
 
         def agents(env_state):
             return env_state.env.traffic.present[:, :n_av] & env_state.env.attacked
@@ -120,7 +121,7 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
             k_env, k_run = jax.random.split(key)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
             memory = (victim_params,
-                      stacked(victim_view(sc, rows, ids(sc, env_state)), victim_net.window),
+                      stacked(victim_view(sc.replace(**v2v), rows, ids(sc, env_state)), victim_net.window),
                       jnp.ones((cfg.num_envs,), bool))
             return RunnerState(params, opt_state, env_state, rows, v_mask(env_state, sc),
                                agents(env_state), k_run, jnp.zeros((), jnp.int32), memory)
@@ -135,7 +136,7 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
                 logits = masked_logits(logits, r.mask)
                 goal = jax.random.categorical(k_goal, logits)
                 victim_params, stack, fresh = r.memory
-                stack = pushed_stack(sc, k_pgd, victim_net, victim_params, r.obs,
+                stack = pushed_stack(sc.replace(**v2v), k_pgd, victim_net, victim_params, r.obs,
                                      r.env_state.env.attacked, r.mask, goal, stack, fresh,
                                      ids(sc, r.env_state))
                 v_logits, _ = victim_net.apply(victim_params, stack)

@@ -20,8 +20,9 @@ import jax.numpy as jnp
 
 from camappo.algos.actor_critic import ActorCritic
 from camappo.scenario import CHECK_FEATURES, FEATURES, Scenario
+from camappo.sim.observation import REPAIR_THRESHOLD
 
-DEFAULT_THRESHOLD = 0.5  # sigma: far above rounding (~1e-5 sigma), far below K = 1 noise
+DEFAULT_THRESHOLD = REPAIR_THRESHOLD  # sigma: the views agree as the repair's trust has it
 
 
 def tolerance(sc: Scenario, threshold: float) -> tuple[float, ...]:

@@ -230,11 +230,8 @@ def observation_of(key, state: EnvState, seen, params: Scenario):
     elif params.attack_kind not in PERSISTENT_ATTACKS:
         rows = attack.perturb(params, key, rows, state.attacked, params.attack_k,
                               params.attack_target)
-    if params.v2v_fusion:
-        rows = observation.fuse(params, rows, ids, params.max_vehicles)
-    if params.v2v_check:
-        age = attack.age(params, state.t, state.attacked, params.attack_k, params.attack_target)
-        rows = observation.check(params, rows, ids, params.max_vehicles, age)
+    age = attack.age(params, state.t, state.attacked, params.attack_k, params.attack_target)
+    rows = observation.perceive(params, rows, ids, age)
     return observation.normalise(params, rows), state.replace(fault=fault)
 
 

@@ -125,15 +125,17 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
         coupled = adaptive and attack.coupled(scenario)
 
         def policy_input(k, rows, state, mask, history, fresh, drift):
-            """The adaptive attack on the attacked AVs' rows, normalised (and cross-checked
-            with ``v2v_check``: the attack then sees the disagreement it causes), and the
+            """The adaptive attack on the attacked AVs' rows, normalised (and perceived through
+            ``v2v_check`` / ``v2v_repair``: the attack then sees the disagreement it causes and
+            the repair), and the
             perturbation of each (observer, vehicle) [A, V, 4] a coupled attack remembers."""
             k_att = jax.random.fold_in(k, 1)
             view_all = lambda r: observation.normalise(scenario, r)  # noqa: E731
-            ids = merge.row_ids(state, scenario) if scenario.v2v_check or coupled else None
-            if scenario.v2v_check:
+            v2v = scenario.v2v_check or scenario.v2v_repair
+            ids = merge.row_ids(state, scenario) if v2v or coupled else None
+            if v2v:
                 view_all = lambda r: observation.normalise(  # noqa: E731
-                    scenario, observation.check(scenario, r, ids, scenario.max_vehicles))
+                    scenario, observation.perceive(scenario, r, ids))
             prev = None
             if coupled:  # each row's vehicle's last perturbation (0 for a new one, each episode)
                 observer = jnp.arange(rows.shape[0])[:, None]

@@ -43,7 +43,7 @@ def run_planner(params: Scenario, cfg: mpc.MPCConfig, episodes: int, seed: int =
         if params.attack_kind not in NOISE_KINDS:
             raise ScenarioError(f"attack_kind={params.attack_kind!r} is invalid for the "
                                 f"information ceiling: allowed {', '.join(NOISE_KINDS)}")
-        for name in ("v2v_fusion", "v2v_check"):
+        for name in ("v2v_fusion", "v2v_check", "v2v_repair"):
             if getattr(params, name):
                 raise ScenarioError(f"{name}=True is invalid for the information ceiling: the "
                                     "belief is built from the AV's own rows")

@@ -139,8 +139,8 @@ def _load_gate(run_dir: str, conf: dict[str, Any], weights: str):
 def write_gate(fast: str, robust: str, out: str, threshold: float | None = None) -> dict:
     """A gated run directory ``out`` (``camappo.algos.gate``): the run directories ``fast``
     and ``robust`` (recorded relative to ``out``) behind the V2V consistency gate at
-    ``threshold`` sigma; its scenario is the fast run's with ``v2v_check``, its seed the fast
-    run's. Returns its config."""
+    ``threshold`` sigma; its scenario is the fast run's with ``v2v_check`` and ``v2v_repair``,
+    its seed the fast run's. Returns its config."""
     from camappo.algos.gate import DEFAULT_THRESHOLD
     from camappo.util import atomic_write_text
 
@@ -172,7 +172,7 @@ def write_gate(fast: str, robust: str, out: str, threshold: float | None = None)
     conf = {"train": {"algo": "gate", "fast": rel(fast), "robust": rel(robust),
                       "threshold": float(threshold), "k_target": None,
                       "seed": f_conf["train"]["seed"]},
-            "scenario": {**f_conf["scenario"], "v2v_check": True}}
+            "scenario": {**f_conf["scenario"], "v2v_check": True, "v2v_repair": True}}
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "config.json"), json.dumps(conf, indent=2) + "\n")
     return conf

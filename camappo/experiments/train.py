@@ -239,7 +239,7 @@ class TrainConfig:
             # the director reads the paper's five columns, a cross-checked victim its own
             return ppo.make_update(self.ppo, attacked.replace(v2v_check=False), rollout_against(
                 victim_net, victim_params, greedy=self.victim_policy == "greedy",
-                checked=scenario.v2v_check))
+                v2v={"v2v_check": scenario.v2v_check, "v2v_repair": scenario.v2v_repair}))
         if self.algo == "atla":
             from camappo.algos.adversary import make_atla_update
 
@@ -401,9 +401,10 @@ class Run:
                 "adaptive attacks need a fixed victim and are evaluation attacks (camappo "
                 "evaluate --attack); training attacks allowed: "
                 f"{', '.join(k for k in ATTACK_KINDS if k not in ADAPTIVE_ATTACKS)}")
-        if self.scenario.v2v_check and cfg.algo == "atla":
-            raise ScenarioError("v2v_check=True is invalid for algo='atla': the hardened "
-                                "policy's rollouts build the five paper columns only")
+        for name in ("v2v_check", "v2v_repair"):
+            if getattr(self.scenario, name) and cfg.algo == "atla":
+                raise ScenarioError(f"{name}=True is invalid for algo='atla': the hardened "
+                                    "policy's rollouts build the five paper columns only")
         if self.scenario.v2v_check and cfg.algo != "maacktr" and cfg.ppo.smooth_coef > 0:
             raise ScenarioError(f"smooth_coef={cfg.ppo.smooth_coef!r} is invalid with "
                                 "v2v_check=True: the regulariser perturbs the five paper "

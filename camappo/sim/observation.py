@@ -176,3 +176,82 @@ def check(sc: Scenario, rows, ids, n_vehicles: int, age=None):
     return jnp.concatenate([rows, checked[..., None].astype(rows.dtype), diff,
                             jnp.where(first, unseen[:, None], 0.0)[..., None],
                             jnp.where(first, age[:, None], 0.0)[..., None]], axis=-1)
+
+
+REPAIR_THRESHOLD = 0.5  # sigma: far above rounding (~1e-5 sigma), far below K = 1 noise
+
+
+def _pairs(sc: Scenario, estimate, sees, threshold: float):
+    """([A, A] disagree, [A, A] agree): two AVs disagree when their estimates of some vehicle
+    they both observe differ by more than ``threshold`` ``attack_sigma`` in any feature, and
+    agree when they observe a vehicle in common and do not disagree."""
+    n_av = sees.shape[0]
+    sigma = jnp.asarray(sc.attack_sigma, estimate.dtype)
+    common = sees[:, None, :] & sees[None, :, :]  # [A, A, V]
+    gap = jnp.max(jnp.abs(estimate[:, None] - estimate[None, :]) / sigma, axis=-1)
+    other = ~jnp.eye(n_av, dtype=bool)
+    disagree = jnp.any(common & (gap > threshold), axis=-1) & other
+    return disagree, jnp.any(common, axis=-1) & other & ~disagree
+
+
+def trusted(sc: Scenario, estimate, sees, age=None, threshold: float = REPAIR_THRESHOLD):
+    """[A] bool: the AVs whose view the team trusts, given each AV's estimates [A, V, 4] of
+    the vehicles it ``sees`` [A, V] (``estimates``) and how old its rows are (``age`` [A]).
+
+    The fewest faulty views that explain every disagreement (``_pairs``) are the smallest set
+    of AVs touching every disagreeing pair; it is approximated greedily: the AVs with the most
+    disagreements among those still trusted (ties broken by the fewest agreements) lose trust,
+    all of them when they tie, until no two trusted AVs disagree. A lone pair that disagrees
+    loses both: nobody can tell which is right. Old rows (``age`` > 0) are never trusted.
+    Without a fault every AV is trusted."""
+    n_av = sees.shape[0]
+    disagree, agree = _pairs(sc, estimate, sees, threshold)
+    trust = jnp.ones(n_av, bool) if age is None else age <= 0
+    for _ in range(n_av):  # at least one AV leaves per round until none disagree
+        n_dis = jnp.sum(disagree & trust[None, :], axis=1)
+        n_agr = jnp.sum(agree & trust[None, :], axis=1)
+        score = jnp.where(trust & (n_dis > 0), n_dis * n_av - n_agr, -1)
+        top = jnp.max(score)
+        trust = trust & ~((score == top) & (top >= 0))
+    return trust
+
+
+def repair(sc: Scenario, rows, ids, n_vehicles: int, age=None):
+    """Repaired perception (``Scenario.v2v_repair``): the rows [A, N, 5] (physical units, as
+    each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N], with the rows of
+    an untrusted AV (``trusted``) replaced by the mean estimate of the corroborated AVs that
+    observe the same vehicle (its own row 0 too, where one observes it), relative to its own
+    row 0 as repaired. Corroborated: trusted and agreeing with another trusted AV, so that when
+    every view is faulty the few left trusted (disagreeing with the others, agreeing with none)
+    pass on nothing. Each AV keeps the vehicles it observes; a trusted AV keeps its rows as they
+    are (no faulty estimate reaches it), and a row no corroborated AV observes stays as the AV
+    perceives it. Without a fault nothing changes."""
+    estimate, sees = estimates(rows, ids, n_vehicles)
+    trust = trusted(sc, estimate, sees, age)
+    _, agree = _pairs(sc, estimate, sees, REPAIR_THRESHOLD)
+    source = trust & jnp.any(agree & trust[None, :], axis=1)
+    by = sees & source[:, None]  # [A, V]
+    count = jnp.sum(by, axis=0)
+    team = jnp.sum(jnp.where(by[..., None], estimate, 0.0), axis=0) / jnp.maximum(
+        count, 1)[:, None].astype(rows.dtype)  # [V, 4]
+    at = jnp.clip(ids, 0)
+    mend = ~trust[:, None] & (ids >= 0) & (count[at] > 0)  # [A, N]
+    fixed = jnp.where(mend[..., None], team[at], absolute(rows))
+    first = jnp.arange(rows.shape[1])[:, None] == 0
+    moved = (mend | mend[:, :1])[..., None]  # the rest keep their bits
+    return rows.at[..., 1:5].set(jnp.where(
+        moved, jnp.where(first, fixed, fixed - fixed[:, :1]), rows[..., 1:5]))
+
+
+def perceive(sc: Scenario, rows, ids, age=None):
+    """What each AV's policy reads of the rows [A, N, 5] (physical units, as each AV perceives
+    them, attacked or not) of vehicle slots ``ids`` [A, N], through the scenario's V2V
+    options: fused (``fuse``), or repaired (``repair``) and cross-checked (``check``, whose
+    columns compare the views as perceived, before the repair); none: the rows themselves."""
+    n_vehicles = sc.max_vehicles
+    if sc.v2v_fusion:
+        return fuse(sc, rows, ids, n_vehicles)
+    out = repair(sc, rows, ids, n_vehicles, age) if sc.v2v_repair else rows
+    if sc.v2v_check:
+        out = check(sc, rows, ids, n_vehicles, age).at[..., :rows.shape[-1]].set(out)
+    return out
