@@ -19,8 +19,9 @@ the command line lists them without importing JAX programs).
   ``results/robustness``.
 - ``gate``: the V2V consistency gate (``camappo.algos.gate``, ``GATE``): each AV follows MAPPO
   (the recommended options) while its view agrees with its teammates', else the recommended
-  CA-MAPPO trained against a per-episode bias on every AV or none (this configuration); the
-  defence of ``results/robustness`` that drives at MAPPO's speed noise-free.
+  CA-MAPPO trained against a per-episode bias on every AV or none (this configuration), both
+  on the repaired rows (``Scenario.v2v_repair``: an outvoted view reads its teammates'
+  estimates); the defence of ``results/robustness`` that drives at MAPPO's speed noise-free.
 
 ``camappo train --config NAME`` trains one (``defence``: all its rounds; ``gate``: both its
 parts; resumable),

@@ -49,7 +49,9 @@ PERSISTENT_ATTACKS: tuple[str, ...] = ("correlated", "bias", "missing", "stale")
 # perturbation moving at most COUPLED_DRIFT * K * sigma per decision (``attack_drift``).
 COUPLED_ATTACKS: dict[str, str] = {"mad-coupled": "mad", "learned-coupled": "learned"}
 COUPLED_DRIFT = 0.2
-EVAL_ATTACKS: tuple[str, ...] = ATTACK_KINDS + tuple(COUPLED_ATTACKS)
+# ... or one that perturbs only what no teammate observes (``attack_unshared``)
+UNSHARED_ATTACKS: dict[str, str] = {"mad-unshared": "mad"}
+EVAL_ATTACKS: tuple[str, ...] = ATTACK_KINDS + tuple(COUPLED_ATTACKS) + tuple(UNSHARED_ATTACKS)
 
 # Meta-actions (highway-env DiscreteMetaAction order).
 ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
@@ -267,6 +269,9 @@ class Scenario:
     #   to the next, in units of the box eps = K sigma, in (0, 2]. 2 (the default) reaches the
     #   whole box from anywhere (a fresh search per decision); below, the perturbation persists
     #   (temporally coupled, as in GRAD, Liang et al. 2024)
+    attack_unshared: bool = static(False)
+    # ^ mad, critic, learned: perturb only the rows of vehicles no connected teammate observes
+    #   (the attack that a V2V cross-check or repair cannot see; the other rows stay clean)
     attack_correlation: float = static(0.9)
     # ^ correlated: AR(1) coefficient of the noise from one decision to the next, in [0, 1]
     #   (0: Eq. 13 exactly; 1: a bias drawn once per episode, the kind ``bias``)
@@ -454,7 +459,8 @@ def _validate(sc: Scenario) -> None:
         _fail("initial_target_speed_index", sc.initial_target_speed_index,
               f"must be an integer in [0, {len(speeds) - 1}]")
 
-    for name in ("attack_absent_rows", "v2v_fusion", "v2v_check", "v2v_repair"):
+    for name in ("attack_absent_rows", "v2v_fusion", "v2v_check", "v2v_repair",
+                 "attack_unshared"):
         if not isinstance(getattr(sc, name), bool):
             _fail(name, getattr(sc, name), "must be True or False")
     if sc.v2v_check and sc.v2v_fusion:

@@ -398,11 +398,31 @@ def test_an_adaptive_attack_on_an_outvoted_view_reaches_the_policy_repaired():
         assert (float(f(seen)[0]) > 0.5) == moved, repaired
 
 
+def test_an_unshared_attack_moves_only_the_rows_no_teammate_observes():
+    clean, ids = _line()
+    ids = ids.at[0, 3].set(4)  # AV 0's last row: a vehicle nobody else sees
+    free = observation.shared(ids, 5)
+    assert np.asarray(free).tolist() == [[True, True, True, False], [True] * 4,
+                                         [True] * 4]
+    sc = Scenario().replace(obs_vehicles=4, attack_kind="mad", attack_steps=10)
+    mask = jnp.ones((3, 5), bool)
+
+    def victim(o):  # reads every row of AV 0
+        return jnp.zeros((3, 5)).at[:, 0].set(50.0 * jnp.sum(o[:, :, 1], -1)), jnp.zeros(3)
+
+    attacked = jnp.array([True, False, False])
+    seen = np.asarray(attack.adaptive(sc, jax.random.key(0), clean, attacked, 5.0, victim, mask,
+                                      free=~free))
+    moved = np.abs(seen - np.asarray(clean)).max(-1)
+    assert moved[0, 3] > 10.0 and (moved[0, :3] == 0).all() and (moved[1:] == 0).all()
+
+
 @pytest.mark.parametrize("overrides, field", [
     ({"v2v_check": 1}, "v2v_check"),
     ({"v2v_check": True, "v2v_fusion": True}, "v2v_check"),
     ({"v2v_repair": "yes"}, "v2v_repair"),
     ({"v2v_repair": True, "v2v_fusion": True}, "v2v_repair"),
+    ({"attack_unshared": 0}, "attack_unshared"),
 ])
 def test_cross_check_fields_are_checked(overrides, field):
     with pytest.raises(ScenarioError, match=f"{field}=.*is invalid"):

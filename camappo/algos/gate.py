@@ -8,7 +8,9 @@ vehicle that the teammates see where this AV should (a missing detection), or ro
 the decision (their time stamp: a lag common to every view shows no disagreement). Clean views
 agree to rounding, so noise-free the team drives as the fast policy does; an attack that hides
 from the gate must stay below the threshold on every vehicle a teammate also sees. Both
-policies read the paper's five columns; nothing is trained here. ``camappo gate FAST ROBUST --out DIR``
+policies read the paper's five columns, repaired (``Scenario.v2v_repair``: an outvoted view
+reads its teammates' estimates); the alarm reads the views as perceived. Nothing is trained
+here. ``camappo gate FAST ROBUST --out DIR``
 writes the composed run directory (``rundir.write_gate``); it is evaluated and attacked like
 any other run.
 """

@@ -30,7 +30,7 @@ from camappo.envs import merge
 from camappo.experiments.rundir import eval_path, load_adversary, load_policy
 from camappo.scenario import (
     ADAPTIVE_ATTACKS, ATTACK_KINDS, ATTACK_TARGETS, COUPLED_ATTACKS, COUPLED_DRIFT, EVAL_ATTACKS,
-    TEST_SCENARIOS, Scenario, ScenarioError,
+    TEST_SCENARIOS, UNSHARED_ATTACKS, Scenario, ScenarioError,
 )
 from camappo.sim import attack, observation
 from camappo.util import atomic_write_text
@@ -108,6 +108,10 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             raise ScenarioError(f"attack_drift={scenario.attack_drift!r} is invalid with "
                                 f"attack_kind={scenario.attack_kind!r}: it couples the adaptive "
                                 f"attacks ({', '.join(ADAPTIVE_ATTACKS)}); allowed 2 here")
+        if scenario.attack_unshared and not adaptive:
+            raise ScenarioError(f"attack_unshared=True is invalid with attack_kind="
+                                f"{scenario.attack_kind!r}: it restricts the adaptive attacks "
+                                f"({', '.join(ADAPTIVE_ATTACKS)})")
         if scenario.attack_kind == "learned" and director is None:
             raise ScenarioError("attack_kind='learned' needs a trained adversary (camappo "
                                 "attack RUN_DIR)")
@@ -127,12 +131,15 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
         def policy_input(k, rows, state, mask, history, fresh, drift):
             """The adaptive attack on the attacked AVs' rows, normalised (and perceived through
             ``v2v_check`` / ``v2v_repair``: the attack then sees the disagreement it causes and
-            the repair), and the
-            perturbation of each (observer, vehicle) [A, V, 4] a coupled attack remembers."""
+            the repair; with ``attack_unshared`` it perturbs only the rows no teammate
+            observes), and the perturbation of each (observer, vehicle) [A, V, 4] a coupled
+            attack remembers."""
             k_att = jax.random.fold_in(k, 1)
             view_all = lambda r: observation.normalise(scenario, r)  # noqa: E731
             v2v = scenario.v2v_check or scenario.v2v_repair
-            ids = merge.row_ids(state, scenario) if v2v or coupled else None
+            unshared = scenario.attack_unshared
+            ids = merge.row_ids(state, scenario) if v2v or coupled or unshared else None
+            free = ~observation.shared(ids, scenario.max_vehicles) if unshared else None
             if v2v:
                 view_all = lambda r: observation.normalise(  # noqa: E731
                     scenario, observation.perceive(scenario, r, ids))
@@ -141,13 +148,13 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                 observer = jnp.arange(rows.shape[0])[:, None]
                 prev = jnp.where((ids >= 0)[..., None], drift[observer, jnp.clip(ids, 0)], 0.0)
 
-            def attacked_rows(rows, attacked, m, index, goal, hist, view, prev):
+            def attacked_rows(rows, attacked, m, index, goal, hist, view, prev, free):
                 def against(o):
                     logits, values = victim(net_params, advance_stack(hist, o, fresh))
                     return masked_logits(logits, m), values
 
                 return attack.adaptive(scenario, k_att, rows, attacked, scenario.attack_k,
-                                       against, m, index, goal, view, prev)
+                                       against, m, index, goal, view, prev, free)
 
             goal = None
             if scenario.attack_kind == "learned":
@@ -159,12 +166,13 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
                 view_i = lambda o: view_all(rows.at[i].set(o[0]))[i][None]  # noqa: E731
                 one = attacked_rows(rows[i][None], state.attacked[i][None], mask[i][None],
                                     i[None], None if goal is None else goal[i][None],
-                                    history[i][None], view_i, None if prev is None else
-                                    prev[i][None])
+                                    history[i][None], view_i,
+                                    None if prev is None else prev[i][None],
+                                    None if free is None else free[i][None])
                 seen = rows.at[i].set(one[0])
             else:
                 seen = attacked_rows(rows, state.attacked, mask, None, goal, history, view_all,
-                                     prev)
+                                     prev, free)
             if coupled:
                 slot = jnp.where(ids >= 0, ids, drift.shape[1])  # rows of nobody write nowhere
                 drift = drift.at[observer, slot].set(seen[..., 1:5] - rows[..., 1:5],
@@ -333,12 +341,12 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     evaluated again. ``overrides`` (Scenario fields) evaluate in a changed scenario: nothing is
     read from or written to the run directory then. ``weights``: which of the run's weights
     (``WEIGHT_FILES``; the kept policy by default). ``attack`` may be a coupled one
-    (``COUPLED_ATTACKS``: its kind at ``attack_drift`` = ``COUPLED_DRIFT``), kept under its
-    own name."""
+    (``COUPLED_ATTACKS``: its kind at ``attack_drift`` = ``COUPLED_DRIFT``) or an unshared one
+    (``UNSHARED_ATTACKS``: its kind with ``attack_unshared``), kept under its own name."""
 
     scenarios = tuple(scenarios or PAPER_SCENARIOS)
     check_attack(attack, k, scenarios, EVAL_ATTACKS)
-    kind = COUPLED_ATTACKS.get(attack, attack)
+    kind = {**COUPLED_ATTACKS, **UNSHARED_ATTACKS}.get(attack, attack)
     if policy not in ("sample", "greedy"):
         raise ScenarioError(f"policy={policy!r} is invalid: allowed sample, greedy")
     if kind == "learned" and weights != "kept":
@@ -356,7 +364,8 @@ def evaluate_run(run_dir: str, k: float, episodes: int, policy: str = "sample",
     if not todo:
         return out
     net, params, conf = load_policy(run_dir, weights)
-    drift = {"attack_drift": COUPLED_DRIFT} if attack in COUPLED_ATTACKS else {}
+    drift = ({"attack_drift": COUPLED_DRIFT} if attack in COUPLED_ATTACKS else
+             {"attack_unshared": True} if attack in UNSHARED_ATTACKS else {})
     base = scenario_of(conf, {**drift, **(overrides or {})} or None)
     evaluator = run_evaluator(net, episodes, base.horizon)
     single = run_evaluator(net, episodes, base.horizon, single_target=True)

@@ -128,7 +128,8 @@ def robustness_tables(rows) -> list[str]:
              "stale (the observation of some decisions ago): the scenario's fields say how "
              "much. -coupled: the adaptive kind with each vehicle's perturbation starting "
              f"from the last decision's and moving at most {COUPLED_DRIFT:g} K σ per decision. "
-             "Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
+             "-unshared: the adaptive kind on the rows of vehicles no teammate observes only "
+             "(what a V2V cross-check cannot see). Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
              "the lowest success over the kinds evaluated (–: not evaluated) per seed, averaged, "
              "after the kind that is worst on average. summary.json has the collision rates and "
              "speeds.", ""]
@@ -552,7 +553,8 @@ def report(out: str, progress: bool = True) -> str:
         if "gate" in preset["algos"]:
             parts.append(f"the gate of `camappo.configs` (its fast {GATE.fast.algo} and robust "
                          f"{GATE.robust.algo} of {GATE.fast.total_env_steps:,} and "
-                         f"{GATE.robust.total_env_steps:,} env steps, at {GATE.threshold:g} sigma)")
+                         f"{GATE.robust.total_env_steps:,} env steps, at {GATE.threshold:g} sigma, "
+                         "on repaired rows)")
         if "paper" in preset["algos"]:
             parts.append("the paper's CA-MAPPO (`camappo.configs`' `paper`)")
         if set(preset["algos"]) - {"defence", "gate", "paper"}:

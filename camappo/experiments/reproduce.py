@@ -44,7 +44,8 @@ import traceback
 from typing import Any
 
 from camappo.scenario import (
-    COUPLED_ATTACKS, PAPER_TRAIN_ATTACK, PERSISTENT_ATTACKS, Scenario, ScenarioError,
+    COUPLED_ATTACKS, PAPER_TRAIN_ATTACK, PERSISTENT_ATTACKS, UNSHARED_ATTACKS, Scenario,
+    ScenarioError,
 )
 from camappo.util import atomic_write_text
 
@@ -123,7 +124,8 @@ DEFENCES = ("defence", "gate")
 # The attack suite of the robustness presets besides the paper's Gaussian noise: bounded,
 # adaptive, learned, the faults that persist across decisions (camappo.sim.attack), and the
 # adaptive ones coupled in time.
-SUITE = ("uniform", "mad", "critic", "learned") + PERSISTENT_ATTACKS + tuple(COUPLED_ATTACKS)
+SUITE = (("uniform", "mad", "critic", "learned") + PERSISTENT_ATTACKS + tuple(COUPLED_ATTACKS)
+         + tuple(UNSHARED_ATTACKS))
 
 PRESETS = {
     "paper": Preset("paper", seeds=(0, 1, 2)),

@@ -111,16 +111,17 @@ def uniform_noise(sc: Scenario, key, obs, attacked, k):
     return jnp.where(rows(sc, obs, attacked)[..., None], u * box(sc, k, obs.dtype), 0.0)
 
 
-def project(sc: Scenario, delta, obs, attacked, k, prev=None):
-    """``delta`` [A, N, 4] clipped into the box and zeroed outside the attacked rows; with the
-    previous decision's perturbation ``prev`` [A, N, 4] also into ``attack_drift`` eps of it
-    (a temporally coupled attack)."""
+def project(sc: Scenario, delta, obs, attacked, k, prev=None, free=None):
+    """``delta`` [A, N, 4] clipped into the box and zeroed outside the attacked rows (and
+    outside ``free`` [A, N], where given); with the previous decision's perturbation ``prev``
+    [A, N, 4] also into ``attack_drift`` eps of it (a temporally coupled attack)."""
     eps = box(sc, k, delta.dtype)
     lo, hi = -eps, eps
     if prev is not None:
         step = sc.attack_drift * eps
         lo, hi = jnp.maximum(lo, prev - step), jnp.minimum(hi, prev + step)
-    return jnp.where(rows(sc, obs, attacked)[..., None], jnp.clip(delta, lo, hi), 0.0)
+    may = rows(sc, obs, attacked) if free is None else rows(sc, obs, attacked) & free
+    return jnp.where(may[..., None], jnp.clip(delta, lo, hi), 0.0)
 
 
 def apply(obs, delta):
@@ -272,7 +273,7 @@ def objective(sc: Scenario, kind: str, victim: Victim, obs, mask, goal=None, vie
     raise ValueError(f"attack_kind={kind!r} is not adaptive; adaptive: {ADAPTIVE_ATTACKS}")
 
 
-def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None, prev=None):
+def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None, prev=None, free=None):
     """Projected sign-gradient ascent of ``f`` (per AV, [A]) over the box, from a uniform start.
 
     Step size 2.5 eps / steps (Madry et al. 2018: any box corner is reachable); each AV keeps
@@ -281,7 +282,8 @@ def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None, prev=Non
     AV's perturbation is the same whether the rows of the others are given or not. With
     ``prev`` [A, N, 4], the rows' perturbations of the last decision, the search starts there
     and stays within ``attack_drift`` eps of it (``project``; step 2.5 min(1, attack_drift) eps
-    / steps). Returns delta [A, N, 4] (zero outside the attacked rows)."""
+    / steps). ``free`` [A, N]: the only rows it may change (``attack_unshared``). Returns delta
+    [A, N, 4] (zero outside the attacked rows)."""
     width = 1.0 if prev is None else min(1.0, sc.attack_drift)
     alpha = 2.5 * width * box(sc, k, obs.dtype) / steps
     grad = jax.grad(lambda d: jnp.sum(jnp.where(attacked, f(apply(obs, d)), 0.0)))
@@ -291,7 +293,7 @@ def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None, prev=Non
 
     def body(carry, _):
         d, best_d, best_v = carry
-        d = project(sc, d + alpha * jnp.sign(grad(d)), obs, attacked, k, prev)
+        d = project(sc, d + alpha * jnp.sign(grad(d)), obs, attacked, k, prev, free)
         v = per_av(d)
         better = v > best_v
         return (d, jnp.where(better[:, None, None], d, best_d), jnp.maximum(v, best_v)), None
@@ -299,7 +301,8 @@ def pgd(sc: Scenario, key, obs, attacked, k, f, steps: int, index=None, prev=Non
     index = jnp.arange(obs.shape[0]) if index is None else index
     start = jax.vmap(lambda j, o, a: uniform_noise(sc, jax.random.fold_in(key, j), o[None],
                                                    a[None], k)[0])
-    d0 = start(index, obs, attacked) if prev is None else project(sc, prev, obs, attacked, k)
+    d0 = project(sc, start(index, obs, attacked) if prev is None else prev, obs, attacked, k,
+                 free=free)  # the uniform start is inside the box already
     (_, best, _), _ = jax.lax.scan(body, (d0, d0, per_av(d0)), None, length=steps)
     return best
 
@@ -311,14 +314,15 @@ def coupled(sc: Scenario) -> bool:
 
 
 def adaptive(sc: Scenario, key, obs, attacked, k, victim: Victim, mask, index=None, goal=None,
-             view=None, prev=None):
+             view=None, prev=None, free=None):
     """The observation [A, N, 5] (physical units) under the scenario's adaptive attack.
 
     ``victim`` maps the victim's input (``view`` of the physical rows; default ``normalise``)
     to its (masked logits, values); ``mask`` [A, 5] are the actions available now; ``index``:
     the AV slots of the rows (see ``pgd``); ``goal`` [A]: the actions the learned attack pushes
     the victim to; ``prev`` [A, N, 4]: the rows' perturbations of the last decision, for a
-    coupled attack. Rows nobody attacks, and K = 0, get a zero perturbation (the box and the
-    rows mask it)."""
+    coupled attack; ``free`` [A, N]: the only rows it may change (``attack_unshared``: those no
+    teammate observes). Rows nobody attacks, and K = 0, get a zero perturbation (the box and
+    the rows mask it)."""
     f = objective(sc, sc.attack_kind, victim, obs, mask, goal, view)
-    return apply(obs, pgd(sc, key, obs, attacked, k, f, sc.attack_steps, index, prev))
+    return apply(obs, pgd(sc, key, obs, attacked, k, f, sc.attack_steps, index, prev, free))

@@ -135,6 +135,17 @@ def fuse(sc: Scenario, rows, ids, n_vehicles: int):
                           nearest_vehicles(sc, fx, fy, known, ids.shape[0]))
 
 
+def shared(ids, n_vehicles: int):
+    """[A, N] bool: a connected teammate also observes the vehicle of each row (of vehicle
+    slots ``ids`` [A, N])."""
+    n_av = ids.shape[0]
+    slot = jnp.where(ids >= 0, ids, n_vehicles)
+    sees = jnp.zeros((n_av, n_vehicles), jnp.int32).at[jnp.arange(n_av)[:, None], slot].set(
+        1, mode="drop")
+    by_team = jnp.sum(sees, axis=0)[None] - sees  # [A, V]
+    return (ids >= 0) & (by_team[jnp.arange(n_av)[:, None], jnp.clip(ids, 0)] > 0)
+
+
 def check(sc: Scenario, rows, ids, n_vehicles: int, age=None):
     """Cross-checked perception (``Scenario.v2v_check``): the rows [A, N, 5] (physical units,
     as each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N], with the
@@ -159,7 +170,7 @@ def check(sc: Scenario, rows, ids, n_vehicles: int, age=None):
             / jnp.maximum(by_team, 1.0)[..., None])  # [A, V, 4]
     own = absolute(rows)  # [A, N, 4]
     at = jnp.clip(ids, 0)
-    checked = (ids >= 0) & (by_team[observer, at] > 0)
+    checked = shared(ids, n_vehicles)
     diff = (own - team[observer, at]) / feature_scale(sc, rows.dtype)[1:5]
     diff = jnp.where(checked[..., None], jnp.clip(diff, -sc.obs_clip, sc.obs_clip), 0.0)
     # unseen: vehicles the teammates see, this AV not, within what its own rows reach
