@@ -121,7 +121,8 @@ def rollout_against(victim_net: ActorCritic, victim_params, greedy: bool = False
             k_env, k_run = jax.random.split(key)
             rows, env_state = v_reset(jax.random.split(k_env, cfg.num_envs), sc)
             memory = (victim_params,
-                      stacked(victim_view(sc.replace(**v2v), rows, ids(sc, env_state)), victim_net.window),
+                      stacked(victim_view(sc.replace(**v2v), rows, ids(sc, env_state)),
+                              victim_net.window),
                       jnp.ones((cfg.num_envs,), bool))
             return RunnerState(params, opt_state, env_state, rows, v_mask(env_state, sc),
                                agents(env_state), k_run, jnp.zeros((), jnp.int32), memory)

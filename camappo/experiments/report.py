@@ -129,7 +129,8 @@ def robustness_tables(rows) -> list[str]:
              "much. -coupled: the adaptive kind with each vehicle's perturbation starting "
              f"from the last decision's and moving at most {COUPLED_DRIFT:g} K σ per decision. "
              "-unshared: the adaptive kind on the rows of vehicles no teammate observes only "
-             "(what a V2V cross-check cannot see). Cells: mean over seeds ± the 95% t interval across seeds. Worst case: "
+             "(what a V2V cross-check cannot see). Cells: mean over seeds ± the 95% t interval "
+             "across seeds. Worst case: "
              "the lowest success over the kinds evaluated (–: not evaluated) per seed, averaged, "
              "after the kind that is worst on average. summary.json has the collision rates and "
              "speeds.", ""]
