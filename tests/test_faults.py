@@ -401,7 +401,7 @@ def test_an_adaptive_attack_on_an_outvoted_view_reaches_the_policy_repaired():
 def test_an_unshared_attack_moves_only_the_rows_no_teammate_observes():
     clean, ids = _line()
     ids = ids.at[0, 3].set(4)  # AV 0's last row: a vehicle nobody else sees
-    free = observation.shared(ids, 5)
+    free = observation.shared(ids, observation.estimates(clean, ids, 5)[1])
     assert np.asarray(free).tolist() == [[True, True, True, False], [True] * 4,
                                          [True] * 4]
     sc = Scenario().replace(obs_vehicles=4, attack_kind="mad", attack_steps=10)

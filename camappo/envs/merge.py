@@ -230,7 +230,9 @@ def observation_of(key, state: EnvState, seen, params: Scenario):
     elif params.attack_kind not in PERSISTENT_ATTACKS:
         rows = attack.perturb(params, key, rows, state.attacked, params.attack_k,
                               params.attack_target)
-    age = attack.age(params, state.t, state.attacked, params.attack_k, params.attack_target)
+    age = None  # the rows' time stamp: only the V2V options read it
+    if params.v2v_check or params.v2v_repair:
+        age = attack.age(params, state.t, state.attacked, params.attack_k, params.attack_target)
     rows = observation.perceive(params, rows, ids, age)
     return observation.normalise(params, rows), state.replace(fault=fault)
 

@@ -139,7 +139,10 @@ def make_evaluator(act: Callable, episodes: int, horizon: int, carry0: Any = Non
             v2v = scenario.v2v_check or scenario.v2v_repair
             unshared = scenario.attack_unshared
             ids = merge.row_ids(state, scenario) if v2v or coupled or unshared else None
-            free = ~observation.shared(ids, scenario.max_vehicles) if unshared else None
+            free = None
+            if unshared:  # the rows no teammate observes
+                sees = observation.estimates(rows, ids, scenario.max_vehicles)[1]
+                free = ~observation.shared(ids, sees)
             if v2v:
                 view_all = lambda r: observation.normalise(  # noqa: E731
                     scenario, observation.perceive(scenario, r, ids))

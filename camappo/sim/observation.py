@@ -135,18 +135,15 @@ def fuse(sc: Scenario, rows, ids, n_vehicles: int):
                           nearest_vehicles(sc, fx, fy, known, ids.shape[0]))
 
 
-def shared(ids, n_vehicles: int):
-    """[A, N] bool: a connected teammate also observes the vehicle of each row (of vehicle
-    slots ``ids`` [A, N])."""
-    n_av = ids.shape[0]
-    slot = jnp.where(ids >= 0, ids, n_vehicles)
-    sees = jnp.zeros((n_av, n_vehicles), jnp.int32).at[jnp.arange(n_av)[:, None], slot].set(
-        1, mode="drop")
-    by_team = jnp.sum(sees, axis=0)[None] - sees  # [A, V]
-    return (ids >= 0) & (by_team[jnp.arange(n_av)[:, None], jnp.clip(ids, 0)] > 0)
+def shared(ids, sees):
+    """[A, N] bool: a connected teammate also observes the vehicle of each row, given the rows'
+    vehicle slots ``ids`` [A, N] and which vehicles each AV ``sees`` [A, V] (``estimates``)."""
+    seen = sees.astype(jnp.int32)
+    by_team = jnp.sum(seen, axis=0)[None] - seen  # [A, V]
+    return (ids >= 0) & (by_team[jnp.arange(ids.shape[0])[:, None], jnp.clip(ids, 0)] > 0)
 
 
-def check(sc: Scenario, rows, ids, n_vehicles: int, age=None):
+def check(sc: Scenario, rows, ids, n_vehicles: int, age=None, known=None):
     """Cross-checked perception (``Scenario.v2v_check``): the rows [A, N, 5] (physical units,
     as each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N], with the
     columns of ``CHECK_FEATURES`` appended: [A, N, 12]. Per row: whether a connected teammate
@@ -159,9 +156,10 @@ def check(sc: Scenario, rows, ids, n_vehicles: int, age=None):
     are (``age`` [A], from their time stamp: ``attack.age``; None: fresh), since a lag common
     to every view shows as no disagreement. Without a fault every difference, count and age is
     0 (up to rounding), so a fault on one view shows as disagreement; the channel is trusted,
-    and unlike ``fuse`` the AV keeps its own rows."""
+    and unlike ``fuse`` the AV keeps its own rows. ``known``: ``estimates`` of the rows, if
+    the caller has them."""
     observer = jnp.arange(ids.shape[0])[:, None]
-    estimate, sees = estimates(rows, ids, n_vehicles)
+    estimate, sees = estimates(rows, ids, n_vehicles) if known is None else known
     seen = sees.astype(rows.dtype)
     # the teammates' count and mean estimate of each vehicle, per observer [A, V]: everyone's
     # less the observer's own
@@ -170,7 +168,7 @@ def check(sc: Scenario, rows, ids, n_vehicles: int, age=None):
             / jnp.maximum(by_team, 1.0)[..., None])  # [A, V, 4]
     own = absolute(rows)  # [A, N, 4]
     at = jnp.clip(ids, 0)
-    checked = shared(ids, n_vehicles)
+    checked = shared(ids, sees)
     diff = (own - team[observer, at]) / feature_scale(sc, rows.dtype)[1:5]
     diff = jnp.where(checked[..., None], jnp.clip(diff, -sc.obs_clip, sc.obs_clip), 0.0)
     # unseen: vehicles the teammates see, this AV not, within what its own rows reach
@@ -215,8 +213,12 @@ def trusted(sc: Scenario, estimate, sees, age=None, threshold: float = REPAIR_TH
     all of them when they tie, until no two trusted AVs disagree. A lone pair that disagrees
     loses both: nobody can tell which is right. Old rows (``age`` > 0) are never trusted.
     Without a fault every AV is trusted."""
-    n_av = sees.shape[0]
-    disagree, agree = _pairs(sc, estimate, sees, threshold)
+    return _vote(*_pairs(sc, estimate, sees, threshold), age)
+
+
+def _vote(disagree, agree, age=None):
+    """``trusted``'s rounds, given the [A, A] pairs that disagree and agree."""
+    n_av = disagree.shape[0]
     trust = jnp.ones(n_av, bool) if age is None else age <= 0
     for _ in range(n_av):  # at least one AV leaves per round until none disagree
         n_dis = jnp.sum(disagree & trust[None, :], axis=1)
@@ -227,7 +229,7 @@ def trusted(sc: Scenario, estimate, sees, age=None, threshold: float = REPAIR_TH
     return trust
 
 
-def repair(sc: Scenario, rows, ids, n_vehicles: int, age=None):
+def repair(sc: Scenario, rows, ids, n_vehicles: int, age=None, known=None):
     """Repaired perception (``Scenario.v2v_repair``): the rows [A, N, 5] (physical units, as
     each AV perceives them, attacked or not) of vehicle slots ``ids`` [A, N], with the rows of
     an untrusted AV (``trusted``) replaced by the mean estimate of the corroborated AVs that
@@ -236,10 +238,11 @@ def repair(sc: Scenario, rows, ids, n_vehicles: int, age=None):
     every view is faulty the few left trusted (disagreeing with the others, agreeing with none)
     pass on nothing. Each AV keeps the vehicles it observes; a trusted AV keeps its rows as they
     are (no faulty estimate reaches it), and a row no corroborated AV observes stays as the AV
-    perceives it. Without a fault nothing changes."""
-    estimate, sees = estimates(rows, ids, n_vehicles)
-    trust = trusted(sc, estimate, sees, age)
-    _, agree = _pairs(sc, estimate, sees, REPAIR_THRESHOLD)
+    perceives it. Without a fault nothing changes. ``known``: ``estimates`` of the rows, if the
+    caller has them."""
+    estimate, sees = estimates(rows, ids, n_vehicles) if known is None else known
+    disagree, agree = _pairs(sc, estimate, sees, REPAIR_THRESHOLD)
+    trust = _vote(disagree, agree, age)
     source = trust & jnp.any(agree & trust[None, :], axis=1)
     by = sees & source[:, None]  # [A, V]
     count = jnp.sum(by, axis=0)
@@ -262,7 +265,10 @@ def perceive(sc: Scenario, rows, ids, age=None):
     n_vehicles = sc.max_vehicles
     if sc.v2v_fusion:
         return fuse(sc, rows, ids, n_vehicles)
-    out = repair(sc, rows, ids, n_vehicles, age) if sc.v2v_repair else rows
+    if not (sc.v2v_repair or sc.v2v_check):
+        return rows
+    known = estimates(rows, ids, n_vehicles)  # once, for both
+    out = repair(sc, rows, ids, n_vehicles, age, known) if sc.v2v_repair else rows
     if sc.v2v_check:
-        out = check(sc, rows, ids, n_vehicles, age).at[..., :rows.shape[-1]].set(out)
+        out = check(sc, rows, ids, n_vehicles, age, known).at[..., :rows.shape[-1]].set(out)
     return out
