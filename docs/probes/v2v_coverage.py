@@ -23,7 +23,9 @@ def main(run: str, episodes: int = 200) -> None:
     base = scenario_of(conf)
     if not base.v2v_check:
         raise SystemExit(f"run={run!r} is invalid: allowed a run with v2v_check (a gate)")
-    act = lambda p, k, obs, mask: policy_fn(net, p["greedy"])(p["policy"], k, obs, mask)  # noqa: E731
+    def act(p, k, obs, mask):
+        return policy_fn(net, p["greedy"])(p["policy"], k, obs, mask)
+
     run_episodes = make_evaluator(act, episodes, base.horizon, record=True, window=net.window)
     checked = len(FEATURES) + CHECK_FEATURES.index("checked")
     for name in ("attack-first", "attack-second"):
